@@ -1,0 +1,2 @@
+//! `odbot`: command-line entry point.
+fn main() {}
