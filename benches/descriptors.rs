@@ -1,1 +1,90 @@
-fn main() {}
+//! Criterion benchmarks of the MPEG-7 descriptors on the robot's real frame size (320x240):
+//! each descriptor on the whole frame and on the centre region, and the per-frame set that the
+//! thesis' feature vector needs (DCD centre and whole, HTD centre, EHD centre).
+//!
+//! Frames: a rendered outdoor scene from the simulator with sensor noise (what the robot sees)
+//! and the golden pink-noise image (the worst case for the colour clustering).
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use odbot::sim::render::{obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects};
+use odbot::sim::texture::{default_barrel, GroundColors};
+use odbot::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use std::hint::black_box;
+
+fn frames() -> Vec<(&'static str, RgbImage)> {
+    let backdrop = Backdrop::default_with_seed(11, GroundColors::default());
+    let barrel = ObstacleLook {
+        x_m: 0.3,
+        y_m: 3.5,
+        diameter_m: 0.60,
+        height_m: 0.60,
+        image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
+    };
+    let mut rng = odbot::rng::Rng::new(1);
+    let mut buf = Vec::new();
+    Renderer::new(Camera::default(), backdrop).render_into(
+        Pose::default(),
+        &[barrel],
+        SensorEffects { gain: 1.0, noise_sigma: 3.0 },
+        &mut rng,
+        &mut buf,
+    );
+    let scene = RgbImage::new(320, 240, buf).expect("320x240 frame");
+    let pink = RgbImage::open(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/mpeg7-golden/pinknoise_320x240.png"
+    )))
+    .expect("golden image");
+    vec![("scene", scene), ("pinknoise", pink)]
+}
+
+fn per_descriptor(c: &mut Criterion) {
+    let mut dcd_x = dcd::DcdExtractor::new(dcd::DcdParams::default());
+    let mut htd_x = htd::HtdExtractor::new(htd::HtdMode::Resample);
+    let mut ehd_x = ehd::EhdExtractor::new();
+    let mut scd_x = scd::ScdExtractor::new();
+    for (name, img) in frames() {
+        let mut g = c.benchmark_group(format!("descriptor/{name}"));
+        for region in [Region::Whole, Region::Center] {
+            let view = img.crop(region.rect(320, 240));
+            g.bench_function(BenchmarkId::new("dcd", region), |b| {
+                b.iter(|| black_box(dcd_x.extract(black_box(&view))))
+            });
+            g.bench_function(BenchmarkId::new("htd_resample", region), |b| {
+                b.iter(|| black_box(htd_x.extract(black_box(&view))))
+            });
+            g.bench_function(BenchmarkId::new("ehd", region), |b| {
+                b.iter(|| black_box(ehd_x.extract(black_box(&view))))
+            });
+            g.bench_function(BenchmarkId::new("scd", region), |b| {
+                b.iter(|| black_box(scd_x.extract(black_box(&view))))
+            });
+        }
+        g.finish();
+    }
+}
+
+fn per_frame_set(c: &mut Criterion) {
+    let mut dcd_x = dcd::DcdExtractor::new(dcd::DcdParams::default());
+    let mut htd_x = htd::HtdExtractor::new(htd::HtdMode::Resample);
+    let mut ehd_x = ehd::EhdExtractor::new();
+    let mut g = c.benchmark_group("feature_set");
+    for (name, img) in frames() {
+        let whole = img.crop(Region::Whole.rect(320, 240));
+        let center = img.crop(Region::Center.rect(320, 240));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                black_box((
+                    dcd_x.extract(&center),
+                    dcd_x.extract(&whole),
+                    htd_x.extract(&center),
+                    ehd_x.extract(&center),
+                ))
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, per_descriptor, per_frame_set);
+criterion_main!(benches);

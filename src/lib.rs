@@ -7,4 +7,6 @@
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
+pub mod rng;
+pub mod sim;
 pub mod vision;

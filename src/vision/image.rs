@@ -42,7 +42,9 @@ impl std::fmt::Debug for RgbImage {
 }
 
 impl RgbImage {
-    /// Wraps a packed RGB buffer; refuses a wrong length or a frame under 32x32.
+    /// Wraps a packed RGB buffer; refuses a buffer whose length does not fit the size.
+    /// Any size is accepted here (textures, crops); inputs that become camera frames are
+    /// checked with [`RgbImage::check_frame_size`].
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self, ImageError> {
         let expected = width * height * 3;
         if data.len() != expected {
@@ -53,9 +55,6 @@ impl RgbImage {
                 got: data.len(),
             });
         }
-        if width < MIN_SIDE_PX || height < MIN_SIDE_PX {
-            return Err(ImageError::TooSmall { width, height });
-        }
         Ok(Self {
             width,
             height,
@@ -64,18 +63,29 @@ impl RgbImage {
     }
 
     /// Builds an image from a per-pixel function of (x, y).
-    pub fn from_fn(
-        width: usize,
-        height: usize,
-        mut f: impl FnMut(usize, usize) -> [u8; 3],
-    ) -> Result<Self, ImageError> {
+    pub fn from_fn(width: usize, height: usize, mut f: impl FnMut(usize, usize) -> [u8; 3]) -> Self {
         let mut data = Vec::with_capacity(width * height * 3);
         for y in 0..height {
             for x in 0..width {
                 data.extend_from_slice(&f(x, y));
             }
         }
-        Self::new(width, height, data)
+        Self {
+            width,
+            height,
+            data,
+        }
+    }
+
+    /// Refuses frames under 32x32, the smallest size the region rule is defined for.
+    pub fn check_frame_size(&self) -> Result<(), ImageError> {
+        if self.width < MIN_SIDE_PX || self.height < MIN_SIDE_PX {
+            return Err(ImageError::TooSmall {
+                width: self.width,
+                height: self.height,
+            });
+        }
+        Ok(())
     }
 
     /// Expands a grey buffer (one byte per pixel) to R = G = B.
@@ -106,7 +116,9 @@ impl RgbImage {
             .map_err(|e| read_err(e.to_string()))?;
         let rgb = decoded.to_rgb8();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        Self::new(w, h, rgb.into_raw())
+        let img = Self::new(w, h, rgb.into_raw())?;
+        img.check_frame_size()?;
+        Ok(img)
     }
 
     /// Writes the image as PNG (lossless).
@@ -278,7 +290,7 @@ mod tests {
     use super::*;
 
     fn gradient() -> RgbImage {
-        RgbImage::from_fn(40, 36, |x, y| [x as u8, y as u8, (x + y) as u8]).unwrap()
+        RgbImage::from_fn(40, 36, |x, y| [x as u8, y as u8, (x + y) as u8])
     }
 
     #[test]
@@ -307,10 +319,8 @@ mod tests {
             RgbImage::new(32, 32, vec![0; 10]),
             Err(ImageError::BufferSize { .. })
         ));
-        assert!(matches!(
-            RgbImage::new(31, 40, vec![0; 31 * 40 * 3]),
-            Err(ImageError::TooSmall { .. })
-        ));
+        let small = RgbImage::new(31, 40, vec![0; 31 * 40 * 3]).unwrap();
+        assert!(matches!(small.check_frame_size(), Err(ImageError::TooSmall { .. })));
     }
 
     #[test]

@@ -1,0 +1,6 @@
+//! The OdBot 2 simulator of the thesis (chapter 4): scene rendering with the robot's camera
+//! model and its default images. The vehicle model, simulated GPS and scenarios plug in here
+//! as further modules.
+
+pub mod render;
+pub mod texture;
