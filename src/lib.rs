@@ -7,6 +7,8 @@
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
+pub mod perception;
 pub mod rng;
 pub mod sim;
+pub mod synth;
 pub mod vision;

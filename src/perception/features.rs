@@ -1,0 +1,251 @@
+//! The five-element feature vector of thesis Table 5, computed from one frame against the
+//! reference frame (the first frame of a session, or a later obstacle-free frame when the
+//! reference is refreshed):
+//!
+//! | index | name | definition |
+//! | --- | --- | --- |
+//! | 0 | `dcd_ref` | DCD matching distance, centre region vs reference centre |
+//! | 1 | `dcd_whole` | DCD matching distance, centre region vs whole frame |
+//! | 2 | `htd_ref` | HTD matching distance (option `n`), centre vs reference centre |
+//! | 3 | `ehd_ref` | EHD matching distance (150 bins), centre vs reference centre |
+//! | 4 | `ehd_amount` | amount of edges in the centre: sum of its 80 reconstructed local bins |
+//!
+//! The values are raw matching distances (the scaling to the network's input range belongs to
+//! the model). The DCD variant and the HTD mode are [`FeatureSettings`], recorded in every
+//! model file so a model is only ever fed features computed the way it was trained.
+
+use crate::vision::htd::{HtdError, HtdMode};
+use crate::vision::{dcd, ehd, htd, RgbImage, Region};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// Names of the five features, in vector order (CSV columns, model inputs).
+pub const FEATURE_NAMES: [&str; 5] = ["dcd_ref", "dcd_whole", "htd_ref", "ehd_ref", "ehd_amount"];
+
+/// The thesis' descriptor groups, for ablation (`--zero color,texture,edge`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FeatureGroup {
+    /// DCD: features 0 and 1.
+    Color,
+    /// HTD: feature 2.
+    Texture,
+    /// EHD: features 3 and 4.
+    Edge,
+}
+
+impl FeatureGroup {
+    pub fn indices(self) -> &'static [usize] {
+        match self {
+            Self::Color => &[0, 1],
+            Self::Texture => &[2],
+            Self::Edge => &[3, 4],
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "color" | "colour" => Some(Self::Color),
+            "texture" => Some(Self::Texture),
+            "edge" | "edges" => Some(Self::Edge),
+            _ => None,
+        }
+    }
+
+    /// Parses a comma-separated list such as `color,edge`.
+    pub fn parse_list(s: &str) -> Result<Vec<Self>, String> {
+        s.split(',')
+            .filter(|p| !p.trim().is_empty())
+            .map(|p| Self::parse(p).ok_or_else(|| format!("unknown feature group {p:?} (use color, texture, edge)")))
+            .collect()
+    }
+}
+
+/// How the descriptors behind the features are computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FeatureSettings {
+    /// HTD mode; `resample` describes the whole 160x120 centre (the XM mode refuses it).
+    pub htd_mode: HtdModeSetting,
+    /// DCD matching with the variance term (XM default when both carry variance) or without.
+    pub dcd_variance: bool,
+}
+
+/// Serializable mirror of [`HtdMode`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HtdModeSetting {
+    Xm,
+    Resample,
+}
+
+impl From<HtdModeSetting> for HtdMode {
+    fn from(m: HtdModeSetting) -> Self {
+        match m {
+            HtdModeSetting::Xm => HtdMode::Xm,
+            HtdModeSetting::Resample => HtdMode::Resample,
+        }
+    }
+}
+
+impl Default for FeatureSettings {
+    fn default() -> Self {
+        Self {
+            htd_mode: HtdModeSetting::Resample,
+            dcd_variance: false,
+        }
+    }
+}
+
+/// Why a frame's features could not be computed.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum FeatureError {
+    #[error("HTD of the centre region: {0}")]
+    Htd(#[from] HtdError),
+    #[error("frame is {got_w}x{got_h} but the reference frame is {ref_w}x{ref_h}")]
+    SizeChanged {
+        got_w: usize,
+        got_h: usize,
+        ref_w: usize,
+        ref_h: usize,
+    },
+}
+
+/// The descriptors of one frame that the features need.
+#[derive(Clone, Debug)]
+pub struct FrameDescriptors {
+    pub width: usize,
+    pub height: usize,
+    pub centre_dcd: dcd::DominantColor,
+    pub whole_dcd: dcd::DominantColor,
+    pub centre_htd: htd::HomogeneousTexture,
+    pub centre_ehd: ehd::EdgeHistogram,
+}
+
+/// The feature vector of one frame.
+pub type Features = [f64; 5];
+
+/// Computes descriptors and features frame after frame, holding the reference frame's
+/// descriptors and the extractors' scratch buffers.
+pub struct FeatureExtractor {
+    settings: FeatureSettings,
+    dcd_x: dcd::DcdExtractor,
+    htd_x: htd::HtdExtractor,
+    ehd_x: ehd::EhdExtractor,
+    reference: Option<FrameDescriptors>,
+}
+
+impl FeatureExtractor {
+    pub fn new(settings: FeatureSettings) -> Self {
+        Self {
+            settings,
+            dcd_x: dcd::DcdExtractor::new(dcd::DcdParams::default()),
+            htd_x: htd::HtdExtractor::new(settings.htd_mode.into()),
+            ehd_x: ehd::EhdExtractor::new(),
+            reference: None,
+        }
+    }
+
+    pub fn settings(&self) -> FeatureSettings {
+        self.settings
+    }
+
+    /// Describes a frame (the per-frame descriptor set: DCD centre and whole, HTD and EHD
+    /// centre).
+    pub fn describe(&mut self, img: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
+        let (w, h) = (img.width(), img.height());
+        let centre = img.crop(Region::Center.rect(w, h));
+        let whole = img.view();
+        Ok(FrameDescriptors {
+            width: w,
+            height: h,
+            centre_htd: self.htd_x.extract(&centre)?,
+            centre_dcd: self.dcd_x.extract(&centre),
+            whole_dcd: self.dcd_x.extract(&whole),
+            centre_ehd: self.ehd_x.extract(&centre),
+        })
+    }
+
+    /// The reference frame's descriptors, if one is set.
+    pub fn reference(&self) -> Option<&FrameDescriptors> {
+        self.reference.as_ref()
+    }
+
+    /// Makes `d` the reference (the first frame, or an obstacle-free frame when refreshing).
+    pub fn set_reference(&mut self, d: FrameDescriptors) {
+        self.reference = Some(d);
+    }
+
+    /// Forgets the reference; the next frame becomes it.
+    pub fn clear_reference(&mut self) {
+        self.reference = None;
+    }
+
+    /// Features of a described frame against the reference; the first frame described becomes
+    /// the reference (its reference distances are then 0).
+    pub fn features_of(&mut self, d: &FrameDescriptors) -> Result<Features, FeatureError> {
+        let reference = self.reference.get_or_insert_with(|| d.clone());
+        if (reference.width, reference.height) != (d.width, d.height) {
+            return Err(FeatureError::SizeChanged {
+                got_w: d.width,
+                got_h: d.height,
+                ref_w: reference.width,
+                ref_h: reference.height,
+            });
+        }
+        let m = dcd::DcdMatch {
+            variance: self.settings.dcd_variance,
+            spatial_coherency: false,
+        };
+        let f = [
+            dcd::distance(&d.centre_dcd, &reference.centre_dcd, m),
+            dcd::distance(&d.centre_dcd, &d.whole_dcd, m),
+            htd::distance(&d.centre_htd, &reference.centre_htd, htd::HtdMatch::default()),
+            ehd::distance(&d.centre_ehd, &reference.centre_ehd),
+            d.centre_ehd.amount(),
+        ];
+        Ok(f)
+    }
+
+    /// Describes a frame and returns its features.
+    pub fn features(&mut self, img: &RgbImage) -> Result<Features, FeatureError> {
+        let d = self.describe(img)?;
+        self.features_of(&d)
+    }
+}
+
+/// A centred moving average over `window` frames (odd), the "smoothed feature vector" of the
+/// thesis' figures 53, 57, ...; at the ends the window shrinks to what exists.
+pub fn smooth(series: &[f64], window: usize) -> Vec<f64> {
+    let half = window / 2;
+    (0..series.len())
+        .map(|i| {
+            let lo = i.saturating_sub(half);
+            let hi = (i + half + 1).min(series.len());
+            series[lo..hi].iter().sum::<f64>() / (hi - lo) as f64
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn groups_parse_and_map_to_inputs() {
+        assert_eq!(
+            FeatureGroup::parse_list("color,edge").unwrap(),
+            vec![FeatureGroup::Color, FeatureGroup::Edge]
+        );
+        assert!(FeatureGroup::parse_list("colour, texture").is_ok());
+        assert!(FeatureGroup::parse_list("shape").is_err());
+        assert_eq!(FeatureGroup::Edge.indices(), &[3, 4]);
+    }
+
+    #[test]
+    fn smoothing_keeps_length_and_constant_series() {
+        let s = smooth(&[1.0, 1.0, 1.0, 1.0], 5);
+        assert_eq!(s, vec![1.0; 4]);
+        let s = smooth(&[0.0, 3.0, 0.0], 3);
+        assert_eq!(s, vec![1.5, 1.0, 1.5]);
+    }
+}
