@@ -6,9 +6,11 @@
 //! and the golden pink-noise image (the worst case for the colour clustering).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use odbot::sim::render::{obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects};
+use odbot::sim::render::{
+    obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
+};
 use odbot::sim::texture::{default_barrel, GroundColors};
-use odbot::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 use std::hint::black_box;
 
 fn frames() -> Vec<(&'static str, RgbImage)> {
@@ -25,7 +27,10 @@ fn frames() -> Vec<(&'static str, RgbImage)> {
     Renderer::new(Camera::default(), backdrop).render_into(
         Pose::default(),
         &[barrel],
-        SensorEffects { gain: 1.0, noise_sigma: 3.0 },
+        SensorEffects {
+            gain: 1.0,
+            noise_sigma: 3.0,
+        },
         &mut rng,
         &mut buf,
     );

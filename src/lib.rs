@@ -7,6 +7,7 @@
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
+pub mod control;
 pub mod perception;
 pub mod rng;
 pub mod sim;

@@ -7,7 +7,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "odbot", version, about = "OdBot 2 rover controller: MPEG-7 vision obstacle avoidance")]
+#[command(
+    name = "odbot",
+    version,
+    about = "OdBot 2 rover controller: MPEG-7 vision obstacle avoidance"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -2,7 +2,7 @@
 //! reference descriptors of every region of every image in `tests/fixtures/mpeg7-golden/`, and
 //! the library's matching functions every XM distance of `distances.csv`.
 
-use odbot::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 use serde_json::Value;
 use std::path::PathBuf;
 use std::process::Command;
@@ -32,14 +32,22 @@ fn descriptors_command_reproduces_every_golden_region() {
             .arg(&png)
             .output()
             .expect("run odbot");
-        assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let ours: Value = serde_json::from_slice(&out.stdout).expect("odbot prints JSON");
         let golden: Value = serde_json::from_str(
             &std::fs::read_to_string(golden_dir().join(format!("{name}.json"))).unwrap(),
         )
         .unwrap();
         let (ours, golden) = (&ours["regions"], &golden["regions"]);
-        assert_eq!(ours.as_array().map(Vec::len), Some(6), "{name}: six regions");
+        assert_eq!(
+            ours.as_array().map(Vec::len),
+            Some(6),
+            "{name}: six regions"
+        );
         for i in 0..6 {
             for field in COMPARED {
                 let (o, g) = (&ours[i][field], &golden[i][field]);
@@ -52,7 +60,12 @@ fn descriptors_command_reproduces_every_golden_region() {
             }
         }
     }
-    assert!(mismatches.is_empty(), "{} mismatches:\n{}", mismatches.len(), mismatches.join("\n"));
+    assert!(
+        mismatches.is_empty(),
+        "{} mismatches:\n{}",
+        mismatches.len(),
+        mismatches.join("\n")
+    );
 }
 
 struct Described {
@@ -64,7 +77,10 @@ struct Described {
 
 fn describe(image: &str, region: &str) -> Described {
     let img = RgbImage::open(&golden_dir().join(format!("{image}.png"))).unwrap();
-    let region = Region::ALL.into_iter().find(|r| r.name() == region).unwrap();
+    let region = Region::ALL
+        .into_iter()
+        .find(|r| r.name() == region)
+        .unwrap();
     let view = img.crop(region.rect(img.width(), img.height()));
     Described {
         dcd: dcd::extract(&view, &dcd::DcdParams::default()),
@@ -105,12 +121,23 @@ fn matching_functions_reproduce_every_xm_distance() {
                         failures.push(format!("{line}: {column} ours {o} golden {g}"));
                     }
                 }
-                (empty, o) => failures.push(format!("{line}: {column} golden empty={empty} ours {o:?}")),
+                (empty, o) => {
+                    failures.push(format!("{line}: {column} golden empty={empty} ours {o:?}"))
+                }
             }
         };
-        let plain = dcd::DcdMatch { variance: false, spatial_coherency: false };
-        let var = dcd::DcdMatch { variance: true, spatial_coherency: false };
-        let sc = dcd::DcdMatch { variance: false, spatial_coherency: true };
+        let plain = dcd::DcdMatch {
+            variance: false,
+            spatial_coherency: false,
+        };
+        let var = dcd::DcdMatch {
+            variance: true,
+            spatial_coherency: false,
+        };
+        let sc = dcd::DcdMatch {
+            variance: false,
+            spatial_coherency: true,
+        };
         check("dcd", Some(dcd::distance(&a.dcd, &b.dcd, plain)));
         check("dcd_variance", Some(dcd::distance(&a.dcd, &b.dcd, var)));
         check("dcd_sc", Some(dcd::distance(&a.dcd, &b.dcd, sc)));
@@ -123,5 +150,10 @@ fn matching_functions_reproduce_every_xm_distance() {
         check("htd", h);
     }
     assert!(checked > 100, "only {checked} distances checked");
-    assert!(failures.is_empty(), "{} failures:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} failures:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
 }

@@ -2,7 +2,7 @@
 //! 640x480; colour and grey; flat, few-colour, smooth and noisy) is in range, every matching
 //! distance is finite and >= 0, and the distance of a descriptor to itself is 0.
 
-use odbot::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 use proptest::prelude::*;
 
 #[derive(Clone, Debug)]
@@ -27,7 +27,11 @@ fn frame(w: usize, h: usize, kind: &Kind, grey: bool, seed: u64) -> RgbImage {
     let mut img = RgbImage::from_fn(w, h, |x, y| match kind {
         Kind::Flat(c) => *c,
         Kind::FewColours(cs) => cs[(x * 7 / w + y * 5 / h) % cs.len()],
-        Kind::Gradient => [(x * 255 / w) as u8, (y * 255 / h) as u8, ((x + y) % 256) as u8],
+        Kind::Gradient => [
+            (x * 255 / w) as u8,
+            (y * 255 / h) as u8,
+            ((x + y) % 256) as u8,
+        ],
         Kind::Noise => {
             let v = rng.next_u64();
             [v as u8, (v >> 8) as u8, (v >> 16) as u8]

@@ -6,9 +6,11 @@
 //! DCD's brightness sensitivity is measured and printed, not asserted (README, "Descriptor
 //! robustness"): colour descriptors are expected to see brightness.
 
-use odbot::sim::render::{obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects};
+use odbot::sim::render::{
+    obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
+};
 use odbot::sim::texture::{default_barrel, GroundColors};
-use odbot::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 
 struct Centre {
     dcd: dcd::DominantColor,
@@ -29,12 +31,21 @@ fn centre(img: &RgbImage) -> Centre {
 
 /// The centre-region distances, named as in the README table.
 fn distances(a: &Centre, b: &Centre) -> [(&'static str, f64); 5] {
-    let plain = dcd::DcdMatch { variance: false, spatial_coherency: false };
-    let var = dcd::DcdMatch { variance: true, spatial_coherency: false };
+    let plain = dcd::DcdMatch {
+        variance: false,
+        spatial_coherency: false,
+    };
+    let var = dcd::DcdMatch {
+        variance: true,
+        spatial_coherency: false,
+    };
     [
         ("dcd", dcd::distance(&a.dcd, &b.dcd, plain)),
         ("dcd_variance", dcd::distance(&a.dcd, &b.dcd, var)),
-        ("htd", htd::distance(&a.htd, &b.htd, htd::HtdMatch::default())),
+        (
+            "htd",
+            htd::distance(&a.htd, &b.htd, htd::HtdMatch::default()),
+        ),
         ("ehd", ehd::distance(&a.ehd, &b.ehd)),
         ("scd", scd::distance(&a.scd, &b.scd, 256)),
     ]
@@ -55,11 +66,18 @@ fn scene() -> (Backdrop, Vec<ObstacleLook>) {
 fn render(camera: Camera, backdrop: &Backdrop, obstacles: &[ObstacleLook], gain: f64) -> RgbImage {
     // A little sensor noise, as any camera has; the same seed for every frame so the noise
     // itself is not what the test measures.
-    let effects = SensorEffects { gain, noise_sigma: 2.0 };
+    let effects = SensorEffects {
+        gain,
+        noise_sigma: 2.0,
+    };
     let mut rng = odbot::rng::Rng::new(99);
     let mut buf = Vec::new();
     Renderer::new(camera, backdrop.clone()).render_into(
-        Pose { x_m: 0.0, y_m: 0.0, heading_deg: 0.0 },
+        Pose {
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_deg: 0.0,
+        },
         obstacles,
         effects,
         &mut rng,
@@ -84,24 +102,56 @@ fn cases() -> Vec<Case> {
     let px_deg = |px: f64| (px / cam.focal_px).atan().to_degrees();
     let mut v = Vec::new();
     for roll in [-10.0, -5.0, 5.0, 10.0] {
-        v.push(Case { name: "rotation", camera: Camera { roll_deg: roll, ..cam }, gain: 1.0, asserted: ALL });
+        v.push(Case {
+            name: "rotation",
+            camera: Camera {
+                roll_deg: roll,
+                ..cam
+            },
+            gain: 1.0,
+            asserted: ALL,
+        });
     }
     for yaw in [-px_deg(20.0), px_deg(20.0)] {
-        v.push(Case { name: "translation x", camera: Camera { yaw_deg: yaw, ..cam }, gain: 1.0, asserted: ALL });
+        v.push(Case {
+            name: "translation x",
+            camera: Camera {
+                yaw_deg: yaw,
+                ..cam
+            },
+            gain: 1.0,
+            asserted: ALL,
+        });
     }
     for pitch in [-px_deg(15.0), px_deg(15.0)] {
-        v.push(Case { name: "translation y", camera: Camera { pitch_deg: pitch, ..cam }, gain: 1.0, asserted: ALL });
+        v.push(Case {
+            name: "translation y",
+            camera: Camera {
+                pitch_deg: pitch,
+                ..cam
+            },
+            gain: 1.0,
+            asserted: ALL,
+        });
     }
     for zoom in [1.0 / 1.05, 1.05] {
         v.push(Case {
             name: "scaling",
-            camera: Camera { focal_px: cam.focal_px * zoom, ..cam },
+            camera: Camera {
+                focal_px: cam.focal_px * zoom,
+                ..cam
+            },
             gain: 1.0,
             asserted: ALL,
         });
     }
     for gain in [0.8, 1.2] {
-        v.push(Case { name: "brightness", camera: cam, gain, asserted: TEXTURE_AND_EDGE });
+        v.push(Case {
+            name: "brightness",
+            camera: cam,
+            gain,
+            asserted: TEXTURE_AND_EDGE,
+        });
     }
     v
 }
@@ -136,7 +186,10 @@ fn small_view_changes_move_centre_distances_less_than_half_an_obstacle() {
         for ((name, x), (_, o)) in d.iter().zip(&obstacle_d) {
             assert!(x.is_finite() && *o > 0.0, "{name}: {x} vs obstacle {o}");
             if case.asserted.contains(name) && *x > 0.5 * o {
-                failures.push(format!("{} {name}: {x:.4} > half of obstacle {o:.4}", case.name));
+                failures.push(format!(
+                    "{} {name}: {x:.4} > half of obstacle {o:.4}",
+                    case.name
+                ));
             }
         }
     }

@@ -2,7 +2,7 @@
 //! the six regions of one image, as a table for a person or as the JSON layout of the golden
 //! reference files (`tests/fixtures/mpeg7-golden/README.md`).
 
-use crate::vision::{dcd, ehd, htd, scd, RgbImage, Region};
+use crate::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 use serde::Serialize;
 use std::path::Path;
 
@@ -132,7 +132,11 @@ pub fn render_text(report: &ImageReport) -> String {
         report.regions.first().map_or("-", |r| r.htd_mode)
     );
     for r in &report.regions {
-        let _ = writeln!(out, "\n[{}] x={} y={} w={} h={}", r.region, r.x, r.y, r.w, r.h);
+        let _ = writeln!(
+            out,
+            "\n[{}] x={} y={} w={} h={}",
+            r.region, r.x, r.y, r.w, r.h
+        );
         let colors: Vec<String> = r
             .dcd
             .colors
@@ -157,7 +161,13 @@ pub fn render_text(report: &ImageReport) -> String {
         );
         match &r.htd {
             Some(v) => {
-                let _ = writeln!(out, "  HTD  dc {} std {} energies {:?}", v[0], v[1], &v[2..32]);
+                let _ = writeln!(
+                    out,
+                    "  HTD  dc {} std {} energies {:?}",
+                    v[0],
+                    v[1],
+                    &v[2..32]
+                );
             }
             None => {
                 let _ = writeln!(out, "  HTD  none ({})", r.htd_note.as_deref().unwrap_or(""));

@@ -15,7 +15,7 @@
 //! model file so a model is only ever fed features computed the way it was trained.
 
 use crate::vision::htd::{HtdError, HtdMode};
-use crate::vision::{dcd, ehd, htd, RgbImage, Region};
+use crate::vision::{dcd, ehd, htd, Region, RgbImage};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -56,7 +56,11 @@ impl FeatureGroup {
     pub fn parse_list(s: &str) -> Result<Vec<Self>, String> {
         s.split(',')
             .filter(|p| !p.trim().is_empty())
-            .map(|p| Self::parse(p).ok_or_else(|| format!("unknown feature group {p:?} (use color, texture, edge)")))
+            .map(|p| {
+                Self::parse(p).ok_or_else(|| {
+                    format!("unknown feature group {p:?} (use color, texture, edge)")
+                })
+            })
             .collect()
     }
 }
@@ -199,7 +203,11 @@ impl FeatureExtractor {
         let f = [
             dcd::distance(&d.centre_dcd, &reference.centre_dcd, m),
             dcd::distance(&d.centre_dcd, &d.whole_dcd, m),
-            htd::distance(&d.centre_htd, &reference.centre_htd, htd::HtdMatch::default()),
+            htd::distance(
+                &d.centre_htd,
+                &reference.centre_htd,
+                htd::HtdMatch::default(),
+            ),
             ehd::distance(&d.centre_ehd, &reference.centre_ehd),
             d.centre_ehd.amount(),
         ];

@@ -50,7 +50,9 @@ impl Default for Camera {
 impl Camera {
     /// Horizontal field of view.
     pub fn hfov_deg(&self) -> f64 {
-        2.0 * (self.width_px as f64 / 2.0 / self.focal_px).atan().to_degrees()
+        2.0 * (self.width_px as f64 / 2.0 / self.focal_px)
+            .atan()
+            .to_degrees()
     }
 }
 
@@ -91,7 +93,10 @@ impl Backdrop {
                 true,
             )),
             ground_texel_m: 0.02,
-            sky: Arc::new(MipTexture::from_image(&texture::default_sky(seed ^ 0x51), false)),
+            sky: Arc::new(MipTexture::from_image(
+                &texture::default_sky(seed ^ 0x51),
+                false,
+            )),
         }
     }
 }
@@ -188,7 +193,12 @@ impl Renderer {
     }
 
     /// Convenience: renders a new image.
-    pub fn render(&self, pose: Pose, obstacles: &[ObstacleLook], effects: SensorEffects) -> RgbImage {
+    pub fn render(
+        &self,
+        pose: Pose,
+        obstacles: &[ObstacleLook],
+        effects: SensorEffects,
+    ) -> RgbImage {
         let mut buf = Vec::new();
         let mut rng = Rng::new(0);
         self.render_into(pose, obstacles, effects, &mut rng, &mut buf);
@@ -196,10 +206,20 @@ impl Renderer {
             .unwrap_or_else(|_| RgbImage::from_fn(1, 1, |_, _| [0, 0, 0]))
     }
 
-    fn shade(&self, pose: Pose, obstacles: &[ObstacleLook], d: [f64; 3], pixel_rad: f64) -> [f32; 3] {
+    fn shade(
+        &self,
+        pose: Pose,
+        obstacles: &[ObstacleLook],
+        d: [f64; 3],
+        pixel_rad: f64,
+    ) -> [f32; 3] {
         let cam_z = self.camera.height_m;
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let ground_t = if d[2] < 0.0 { cam_z / -d[2] } else { f64::INFINITY };
+        let ground_t = if d[2] < 0.0 {
+            cam_z / -d[2]
+        } else {
+            f64::INFINITY
+        };
         // Nearest obstacle hit along the ray.
         let mut best: Option<(f64, &ObstacleLook, f64, f64)> = None;
         for o in obstacles {
@@ -270,7 +290,10 @@ mod tests {
     use super::*;
 
     fn renderer() -> Renderer {
-        Renderer::new(Camera::default(), Backdrop::default_with_seed(1, GroundColors::default()))
+        Renderer::new(
+            Camera::default(),
+            Backdrop::default_with_seed(1, GroundColors::default()),
+        )
     }
 
     fn barrel(x_m: f64, y_m: f64) -> ObstacleLook {
@@ -308,10 +331,19 @@ mod tests {
             let row = 120 + (20.0 / d) as usize; // below the horizon, above the foot
             let width = (0..320).filter(|&x| is_magenta(img.pixel(x, row))).count() as f64;
             let expected = 240.0 / d;
-            assert!((width - expected).abs() <= 2.0, "d={d}: width {width} vs {expected}");
-            let foot = (120..240).rev().find(|&y| is_magenta(img.pixel(160, y))).unwrap();
+            assert!(
+                (width - expected).abs() <= 2.0,
+                "d={d}: width {width} vs {expected}"
+            );
+            let foot = (120..240)
+                .rev()
+                .find(|&y| is_magenta(img.pixel(160, y)))
+                .unwrap();
             let expected_foot = 120.0 + 80.0 / d;
-            assert!((foot as f64 - expected_foot).abs() <= 1.5, "d={d}: foot {foot}");
+            assert!(
+                (foot as f64 - expected_foot).abs() <= 1.5,
+                "d={d}: foot {foot}"
+            );
         }
     }
 
@@ -321,15 +353,25 @@ mod tests {
         let near = barrel(0.0, 2.0);
         let mut far = barrel(0.0, 4.0);
         far.image = obstacle_texture(&RgbImage::from_fn(16, 16, |_, _| [0, 255, 0]));
-        let img = r.render(Pose::default(), &[far.clone(), near.clone()], SensorEffects::default());
+        let img = r.render(
+            Pose::default(),
+            &[far.clone(), near.clone()],
+            SensorEffects::default(),
+        );
         assert!(is_magenta(img.pixel(160, 125)));
         let img = r.render(Pose::default(), &[near, far], SensorEffects::default());
-        assert!(is_magenta(img.pixel(160, 125)), "order of the list must not matter");
+        assert!(
+            is_magenta(img.pixel(160, 125)),
+            "order of the list must not matter"
+        );
         // An obstacle whose centre projects onto the left image edge: half of it is in view.
         let edge = barrel(-3.0 * 160.0 / 400.0, 3.0);
         let img = r.render(Pose::default(), &[edge], SensorEffects::default());
         let width = (0..320).filter(|&x| is_magenta(img.pixel(x, 125))).count();
-        assert!((width as i64 - 40).abs() <= 2, "half visible: {width} of 80 px");
+        assert!(
+            (width as i64 - 40).abs() <= 2,
+            "half visible: {width} of 80 px"
+        );
         assert!(is_magenta(img.pixel(0, 125)));
     }
 
@@ -341,7 +383,9 @@ mod tests {
             ..Pose::default()
         };
         let img = r.render(pose, &[barrel(0.0, 3.0)], SensorEffects::default());
-        let cols: Vec<usize> = (0..320).filter(|&x| is_magenta(img.pixel(x, 125))).collect();
+        let cols: Vec<usize> = (0..320)
+            .filter(|&x| is_magenta(img.pixel(x, 125)))
+            .collect();
         let mid = (cols[0] + cols[cols.len() - 1]) as f64 / 2.0;
         // 10 deg right turn: the obstacle is 400*tan(10 deg) = 70 px left of centre.
         assert!((mid - (160.0 - 70.5)).abs() < 3.0, "centre column {mid}");

@@ -91,10 +91,7 @@ impl MipTexture {
             height: img.height(),
             texels,
         }];
-        while levels
-            .last()
-            .is_some_and(|l| l.width > 1 || l.height > 1)
-        {
+        while levels.last().is_some_and(|l| l.width > 1 || l.height > 1) {
             let next = levels[levels.len() - 1].halve();
             levels.push(next);
         }
@@ -232,12 +229,13 @@ pub fn default_barrel(seed: u64, color: [f64; 3]) -> RgbImage {
         let s = (x as f64 + 0.5) / size as f64 * 2.0 - 1.0;
         let shade = 0.45 + 0.55 * (1.0 - s * s).max(0.0).sqrt();
         let v = (y as f64 + 0.5) / size as f64;
-        let rib = [0.3, 0.7]
-            .iter()
-            .any(|c| (v - c).abs() < 0.035)
-            .then_some(0.72)
-            .unwrap_or(1.0);
-        let rim = if !(0.04..=0.96).contains(&v) { 0.8 } else { 1.0 };
+        let on_rib = [0.3, 0.7].iter().any(|c| (v - c).abs() < 0.035);
+        let rib = if on_rib { 0.72 } else { 1.0 };
+        let rim = if !(0.04..=0.96).contains(&v) {
+            0.8
+        } else {
+            1.0
+        };
         let grain = 0.92 + 0.16 * lattice_hash(seed, x as i64 / 2, y as i64 / 2);
         to_u8(color.map(|c| c * shade * rib * rim * grain))
     })
@@ -249,11 +247,17 @@ mod tests {
 
     #[test]
     fn pyramid_top_is_the_mean_colour() {
-        let img =
-            RgbImage::from_fn(64, 64, |x, _| if x < 32 { [0, 0, 0] } else { [200, 100, 50] });
+        let img = RgbImage::from_fn(
+            64,
+            64,
+            |x, _| if x < 32 { [0, 0, 0] } else { [200, 100, 50] },
+        );
         let t = MipTexture::from_image(&img, true);
         let m = t.mean();
-        assert!((m[0] - 100.0).abs() < 0.5 && (m[1] - 50.0).abs() < 0.5, "{m:?}");
+        assert!(
+            (m[0] - 100.0).abs() < 0.5 && (m[1] - 50.0).abs() < 0.5,
+            "{m:?}"
+        );
         // A huge footprint reads the mean, a small one the texel.
         let far = t.sample(10.0, 10.0, 1e6);
         assert!((far[0] - 100.0).abs() < 0.5);

@@ -53,7 +53,11 @@ pub fn rgb_to_luv(rgb: [u8; 3]) -> [f32; 3] {
         903.3 * y_
     };
     let (u0, v0) = white_uv();
-    [l as f32, (13.0 * l * (up - u0)) as f32, (13.0 * l * (vp - v0)) as f32]
+    [
+        l as f32,
+        (13.0 * l * (up - u0)) as f32,
+        (13.0 * l * (vp - v0)) as f32,
+    ]
 }
 
 /// XM `luv2rgb`: the inverse of [`rgb_to_luv`] followed by a Rec.709-style encoding,

@@ -13,7 +13,10 @@ pub struct DcdParams {
 
 impl Default for DcdParams {
     fn default() -> Self {
-        Self { max_colors: 8, spatial_coherency: true }
+        Self {
+            max_colors: 8,
+            spatial_coherency: true,
+        }
     }
 }
 

@@ -14,7 +14,9 @@ pub const MIN_SIDE_PX: usize = 32;
 /// Why an image could not be built or read.
 #[derive(Debug, Error)]
 pub enum ImageError {
-    #[error("image is {width}x{height}; the smallest accepted size is {MIN_SIDE_PX}x{MIN_SIDE_PX}")]
+    #[error(
+        "image is {width}x{height}; the smallest accepted size is {MIN_SIDE_PX}x{MIN_SIDE_PX}"
+    )]
     TooSmall { width: usize, height: usize },
     #[error("pixel buffer holds {got} bytes but {width}x{height} RGB needs {expected}")]
     BufferSize {
@@ -63,7 +65,11 @@ impl RgbImage {
     }
 
     /// Builds an image from a per-pixel function of (x, y).
-    pub fn from_fn(width: usize, height: usize, mut f: impl FnMut(usize, usize) -> [u8; 3]) -> Self {
+    pub fn from_fn(
+        width: usize,
+        height: usize,
+        mut f: impl FnMut(usize, usize) -> [u8; 3],
+    ) -> Self {
         let mut data = Vec::with_capacity(width * height * 3);
         for y in 0..height {
             for x in 0..width {
@@ -225,11 +231,7 @@ impl<'a> RgbView<'a> {
     /// Pixels in raster order.
     pub fn pixels(&self) -> impl Iterator<Item = [u8; 3]> + 'a {
         let this = *self;
-        (0..this.height).flat_map(move |y| {
-            this.row(y)
-                .chunks_exact(3)
-                .map(|p| [p[0], p[1], p[2]])
-        })
+        (0..this.height).flat_map(move |y| this.row(y).chunks_exact(3).map(|p| [p[0], p[1], p[2]]))
     }
 
     /// A sub-rectangle of this view, clipped to it.
@@ -320,7 +322,10 @@ mod tests {
             Err(ImageError::BufferSize { .. })
         ));
         let small = RgbImage::new(31, 40, vec![0; 31 * 40 * 3]).unwrap();
-        assert!(matches!(small.check_frame_size(), Err(ImageError::TooSmall { .. })));
+        assert!(matches!(
+            small.check_frame_size(),
+            Err(ImageError::TooSmall { .. })
+        ));
     }
 
     #[test]

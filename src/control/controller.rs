@@ -1,0 +1,747 @@
+//! The controller: one pure state machine, stepped at a fixed rate by its caller with the time,
+//! the latest perception result, the latest position and the remote commands that arrived,
+//! returning the motor command and the events of the tick. Modes (auto, manual, hold, estop),
+//! avoidance, waypoint navigation, manual-command expiry and every failsafe are branches here,
+//! so all of them are tested without threads, clocks or I/O.
+
+use super::avoid::{AvoidParams, AvoidStep, Avoider, PresenceReading};
+use super::geo::Enu;
+use super::mode::{transition, Mode, ModeRequest};
+use super::navigate::{NavParams, NavStep, Navigator};
+use serde::{Deserialize, Serialize};
+
+/// What the motors are told: speed (negative = reverse) and front-wheel angle (positive =
+/// right).
+#[derive(Clone, Copy, Debug, PartialEq, Default, Serialize)]
+pub struct MotorCommand {
+    pub speed_mps: f64,
+    pub steer_deg: f64,
+}
+
+impl MotorCommand {
+    pub const STOP: MotorCommand = MotorCommand {
+        speed_mps: 0.0,
+        steer_deg: 0.0,
+    };
+}
+
+/// Hard limits every command is clamped to.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    pub max_speed_mps: f64,
+    pub max_reverse_mps: f64,
+    pub max_steer_deg: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_speed_mps: 2.0,
+            max_reverse_mps: 0.5,
+            max_steer_deg: 30.0,
+        }
+    }
+}
+
+impl Limits {
+    pub fn clamp(&self, c: MotorCommand) -> MotorCommand {
+        let finite = |v: f64| if v.is_finite() { v } else { 0.0 };
+        MotorCommand {
+            speed_mps: finite(c.speed_mps).clamp(-self.max_reverse_mps, self.max_speed_mps),
+            steer_deg: finite(c.steer_deg).clamp(-self.max_steer_deg, self.max_steer_deg),
+        }
+    }
+}
+
+/// When the controller stops the robot because an input went stale or late.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailsafeParams {
+    /// No camera frame for this long: stop (auto mode).
+    pub frame_timeout_ms: u64,
+    /// A perception result that took longer than this from capture: stop and report.
+    pub perception_deadline_ms: f64,
+    /// Position fix older than this (or lost): hold position, zero speed (auto mode).
+    pub fix_timeout_ms: u64,
+}
+
+impl Default for FailsafeParams {
+    fn default() -> Self {
+        Self {
+            frame_timeout_ms: 250,
+            perception_deadline_ms: 100.0,
+            fix_timeout_ms: 2000,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlParams {
+    pub nav: NavParams,
+    pub avoid: AvoidParams,
+    pub limits: Limits,
+    pub failsafe: FailsafeParams,
+    /// Lifetime of a manual drive command that does not say its own.
+    pub manual_ttl_ms: u64,
+}
+
+impl Default for ControlParams {
+    fn default() -> Self {
+        Self {
+            nav: NavParams::default(),
+            avoid: AvoidParams::default(),
+            limits: Limits::default(),
+            failsafe: FailsafeParams::default(),
+            manual_ttl_ms: 500,
+        }
+    }
+}
+
+/// The latest perception result.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Perceived {
+    pub presence: PresenceReading,
+    pub frame: u64,
+    /// When the frame was captured.
+    pub captured_ms: u64,
+    /// Capture to presence.
+    pub latency_ms: f64,
+}
+
+/// The latest position estimate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Located {
+    pub position: Enu,
+    pub heading_deg: f64,
+    /// When the fix behind this estimate was taken.
+    pub fix_ms: u64,
+    /// False when the receiver reports no fix (quality 0, status V) or the fix was refused.
+    pub fix_ok: bool,
+}
+
+/// A command from the operator (MQTT) or the mission.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Command {
+    SetMode(Mode),
+    EstopEngage,
+    EstopRelease,
+    Drive {
+        speed_mps: f64,
+        steer_deg: f64,
+        ttl_ms: Option<u64>,
+    },
+    Waypoints(Vec<Enu>),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    AvoidanceStart,
+    AvoidanceEnd,
+    WaypointReached,
+    MissionComplete,
+    Failsafe,
+    Fault,
+    CommandRejected,
+    ModeChanged,
+}
+
+impl EventKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::AvoidanceStart => "avoidance_start",
+            Self::AvoidanceEnd => "avoidance_end",
+            Self::WaypointReached => "waypoint_reached",
+            Self::MissionComplete => "mission_complete",
+            Self::Failsafe => "failsafe",
+            Self::Fault => "fault",
+            Self::CommandRejected => "command_rejected",
+            Self::ModeChanged => "mode_changed",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Event {
+    pub t_ms: u64,
+    pub kind: EventKind,
+    pub detail: String,
+}
+
+/// Why the controller is holding the robot still although the mode would drive it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    FrameStale,
+    PerceptionLate,
+    FixStale,
+    ManualExpired,
+}
+
+impl StopReason {
+    fn describe(self) -> &'static str {
+        match self {
+            Self::FrameStale => "no camera frame within the frame timeout",
+            Self::PerceptionLate => "perception result later than its deadline",
+            Self::FixStale => "position fix lost or too old: holding position",
+            Self::ManualExpired => "manual drive command expired",
+        }
+    }
+}
+
+/// Inputs of one tick.
+#[derive(Clone, Copy, Debug)]
+pub struct TickInput<'a> {
+    pub t_ms: u64,
+    pub perceived: Option<&'a Perceived>,
+    pub located: Option<&'a Located>,
+    pub commands: &'a [Command],
+}
+
+/// The state after a tick, for telemetry and the decision trace.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Snapshot {
+    pub mode: Mode,
+    pub avoiding: bool,
+    pub waypoint_index: Option<usize>,
+    pub waypoint_distance_m: Option<f64>,
+    pub stop_reason: Option<StopReason>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct TickOutput {
+    pub command: MotorCommand,
+    pub events: Vec<Event>,
+    pub snapshot: Snapshot,
+}
+
+/// The controller state.
+#[derive(Clone, Debug)]
+pub struct Controller {
+    params: ControlParams,
+    mode: Mode,
+    navigator: Navigator,
+    avoider: Avoider,
+    manual: Option<(MotorCommand, u64)>,
+    stop_reason: Option<StopReason>,
+}
+
+impl Controller {
+    /// A controller in `mode` with a mission.
+    pub fn new(params: ControlParams, mode: Mode, waypoints: Vec<Enu>) -> Self {
+        Self {
+            params,
+            mode,
+            navigator: Navigator::new(waypoints),
+            avoider: Avoider::default(),
+            manual: None,
+            stop_reason: None,
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn params(&self) -> &ControlParams {
+        &self.params
+    }
+
+    pub fn navigator(&self) -> &Navigator {
+        &self.navigator
+    }
+
+    fn request(&mut self, t_ms: u64, req: ModeRequest, events: &mut Vec<Event>) {
+        match transition(self.mode, req) {
+            Ok(m) => {
+                if m != self.mode {
+                    events.push(Event {
+                        t_ms,
+                        kind: EventKind::ModeChanged,
+                        detail: format!("{} -> {}", self.mode, m),
+                    });
+                    self.mode = m;
+                    self.avoider.reset();
+                    self.manual = None;
+                }
+            }
+            Err(e) => events.push(Event {
+                t_ms,
+                kind: EventKind::CommandRejected,
+                detail: e.to_string(),
+            }),
+        }
+    }
+
+    fn apply(&mut self, t_ms: u64, cmd: &Command, events: &mut Vec<Event>) {
+        match cmd {
+            Command::SetMode(m) => self.request(t_ms, ModeRequest::Set(*m), events),
+            Command::EstopEngage => self.request(t_ms, ModeRequest::EstopEngage, events),
+            Command::EstopRelease => self.request(t_ms, ModeRequest::EstopRelease, events),
+            Command::Drive {
+                speed_mps,
+                steer_deg,
+                ttl_ms,
+            } => {
+                if self.mode != Mode::Manual {
+                    events.push(Event {
+                        t_ms,
+                        kind: EventKind::CommandRejected,
+                        detail: format!(
+                            "drive command in mode {}: only accepted in manual",
+                            self.mode
+                        ),
+                    });
+                    return;
+                }
+                let ttl = ttl_ms.unwrap_or(self.params.manual_ttl_ms);
+                let c = self.params.limits.clamp(MotorCommand {
+                    speed_mps: *speed_mps,
+                    steer_deg: *steer_deg,
+                });
+                self.manual = Some((c, t_ms.saturating_add(ttl)));
+            }
+            Command::Waypoints(w) => {
+                self.navigator.replace(w.clone());
+                self.avoider.reset();
+            }
+        }
+    }
+
+    /// Which failsafe, if any, stops an autonomous robot this tick.
+    fn auto_stop_reason(&self, input: &TickInput) -> Option<StopReason> {
+        let f = &self.params.failsafe;
+        match input.perceived {
+            None => return Some(StopReason::FrameStale),
+            Some(p) if input.t_ms.saturating_sub(p.captured_ms) > f.frame_timeout_ms => {
+                return Some(StopReason::FrameStale)
+            }
+            Some(p) if p.latency_ms > f.perception_deadline_ms => {
+                return Some(StopReason::PerceptionLate)
+            }
+            _ => {}
+        }
+        match input.located {
+            Some(l) if l.fix_ok && input.t_ms.saturating_sub(l.fix_ms) <= f.fix_timeout_ms => None,
+            _ => Some(StopReason::FixStale),
+        }
+    }
+
+    fn set_stop_reason(&mut self, t_ms: u64, reason: Option<StopReason>, events: &mut Vec<Event>) {
+        if reason == self.stop_reason {
+            return;
+        }
+        let detail = match (self.stop_reason, reason) {
+            (_, Some(r)) => format!("{}: stopping", r.describe()),
+            (Some(r), None) => format!("recovered from: {}", r.describe()),
+            (None, None) => return,
+        };
+        // A manual command simply running out is not a fault the operator must be told about
+        // as a failsafe; it is still visible in the snapshot.
+        if reason != Some(StopReason::ManualExpired)
+            && self.stop_reason != Some(StopReason::ManualExpired)
+        {
+            events.push(Event {
+                t_ms,
+                kind: EventKind::Failsafe,
+                detail,
+            });
+        }
+        self.stop_reason = reason;
+    }
+
+    /// One control tick.
+    pub fn step(&mut self, input: TickInput) -> TickOutput {
+        let t_ms = input.t_ms;
+        let mut events = Vec::new();
+        for c in input.commands {
+            self.apply(t_ms, c, &mut events);
+        }
+        let mut waypoint_distance_m = None;
+        let command = match self.mode {
+            Mode::Estop | Mode::Hold => {
+                self.set_stop_reason(t_ms, None, &mut events);
+                MotorCommand::STOP
+            }
+            Mode::Manual => match self.manual {
+                Some((c, expires)) if t_ms < expires => {
+                    self.set_stop_reason(t_ms, None, &mut events);
+                    c
+                }
+                _ => {
+                    self.manual = None;
+                    self.set_stop_reason(t_ms, Some(StopReason::ManualExpired), &mut events);
+                    MotorCommand::STOP
+                }
+            },
+            Mode::Auto => {
+                let reason = self.auto_stop_reason(&input);
+                self.set_stop_reason(t_ms, reason, &mut events);
+                match (reason, input.located, input.perceived) {
+                    (None, Some(loc), Some(per)) => {
+                        self.drive_auto(t_ms, loc, per, &mut events, &mut waypoint_distance_m)
+                    }
+                    _ => MotorCommand::STOP,
+                }
+            }
+        };
+        let snapshot = Snapshot {
+            mode: self.mode,
+            avoiding: self.avoider.is_active(),
+            waypoint_index: (!self.navigator.waypoints().is_empty())
+                .then(|| self.navigator.index()),
+            waypoint_distance_m,
+            stop_reason: self.stop_reason,
+        };
+        TickOutput {
+            command: self.params.limits.clamp(command),
+            events,
+            snapshot,
+        }
+    }
+
+    fn drive_auto(
+        &mut self,
+        t_ms: u64,
+        loc: &Located,
+        per: &Perceived,
+        events: &mut Vec<Event>,
+        waypoint_distance_m: &mut Option<f64>,
+    ) -> MotorCommand {
+        let nav = self
+            .navigator
+            .step(&self.params.nav, loc.position, loc.heading_deg);
+        let arrived = match nav {
+            NavStep::Drive { arrived, .. } | NavStep::Complete { arrived } => arrived,
+            NavStep::Idle => None,
+        };
+        if let Some(i) = arrived {
+            events.push(Event {
+                t_ms,
+                kind: EventKind::WaypointReached,
+                detail: format!("waypoint {i} reached"),
+            });
+        }
+        let nav_command = match nav {
+            NavStep::Drive { command, .. } => {
+                *waypoint_distance_m = Some(command.distance_m);
+                command
+            }
+            NavStep::Complete { .. } => {
+                events.push(Event {
+                    t_ms,
+                    kind: EventKind::MissionComplete,
+                    detail: format!("all {} waypoints reached", self.navigator.waypoints().len()),
+                });
+                self.request(t_ms, ModeRequest::MissionComplete, events);
+                return MotorCommand::STOP;
+            }
+            NavStep::Idle => return MotorCommand::STOP,
+        };
+        match self.avoider.step(&self.params.avoid, per.presence) {
+            AvoidStep::Avoid {
+                steer_deg,
+                speed_mps,
+                side,
+                started,
+            } => {
+                if started {
+                    events.push(Event {
+                        t_ms,
+                        kind: EventKind::AvoidanceStart,
+                        detail: format!(
+                            "presence {:.2} above {:.2} (frame {}): steering {side:?}",
+                            per.presence.centre, self.params.avoid.threshold, per.frame
+                        ),
+                    });
+                }
+                MotorCommand {
+                    speed_mps,
+                    steer_deg,
+                }
+            }
+            step => {
+                if step == AvoidStep::Ended {
+                    events.push(Event {
+                        t_ms,
+                        kind: EventKind::AvoidanceEnd,
+                        detail: format!("presence {:.2}: resuming navigation", per.presence.centre),
+                    });
+                }
+                MotorCommand {
+                    speed_mps: nav_command.speed_mps,
+                    steer_deg: nav_command.steer_deg,
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn perceived(t_ms: u64, presence: f64) -> Perceived {
+        Perceived {
+            presence: PresenceReading {
+                centre: presence,
+                ..Default::default()
+            },
+            frame: t_ms / 100,
+            captured_ms: t_ms,
+            latency_ms: 5.0,
+        }
+    }
+
+    fn located(t_ms: u64, x: f64, y: f64) -> Located {
+        Located {
+            position: Enu::new(x, y),
+            heading_deg: 0.0,
+            fix_ms: t_ms,
+            fix_ok: true,
+        }
+    }
+
+    fn auto() -> Controller {
+        Controller::new(
+            ControlParams::default(),
+            Mode::Auto,
+            vec![Enu::new(0.0, 10.0)],
+        )
+    }
+
+    fn tick(c: &mut Controller, t: u64, presence: f64, cmds: &[Command]) -> TickOutput {
+        let p = perceived(t, presence);
+        let l = located(t, 0.0, 0.0);
+        c.step(TickInput {
+            t_ms: t,
+            perceived: Some(&p),
+            located: Some(&l),
+            commands: cmds,
+        })
+    }
+
+    fn kinds(o: &TickOutput) -> Vec<EventKind> {
+        o.events.iter().map(|e| e.kind).collect()
+    }
+
+    #[test]
+    fn auto_drives_to_the_waypoint_and_avoids_above_threshold() {
+        let mut c = auto();
+        let o = tick(&mut c, 0, 0.1, &[]);
+        assert_eq!(o.command.speed_mps, 1.0);
+        assert_eq!(o.command.steer_deg, 0.0);
+        assert_eq!(o.snapshot.waypoint_distance_m, Some(10.0));
+        let o = tick(&mut c, 100, 0.6, &[]);
+        assert_eq!(o.command.steer_deg, 30.0);
+        assert!(o.snapshot.avoiding);
+        assert_eq!(kinds(&o), vec![EventKind::AvoidanceStart]);
+        let o = tick(&mut c, 200, 0.2, &[]);
+        assert_eq!(o.command.steer_deg, 0.0);
+        assert_eq!(kinds(&o), vec![EventKind::AvoidanceEnd]);
+    }
+
+    #[test]
+    fn mission_complete_switches_to_hold() {
+        let mut c = Controller::new(
+            ControlParams::default(),
+            Mode::Auto,
+            vec![Enu::new(0.0, 0.1)],
+        );
+        let o = tick(&mut c, 0, 0.0, &[]);
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(
+            kinds(&o),
+            vec![
+                EventKind::WaypointReached,
+                EventKind::MissionComplete,
+                EventKind::ModeChanged
+            ]
+        );
+        assert_eq!(c.mode(), Mode::Hold);
+    }
+
+    #[test]
+    fn stale_frame_stops_and_recovery_resumes() {
+        let mut c = auto();
+        let p = perceived(0, 0.0);
+        let l = located(300, 0.0, 0.0);
+        let o = c.step(TickInput {
+            t_ms: 300,
+            perceived: Some(&p),
+            located: Some(&l),
+            commands: &[],
+        });
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::FrameStale));
+        assert_eq!(kinds(&o), vec![EventKind::Failsafe]);
+        let o = tick(&mut c, 400, 0.0, &[]);
+        assert_eq!(o.command.speed_mps, 1.0);
+        assert_eq!(kinds(&o), vec![EventKind::Failsafe], "recovery is reported");
+        assert_eq!(o.snapshot.stop_reason, None);
+    }
+
+    #[test]
+    fn late_perception_stops() {
+        let mut c = auto();
+        let mut p = perceived(0, 0.0);
+        p.latency_ms = 150.0;
+        let l = located(0, 0.0, 0.0);
+        let o = c.step(TickInput {
+            t_ms: 0,
+            perceived: Some(&p),
+            located: Some(&l),
+            commands: &[],
+        });
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::PerceptionLate));
+    }
+
+    #[test]
+    fn lost_or_old_fix_holds_position() {
+        let mut c = auto();
+        let p = perceived(5000, 0.0);
+        for l in [
+            Located {
+                fix_ok: false,
+                ..located(5000, 0.0, 0.0)
+            },
+            located(2000, 0.0, 0.0),
+        ] {
+            let o = c.step(TickInput {
+                t_ms: 5000,
+                perceived: Some(&p),
+                located: Some(&l),
+                commands: &[],
+            });
+            assert_eq!(o.command, MotorCommand::STOP);
+            assert_eq!(o.snapshot.stop_reason, Some(StopReason::FixStale));
+        }
+        let o = c.step(TickInput {
+            t_ms: 5000,
+            perceived: Some(&p),
+            located: None,
+            commands: &[],
+        });
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::FixStale));
+    }
+
+    #[test]
+    fn manual_commands_are_clamped_and_expire() {
+        let mut c = auto();
+        let o = tick(
+            &mut c,
+            0,
+            0.0,
+            &[Command::Drive {
+                speed_mps: 1.0,
+                steer_deg: 0.0,
+                ttl_ms: None,
+            }],
+        );
+        assert_eq!(
+            kinds(&o),
+            vec![EventKind::CommandRejected],
+            "drive only in manual"
+        );
+        assert_eq!(o.command.speed_mps, 1.0, "auto mission unaffected");
+        let o = tick(
+            &mut c,
+            100,
+            0.0,
+            &[
+                Command::SetMode(Mode::Manual),
+                Command::Drive {
+                    speed_mps: 9.0,
+                    steer_deg: -90.0,
+                    ttl_ms: None,
+                },
+            ],
+        );
+        assert_eq!(
+            o.command,
+            MotorCommand {
+                speed_mps: 2.0,
+                steer_deg: -30.0
+            }
+        );
+        let o = tick(&mut c, 599, 0.0, &[]);
+        assert_eq!(o.command.speed_mps, 2.0, "still inside the 500 ms ttl");
+        let o = tick(&mut c, 600, 0.0, &[]);
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::ManualExpired));
+        let o = tick(
+            &mut c,
+            700,
+            0.0,
+            &[Command::Drive {
+                speed_mps: -5.0,
+                steer_deg: 5.0,
+                ttl_ms: Some(50),
+            }],
+        );
+        assert_eq!(
+            o.command,
+            MotorCommand {
+                speed_mps: -0.5,
+                steer_deg: 5.0
+            }
+        );
+        assert_eq!(tick(&mut c, 750, 0.0, &[]).command, MotorCommand::STOP);
+    }
+
+    #[test]
+    fn estop_stops_at_once_is_latched_and_release_holds() {
+        let mut c = auto();
+        let o = tick(&mut c, 0, 0.0, &[Command::EstopEngage]);
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(c.mode(), Mode::Estop);
+        let o = tick(&mut c, 100, 0.0, &[Command::SetMode(Mode::Auto)]);
+        assert_eq!(kinds(&o), vec![EventKind::CommandRejected]);
+        assert_eq!(o.command, MotorCommand::STOP);
+        tick(&mut c, 200, 0.0, &[Command::EstopRelease]);
+        assert_eq!(c.mode(), Mode::Hold);
+        let o = tick(&mut c, 300, 0.0, &[Command::SetMode(Mode::Auto)]);
+        assert_eq!(o.command.speed_mps, 1.0);
+    }
+
+    #[test]
+    fn new_waypoints_replace_the_mission() {
+        let mut c = auto();
+        let o = tick(
+            &mut c,
+            0,
+            0.0,
+            &[Command::Waypoints(vec![Enu::new(10.0, 0.0)])],
+        );
+        assert_eq!(o.snapshot.waypoint_index, Some(0));
+        assert!(
+            o.command.steer_deg > 0.0,
+            "east of a north-facing robot: turn right"
+        );
+    }
+
+    #[test]
+    fn non_finite_commands_never_reach_the_motors() {
+        let mut c = Controller::new(ControlParams::default(), Mode::Manual, vec![]);
+        let o = tick(
+            &mut c,
+            0,
+            0.0,
+            &[Command::Drive {
+                speed_mps: f64::NAN,
+                steer_deg: f64::INFINITY,
+                ttl_ms: None,
+            }],
+        );
+        assert_eq!(
+            o.command,
+            MotorCommand {
+                speed_mps: 0.0,
+                steer_deg: 0.0
+            }
+        );
+    }
+}
