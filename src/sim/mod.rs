@@ -2,5 +2,10 @@
 //! model and its default images. The vehicle model, simulated GPS and scenarios plug in here
 //! as further modules.
 
+pub mod closed_loop;
+pub mod ideal;
 pub mod render;
+pub mod scenario;
 pub mod texture;
+pub mod vehicle;
+pub mod world;
