@@ -3,6 +3,7 @@
 //! as further modules.
 
 pub mod closed_loop;
+pub mod gps;
 pub mod ideal;
 pub mod render;
 pub mod scenario;
