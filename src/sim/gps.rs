@@ -88,7 +88,11 @@ impl SimGps {
         let (lat, ns) = lat_field(ll.lat_deg);
         let (lon, ew) = lon_field(ll.lon_deg);
         let (time, date) = utc_parts(t_ms);
-        let hdop = if self.noise_m > 0.0 { (self.noise_m / 0.5).clamp(0.6, 9.9) } else { 0.8 };
+        let hdop = if self.noise_m > 0.0 {
+            (self.noise_m / 0.5).clamp(0.6, 9.9)
+        } else {
+            0.8
+        };
         let knots = speed_mps.abs() / 0.514_444;
         vec![
             with_checksum(&format!(
@@ -110,7 +114,10 @@ mod tests {
     #[test]
     fn checksum_matches_a_known_sentence() {
         let s = with_checksum("GPGGA,092750.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,");
-        assert_eq!(s, "$GPGGA,092750.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,*76\r\n");
+        assert_eq!(
+            s,
+            "$GPGGA,092750.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,*76\r\n"
+        );
     }
 
     #[test]
@@ -128,7 +135,10 @@ mod tests {
         let lat = f[2][..2].parse::<f64>().unwrap() + f[2][2..].parse::<f64>().unwrap() / 60.0;
         let lon = f[4][..3].parse::<f64>().unwrap() + f[4][3..].parse::<f64>().unwrap() / 60.0;
         let p = frame.to_enu(LatLon::new(lat, lon));
-        assert!((p.x_m - 10.0).abs() < 1e-3 && (p.y_m - 20.0).abs() < 1e-3, "{p:?}");
+        assert!(
+            (p.x_m - 10.0).abs() < 1e-3 && (p.y_m - 20.0).abs() < 1e-3,
+            "{p:?}"
+        );
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! the descriptors (rotation, translation and scaling of the view).
 
 use super::texture::{self, GroundColors, MipTexture};
-use crate::rng::Rng;
+use crate::rng::{NormalTable, Rng};
 use crate::vision::RgbImage;
 use std::sync::Arc;
 
@@ -137,16 +137,16 @@ impl Renderer {
         Self { camera, backdrop }
     }
 
-    /// World direction (east, north, up) of the ray through pixel centre (u, v).
-    fn ray(&self, basis: Basis, u: f64, v: f64) -> [f64; 3] {
+    /// World direction (east, north, up) of the camera-frame vector (xc, yc, zc): x right,
+    /// y down, z along the optical axis. Linear in its argument, so a frame computes it for
+    /// the three axes once and every pixel's ray is a weighted sum of them.
+    fn camera_to_world(&self, basis: Basis, xc: f64, yc: f64, zc: f64) -> [f64; 3] {
         let c = &self.camera;
-        let xc = (u + 0.5 - c.width_px as f64 / 2.0) / c.focal_px;
-        let yc = (v + 0.5 - c.height_px as f64 / 2.0) / c.focal_px;
         let (sr, cr) = c.roll_deg.to_radians().sin_cos();
         // Roll turns the image clockwise: the ray for an image point comes from the point
         // rotated back.
         let (xr, yr) = (cr * xc + sr * yc, -sr * xc + cr * yc);
-        let (fwd0, up0) = (1.0, -yr);
+        let (fwd0, up0) = (zc, -yr);
         let (sp, cp) = c.pitch_deg.to_radians().sin_cos();
         let (fwd1, up) = (fwd0 * cp - up0 * sp, fwd0 * sp + up0 * cp);
         let (sy, cy) = c.yaw_deg.to_radians().sin_cos();
@@ -177,16 +177,27 @@ impl Renderer {
             right: [ch, -sh],
         };
         let pixel_rad = 1.0 / c.focal_px;
+        let normal = NormalTable::get();
+        let boards = billboards(pose, obstacles);
+        let ax = self.camera_to_world(basis, 1.0, 0.0, 0.0);
+        let ay = self.camera_to_world(basis, 0.0, 1.0, 0.0);
+        let az = self.camera_to_world(basis, 0.0, 0.0, 1.0);
+        let (cx, cy) = (c.width_px as f64 / 2.0, c.height_px as f64 / 2.0);
         for v in 0..c.height_px {
+            let yc = (v as f64 + 0.5 - cy) / c.focal_px;
             for u in 0..c.width_px {
-                let d = self.ray(basis, u as f64, v as f64);
-                let rgb = self.shade(pose, obstacles, d, pixel_rad);
-                for value in rgb {
-                    let mut x = value as f64 * effects.gain;
-                    if effects.noise_sigma > 0.0 {
-                        x += effects.noise_sigma * noise_rng.normal();
-                    }
-                    out.push(x.round().clamp(0.0, 255.0) as u8);
+                let xc = (u as f64 + 0.5 - cx) / c.focal_px;
+                let d: [f64; 3] = std::array::from_fn(|k| ax[k] * xc + ay[k] * yc + az[k]);
+                let rgb = self.shade(pose, &boards, d, pixel_rad);
+                let noise = if effects.noise_sigma > 0.0 {
+                    normal.four(noise_rng)
+                } else {
+                    [0.0; 4]
+                };
+                for (value, n) in rgb.iter().zip(noise) {
+                    let x = *value as f64 * effects.gain + effects.noise_sigma * n as f64;
+                    // Round half up; `round()` is a libm call on baseline x86-64.
+                    out.push((x + 0.5).clamp(0.0, 255.0) as u8);
                 }
             }
         }
@@ -206,13 +217,7 @@ impl Renderer {
             .unwrap_or_else(|_| RgbImage::from_fn(1, 1, |_, _| [0, 0, 0]))
     }
 
-    fn shade(
-        &self,
-        pose: Pose,
-        obstacles: &[ObstacleLook],
-        d: [f64; 3],
-        pixel_rad: f64,
-    ) -> [f32; 3] {
+    fn shade(&self, pose: Pose, boards: &[Billboard], d: [f64; 3], pixel_rad: f64) -> [f32; 3] {
         let cam_z = self.camera.height_m;
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         let ground_t = if d[2] < 0.0 {
@@ -221,62 +226,94 @@ impl Renderer {
             f64::INFINITY
         };
         // Nearest obstacle hit along the ray.
-        let mut best: Option<(f64, &ObstacleLook, f64, f64)> = None;
-        for o in obstacles {
-            let (wx, wy) = (o.x_m - pose.x_m, o.y_m - pose.y_m);
-            let dist = (wx * wx + wy * wy).sqrt();
-            if dist < 1e-3 {
-                continue;
-            }
-            let n = [wx / dist, wy / dist];
-            let along = d[0] * n[0] + d[1] * n[1];
+        let mut best: Option<(f64, &Billboard, f64, f64)> = None;
+        for b in boards {
+            let along = d[0] * b.normal[0] + d[1] * b.normal[1];
             if along <= 1e-9 {
                 continue;
             }
-            let t = dist / along;
-            if best.is_some_and(|b| b.0 <= t) || t >= ground_t {
+            let t = b.dist_m / along;
+            if best.is_some_and(|h| h.0 <= t) || t >= ground_t {
                 continue;
             }
-            let (px, py) = (pose.x_m + t * d[0] - o.x_m, pose.y_m + t * d[1] - o.y_m);
-            let lateral = px * n[1] - py * n[0];
+            let (px, py) = (pose.x_m + t * d[0] - b.x_m, pose.y_m + t * d[1] - b.y_m);
+            let lateral = px * b.normal[1] - py * b.normal[0];
             let z = cam_z + t * d[2];
-            let r = o.diameter_m / 2.0;
-            if lateral.abs() <= r && (0.0..=o.height_m).contains(&z) {
-                best = Some((t, o, (lateral + r) / o.diameter_m, 1.0 - z / o.height_m));
+            if lateral.abs() <= b.radius_m && z >= 0.0 && z <= b.height_m {
+                best = Some((
+                    t,
+                    b,
+                    (lateral + b.radius_m) / (2.0 * b.radius_m),
+                    1.0 - z / b.height_m,
+                ));
             }
         }
-        if let Some((t, o, s, h)) = best {
-            let tex = &o.image;
+        if let Some((t, b, s, h)) = best {
+            let tex = b.image;
             let footprint_m = t * len * pixel_rad;
-            let texel_m = o.diameter_m / tex.width() as f64;
             return tex.sample(
                 s * tex.width() as f64,
                 h * tex.height() as f64,
-                footprint_m / texel_m,
+                footprint_m * b.texels_per_m,
             );
         }
+        let bd = &self.backdrop;
         if ground_t.is_finite() {
             let gx = pose.x_m + ground_t * d[0];
             let gy = pose.y_m + ground_t * d[1];
             let dist = ground_t * len;
             let grazing = (-d[2] / len).max(0.01);
             let footprint_m = dist * pixel_rad / grazing;
-            let b = &self.backdrop;
-            return b.ground.sample(
-                gx / b.ground_texel_m,
-                -gy / b.ground_texel_m,
-                footprint_m / b.ground_texel_m,
-            );
+            let inv = 1.0 / bd.ground_texel_m;
+            return bd.ground.sample(gx * inv, -gy * inv, footprint_m * inv);
         }
         // Sky panorama: azimuth clockwise from north across, elevation down the rows.
-        let sky = &self.backdrop.sky;
-        let azimuth = d[0].atan2(d[1]).rem_euclid(std::f64::consts::TAU);
+        let sky = &bd.sky;
+        let mut azimuth = d[0].atan2(d[1]);
+        if azimuth < 0.0 {
+            azimuth += std::f64::consts::TAU;
+        }
         let elev = (d[2] / len).clamp(0.0, 1.0).asin();
-        let u = azimuth / std::f64::consts::TAU * sky.width() as f64;
-        let v = (1.0 - elev / std::f64::consts::FRAC_PI_2) * sky.height() as f64;
+        let u = azimuth * (sky.width() as f64 / std::f64::consts::TAU);
+        let v = (1.0 - elev * std::f64::consts::FRAC_2_PI) * sky.height() as f64;
         let texel_rad = std::f64::consts::TAU / sky.width() as f64;
         sky.sample(u, v, pixel_rad / texel_rad)
     }
+}
+
+/// An obstacle prepared for one frame: the plane of its billboard as seen from the pose.
+struct Billboard<'a> {
+    x_m: f64,
+    y_m: f64,
+    /// Horizontal unit vector from the camera to the obstacle's centre.
+    normal: [f64; 2],
+    dist_m: f64,
+    radius_m: f64,
+    height_m: f64,
+    texels_per_m: f64,
+    image: &'a MipTexture,
+}
+
+fn billboards(pose: Pose, obstacles: &[ObstacleLook]) -> Vec<Billboard<'_>> {
+    obstacles
+        .iter()
+        .filter_map(|o| {
+            let (wx, wy) = (o.x_m - pose.x_m, o.y_m - pose.y_m);
+            let dist_m = wx.hypot(wy);
+            // The camera inside an obstacle sees nothing sensible of it: skip it (the
+            // simulator has declared a collision long before).
+            (dist_m >= 1e-3).then(|| Billboard {
+                x_m: o.x_m,
+                y_m: o.y_m,
+                normal: [wx / dist_m, wy / dist_m],
+                dist_m,
+                radius_m: o.diameter_m / 2.0,
+                height_m: o.height_m,
+                texels_per_m: o.image.width() as f64 / o.diameter_m,
+                image: &o.image,
+            })
+        })
+        .collect()
 }
 
 /// An obstacle image ready for the renderer from an RGB picture (the default barrel or a

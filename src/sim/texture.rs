@@ -9,7 +9,9 @@
 use crate::rng::lattice_hash;
 use crate::vision::RgbImage;
 
-/// One mip level: linear-light-free float RGB (0..255), row-major.
+/// One mip level: float RGB (0..255), row-major. Sides are powers of two (see
+/// [`MipTexture::from_image`]) so wrapping is a mask, not a division: the renderer samples
+/// several texels per pixel and this is its inner loop.
 #[derive(Clone, Debug)]
 struct Level {
     width: usize,
@@ -18,10 +20,11 @@ struct Level {
 }
 
 impl Level {
+    #[inline]
     fn texel(&self, x: i64, y: i64, wrap_y: bool) -> [f32; 3] {
-        let xi = x.rem_euclid(self.width as i64) as usize;
+        let xi = (x as usize) & (self.width - 1);
         let yi = if wrap_y {
-            y.rem_euclid(self.height as i64) as usize
+            (y as usize) & (self.height - 1)
         } else {
             y.clamp(0, self.height as i64 - 1) as usize
         };
@@ -29,11 +32,11 @@ impl Level {
     }
 
     /// Bilinear sample at texel coordinates of level 0 scaled to this level.
+    #[inline]
     fn bilinear(&self, u: f64, v: f64, wrap_y: bool) -> [f32; 3] {
         let (x, y) = (u - 0.5, v - 0.5);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = ((x - x0) as f32, (y - y0) as f32);
-        let (x0, y0) = (x0 as i64, y0 as i64);
+        let (x0, y0) = (floor_i64(x), floor_i64(y));
+        let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
         let a = self.texel(x0, y0, wrap_y);
         let b = self.texel(x0 + 1, y0, wrap_y);
         let c = self.texel(x0, y0 + 1, wrap_y);
@@ -71,6 +74,18 @@ impl Level {
     }
 }
 
+/// `x.floor() as i64` without the libm call that `floor` is on baseline x86-64 (no SSE4.1):
+/// the renderer floors two coordinates per texel lookup.
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
 /// A texture with its mip pyramid; wraps horizontally always, vertically if `wrap_y`.
 #[derive(Clone, Debug)]
 pub struct MipTexture {
@@ -79,16 +94,36 @@ pub struct MipTexture {
 }
 
 impl MipTexture {
-    /// Builds the pyramid of an RGB image.
+    /// Builds the pyramid of an RGB image. An image whose sides are not powers of two (a
+    /// user's photo) is first resampled to the next powers of two.
     pub fn from_image(img: &RgbImage, wrap_y: bool) -> Self {
-        let texels = img
-            .data()
+        let (w, h) = (img.width().max(1), img.height().max(1));
+        let (pw, ph) = (w.next_power_of_two(), h.next_power_of_two());
+        let resized;
+        let data: &[u8] = if (pw, ph) == (w, h) && img.data().len() == w * h * 3 {
+            img.data()
+        } else {
+            let src = image::RgbImage::from_raw(
+                img.width() as u32,
+                img.height() as u32,
+                img.data().to_vec(),
+            )
+            .unwrap_or_else(|| image::RgbImage::new(1, 1));
+            resized = image::imageops::resize(
+                &src,
+                pw as u32,
+                ph as u32,
+                image::imageops::FilterType::Triangle,
+            );
+            resized.as_raw()
+        };
+        let texels = data
             .chunks_exact(3)
             .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
             .collect();
         let mut levels = vec![Level {
-            width: img.width(),
-            height: img.height(),
+            width: pw,
+            height: ph,
             texels,
         }];
         while levels.last().is_some_and(|l| l.width > 1 || l.height > 1) {
@@ -98,6 +133,7 @@ impl MipTexture {
         Self { levels, wrap_y }
     }
 
+    /// Width of level 0 in texels (a power of two).
     pub fn width(&self) -> usize {
         self.levels[0].width
     }
@@ -117,7 +153,7 @@ impl MipTexture {
         let lod = footprint_texels.max(1.0).log2();
         let max_lod = (self.levels.len() - 1) as f64;
         let lod = lod.min(max_lod);
-        let l0 = lod.floor() as usize;
+        let l0 = lod as usize;
         let frac = (lod - l0 as f64) as f32;
         let at = |l: usize| {
             let s = (1u64 << l) as f64;
@@ -171,7 +207,7 @@ fn mix(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
 }
 
 fn to_u8(c: [f64; 3]) -> [u8; 3] {
-    c.map(|v| v.round().clamp(0.0, 255.0) as u8)
+    c.map(|v| (v + 0.5).clamp(0.0, 255.0) as u8)
 }
 
 /// Colours of a default ground texture.
@@ -263,6 +299,15 @@ mod tests {
         assert!((far[0] - 100.0).abs() < 0.5);
         let near = t.sample(10.5, 10.5, 1.0);
         assert_eq!(near, [0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn odd_sized_user_images_are_resampled_to_powers_of_two() {
+        let img = RgbImage::from_fn(100, 37, |_, _| [10, 20, 30]);
+        let t = MipTexture::from_image(&img, false);
+        assert_eq!((t.width(), t.height()), (128, 64));
+        let c = t.sample(5.0, 5.0, 1.0);
+        assert!((c[0] - 10.0).abs() < 0.5 && (c[2] - 30.0).abs() < 0.5);
     }
 
     #[test]
