@@ -8,6 +8,7 @@
 
 pub mod cli;
 pub mod control;
+pub mod io;
 pub mod perception;
 pub mod rng;
 pub mod sim;

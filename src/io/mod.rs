@@ -1,0 +1,3 @@
+//! Sources and sinks: thin shells around sans-IO codecs, one module per device family.
+
+pub mod motor;

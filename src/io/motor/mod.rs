@@ -1,0 +1,4 @@
+//! Motor controller link: the serial line protocol (sans-IO codec); the serial, mock and
+//! simulator backends plug in beside it.
+
+pub mod protocol;
