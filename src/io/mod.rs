@@ -1,3 +1,4 @@
 //! Sources and sinks: thin shells around sans-IO codecs, one module per device family.
 
+pub mod gps;
 pub mod motor;
