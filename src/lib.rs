@@ -8,6 +8,7 @@
 
 pub mod cli;
 pub mod perception;
+pub mod plot;
 pub mod rng;
 pub mod sim;
 pub mod synth;

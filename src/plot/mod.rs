@@ -1,0 +1,163 @@
+//! Plots for people to look at: feature vectors and obstacle presence over video frames (the
+//! figures of the thesis), and top-down maps of robot routes and obstacle discs. The offline
+//! tools build a [`Figure`] of stacked [`Panel`]s holding [`Series`] and save it as SVG or
+//! PNG; nothing on the robot's control path depends on this module.
+//!
+//! ```no_run
+//! use odbot::plot::{Dash, Figure, Panel, Series};
+//! let presence: Vec<f64> = (0..153).map(|i| (i as f64 / 20.0).sin().abs()).collect();
+//! let fig = Figure::new(900, 400).panel(
+//!     Panel::new()
+//!         .title("Obstacle presence")
+//!         .x_label("frame")
+//!         .y_label("presence")
+//!         .y_range(0.0, 1.0)
+//!         .series(Series::line_y("presence", &presence))
+//!         .series(Series::hline("threshold 0.55", 0.55).dash(Dash::Dashed)),
+//! );
+//! fig.save("presence.png")?;
+//! # Ok::<(), odbot::plot::PlotError>(())
+//! ```
+//!
+//! Layout happens once in `scene` and yields drawing primitives that the SVG writer
+//! (`svg`) and the built-in rasteriser (`raster`, with the embedded bitmap [`font`])
+//! both consume, so the two formats show the same picture and no system fonts are needed.
+
+pub mod font;
+pub mod model;
+mod raster;
+mod scene;
+mod svg;
+pub mod ticks;
+
+#[cfg(test)]
+mod tests;
+
+pub use model::{
+    AxisRange, Color, Dash, Figure, LegendPos, Marker, Panel, Series, SeriesKind, MAX_FIGURE_SIDE,
+    MIN_FIGURE_SIDE,
+};
+pub use scene::PlotArea;
+
+use crate::vision::RgbImage;
+use std::path::Path;
+use thiserror::Error;
+
+/// Why a figure could not be rendered or saved.
+#[derive(Debug, Error)]
+pub enum PlotError {
+    #[error(
+        "figure size {width}x{height} is outside {MIN_FIGURE_SIDE}..={MAX_FIGURE_SIDE} pixels per side"
+    )]
+    BadSize { width: u32, height: u32 },
+    #[error("figure {width}x{height} is too small to lay out {panels} panel(s)")]
+    TooSmall {
+        width: u32,
+        height: u32,
+        panels: usize,
+    },
+    #[error("panel {panel}: {axis} range [{lo}, {hi}] is empty or not finite")]
+    InvalidRange {
+        panel: usize,
+        axis: char,
+        lo: f64,
+        hi: f64,
+    },
+    #[error("cannot save plot {path}: unknown extension (use .svg or .png)")]
+    UnknownFormat { path: String },
+    #[error("cannot write plot {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot encode PNG{}: {reason}", path.as_deref().map(|p| format!(" {p}")).unwrap_or_default())]
+    Png {
+        path: Option<String>,
+        reason: String,
+    },
+}
+
+/// Output formats [`Figure::save`] picks from the file extension.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Svg,
+    Png,
+}
+
+impl Format {
+    /// The format for `path`'s extension (case-insensitive), or a typed error naming it.
+    pub fn from_path(path: &Path) -> Result<Self, PlotError> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(str::to_ascii_lowercase);
+        match ext.as_deref() {
+            Some("svg") => Ok(Format::Svg),
+            Some("png") => Ok(Format::Png),
+            _ => Err(PlotError::UnknownFormat {
+                path: path.display().to_string(),
+            }),
+        }
+    }
+}
+
+impl Figure {
+    /// Where each panel's data lands in the rendered picture, top panel first.
+    pub fn plot_areas(&self) -> Result<Vec<PlotArea>, PlotError> {
+        Ok(scene::build(self)?.areas)
+    }
+
+    /// The figure as an SVG document.
+    pub fn to_svg(&self) -> Result<String, PlotError> {
+        Ok(svg::render(&scene::build(self)?))
+    }
+
+    /// The figure rasterised to an RGB image of exactly `width` x `height` pixels.
+    pub fn render(&self) -> Result<RgbImage, PlotError> {
+        let scene = scene::build(self)?;
+        let (w, h) = (scene.width as usize, scene.height as usize);
+        RgbImage::new(w, h, raster::render(&scene)).map_err(|e| PlotError::Png {
+            path: None,
+            reason: e.to_string(),
+        })
+    }
+
+    /// The figure as PNG file bytes.
+    pub fn to_png(&self) -> Result<Vec<u8>, PlotError> {
+        use image::ImageEncoder;
+        let img = self.render()?;
+        let mut bytes = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut bytes)
+            .write_image(
+                img.data(),
+                self.width,
+                self.height,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| PlotError::Png {
+                path: None,
+                reason: e.to_string(),
+            })?;
+        Ok(bytes)
+    }
+
+    /// Writes the figure to `path` as SVG or PNG, chosen by the extension.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<(), PlotError> {
+        let path = path.as_ref();
+        let bytes = match Format::from_path(path)? {
+            Format::Svg => self.to_svg()?.into_bytes(),
+            Format::Png => self.to_png().map_err(|e| match e {
+                PlotError::Png { reason, .. } => PlotError::Png {
+                    path: Some(path.display().to_string()),
+                    reason,
+                },
+                other => other,
+            })?,
+        };
+        std::fs::write(path, bytes).map_err(|source| PlotError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+}
