@@ -10,6 +10,7 @@ pub mod cli;
 pub mod control;
 pub mod io;
 pub mod perception;
+pub mod plot;
 pub mod rng;
 pub mod sim;
 pub mod synth;
