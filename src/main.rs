@@ -30,6 +30,17 @@ enum Command {
         #[arg(long, value_enum, default_value_t = HtdModeArg::Resample)]
         htd_mode: HtdModeArg,
     },
+    /// Prints the positions a GPS receiver (serial device) or an NMEA log delivers.
+    Gps {
+        /// A serial character device (e.g. /dev/ttyUSB0) or an NMEA log file.
+        source: PathBuf,
+        /// Baud rate of a serial receiver.
+        #[arg(long, default_value_t = 9600)]
+        baud: u32,
+        /// One JSON object per position, then a summary object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -62,6 +73,7 @@ fn main() -> ExitCode {
             json,
             htd_mode,
         } => odbot::cli::descriptors::run(&image, json, htd_mode.into()),
+        Command::Gps { source, baud, json } => odbot::cli::gps::run(&source, baud, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

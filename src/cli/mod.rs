@@ -2,3 +2,4 @@
 //! calls the library for the work. `main.rs` only parses and dispatches.
 
 pub mod descriptors;
+pub mod gps;

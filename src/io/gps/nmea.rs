@@ -211,6 +211,12 @@ fn date_str(d: Option<chrono::NaiveDate>) -> Option<String> {
 
 const KNOTS_TO_MPS: f64 = 0.514_444_444;
 
+/// The decimal an f32 field was written as (1.03, not 1.0299999713897705): the `nmea` crate
+/// parses HDOP, speed and course as f32.
+fn decimal(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(f64::from(x))
+}
+
 /// Checks and decodes one sentence.
 pub fn decode(line: &str) -> Result<Decoded, Reject> {
     let payload = checksum_ok(line)?;
@@ -241,7 +247,7 @@ pub fn decode(line: &str) -> Result<Decoded, Reject> {
                     lon,
                     fix_quality: quality,
                     satellites: g.fix_satellites,
-                    hdop: g.hdop.map(f64::from),
+                    hdop: g.hdop.map(decimal),
                     speed_mps: None,
                     course_deg: None,
                     valid: quality.is_some_and(|q| q > 0),
@@ -259,8 +265,8 @@ pub fn decode(line: &str) -> Result<Decoded, Reject> {
                 fix_quality: None,
                 satellites: None,
                 hdop: None,
-                speed_mps: r.speed_over_ground.map(|k| f64::from(k) * KNOTS_TO_MPS),
-                course_deg: r.true_course.map(f64::from),
+                speed_mps: r.speed_over_ground.map(|k| decimal(k) * KNOTS_TO_MPS),
+                course_deg: r.true_course.map(decimal),
                 valid: r.status_of_fix != nmea::sentences::rmc::RmcStatusOfFix::Invalid,
             }),
             _ => None,
@@ -349,7 +355,14 @@ mod tests {
             };
             assert_eq!(p.date.as_deref(), Some("1994-11-19"));
             assert!((p.speed_mps.unwrap() - 0.5 * KNOTS_TO_MPS).abs() < 1e-6);
-            assert_eq!(p.course_deg, Some(54.7_f32 as f64));
+            assert_eq!(p.course_deg, Some(54.7));
+            assert_eq!(
+                decode(gga).ok().and_then(|d| match d {
+                    Decoded::Position(p) => p.hdop,
+                    _ => None,
+                }),
+                Some(1.03)
+            );
         }
     }
 
