@@ -4,9 +4,12 @@
 //! The crate is laid out along the data flow (see `docs/` and the README):
 //! - [`vision`]: pure image maths, the MPEG-7 descriptors (DCD, SCD, EHD, HTD) and their
 //!   matching functions, value for value as the XM reference software computes them.
+//! - [`video`]: video input (Y4M, MJPEG, frame directories) decoded to RGB frames, and the
+//!   writers of synthetic videos.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
 pub mod rng;
 pub mod sim;
+pub mod video;
 pub mod vision;
