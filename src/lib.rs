@@ -4,6 +4,8 @@
 //! The crate is laid out along the data flow (see `docs/` and the README):
 //! - [`vision`]: pure image maths, the MPEG-7 descriptors (DCD, SCD, EHD, HTD) and their
 //!   matching functions, value for value as the XM reference software computes them.
+//! - [`video`]: video input (Y4M, MJPEG, frame directories) decoded to RGB frames, and the
+//!   writers of synthetic videos.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
@@ -14,4 +16,5 @@ pub mod plot;
 pub mod rng;
 pub mod sim;
 pub mod synth;
+pub mod video;
 pub mod vision;
