@@ -6,6 +6,12 @@
 //!   matching functions, value for value as the XM reference software computes them.
 //! - [`video`]: video input (Y4M, MJPEG, frame directories) decoded to RGB frames, and the
 //!   writers of synthetic videos.
+//! - [`perception`]: the Table 5 feature vector, the presence network (MLP), its model file
+//!   and its training.
+//! - [`control`]: navigation, avoidance, modes and failsafes (pure state machines).
+//! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
+//! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
+//! - [`plot`]: SVG/PNG figures for the tools.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;

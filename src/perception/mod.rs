@@ -1,4 +1,16 @@
-//! Perception: from a camera frame to the obstacle presence in [0, 1]. Pure: frames in,
-//! features and presence out; no I/O, no clock, no threads.
+//! Perception: from a camera frame to the obstacle presence in [0, 1] (thesis chapters 6 to
+//! 8). Pure computation: frames in, features and presence out; no clock, no threads, no I/O
+//! besides reading and writing the model file.
+//!
+//! - [`features`]: the Table 5 feature vector of a frame against the reference frame.
+//! - [`mlp`]: the presence network at inference time (forward pass, input scaling, ablation
+//!   mask); the perception stage calls it on every frame.
+//! - [`model`]: the JSON model file (format, checks, provenance) that `odbot train` writes and
+//!   the daemon, `presence` and replay load.
+//! - [`train`]: training of the candidate networks and the thesis' selection rule, called by
+//!   `odbot train`.
 
 pub mod features;
+pub mod mlp;
+pub mod model;
+pub mod train;
