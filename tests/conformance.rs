@@ -142,7 +142,7 @@ fn matching_functions_reproduce_every_xm_distance() {
         check("dcd_variance", Some(dcd::distance(&a.dcd, &b.dcd, var)));
         check("dcd_sc", Some(dcd::distance(&a.dcd, &b.dcd, sc)));
         check("ehd", Some(ehd::distance(&a.ehd, &b.ehd)));
-        check("scd256", Some(scd::distance(&a.scd, &b.scd, 256)));
+        check("scd256", Some(scd::distance(&a.scd, &b.scd, scd::NumCoeffs::C256)));
         let h = match (&a.htd, &b.htd) {
             (Some(x), Some(y)) => Some(htd::distance(x, y, htd::HtdMatch::default())),
             _ => None,

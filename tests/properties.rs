@@ -79,7 +79,7 @@ proptest! {
             prop_assert!(e.amount().is_finite() && e.amount() >= 0.0);
             prop_assert_eq!(ehd::distance(&e, &e), 0.0);
             let s = scd::extract(&view);
-            prop_assert_eq!(scd::distance(&s, &s, 256), 0.0);
+            prop_assert_eq!(scd::distance(&s, &s, scd::NumCoeffs::C256), 0.0);
             let t = htd::extract(&view, htd::HtdMode::Resample);
             prop_assert!(t.is_ok(), "{region}: resample mode must describe every region");
             if let Ok(t) = t {

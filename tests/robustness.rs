@@ -47,7 +47,7 @@ fn distances(a: &Centre, b: &Centre) -> [(&'static str, f64); 5] {
             htd::distance(&a.htd, &b.htd, htd::HtdMatch::default()),
         ),
         ("ehd", ehd::distance(&a.ehd, &b.ehd)),
-        ("scd", scd::distance(&a.scd, &b.scd, 256)),
+        ("scd", scd::distance(&a.scd, &b.scd, scd::NumCoeffs::C256)),
     ]
 }
 
