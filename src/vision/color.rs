@@ -32,6 +32,11 @@ fn lin_table() -> &'static [f64; 256] {
 }
 
 /// XM `rgb2luv`: 8-bit RGB to L*u*v*, stored as f32 as the reference does.
+///
+/// Written operation for operation as `rgb2luv2` in MPEG7FEX `imgutil.cpp` (and `RGB2LUV` in
+/// XM-2015) so that every f64 intermediate rounds the same way: `pow(Y, 1/3)` rather than
+/// `cbrt`, and u and v are computed from the f32-rounded L, as the reference reads L back
+/// from its float output array.
 #[inline]
 pub fn rgb_to_luv(rgb: [u8; 3]) -> [f32; 3] {
     let t = lin_table();
@@ -39,56 +44,71 @@ pub fn rgb_to_luv(rgb: [u8; 3]) -> [f32; 3] {
     let x_ = 0.412453 * r + 0.357580 * g + 0.180423 * b;
     let y_ = 0.212671 * r + 0.715160 * g + 0.072169 * b;
     let z_ = 0.019334 * r + 0.119193 * g + 0.950227 * b;
-    let sum = x_ + y_ + z_;
-    let (x, y) = if sum == 0.0 {
+    let (x, y) = if x_ == 0.0 && y_ == 0.0 && z_ == 0.0 {
         (1.0 / 3.0, 1.0 / 3.0)
     } else {
+        let sum = x_ + y_ + z_;
         (x_ / sum, y_ / sum)
     };
     let den = -2.0 * x + 12.0 * y + 3.0;
     let (up, vp) = (4.0 * x / den, 9.0 * y / den);
-    let l = if y_ > 0.008856 {
-        116.0 * y_.cbrt() - 16.0
+    let l32 = if y_ > 0.008856 {
+        (116.0 * y_.powf(1.0 / 3.0) - 16.0) as f32
     } else {
-        903.3 * y_
+        (903.3 * y_) as f32
     };
+    let l = l32 as f64;
     let (u0, v0) = white_uv();
-    [l as f32, (13.0 * l * (up - u0)) as f32, (13.0 * l * (vp - v0)) as f32]
+    [
+        l32,
+        (13.0 * l * (up - u0)) as f32,
+        (13.0 * l * (vp - v0)) as f32,
+    ]
 }
 
-/// XM `luv2rgb`: the inverse of [`rgb_to_luv`] followed by a Rec.709-style encoding,
-/// clamped to 0..255 and rounded half up.
+/// XM `luv2rgb` (MPEG7FEX `imgutil.cpp`): the inverse of [`rgb_to_luv`] followed by a
+/// Rec.709-style encoding, clamped to 0..255 and rounded with `lroundf` on the f32 value
+/// (half away from zero), operation for operation as the reference (including its matrix
+/// coefficient -0.498536 and the `den = 6 + 3u' - 8v'` form of the chromaticity inverse).
 pub fn luv_to_rgb(luv: [f32; 3]) -> [u8; 3] {
-    let (l, u, v) = (luv[0] as f64, luv[1] as f64, luv[2] as f64);
-    if l <= 0.0 {
-        return [0, 0, 0];
-    }
-    let (u0, v0) = white_uv();
-    let y = if l > 8.0 {
-        ((l + 16.0) / 116.0).powi(3)
+    let (big_x, big_y, big_z) = if luv[0] > 0.0 {
+        let (l, u, v) = (luv[0] as f64, luv[1] as f64, luv[2] as f64);
+        let (u0, v0) = white_uv();
+        let y = if luv[0] < 8.0 {
+            l / 903.3
+        } else {
+            ((l + 16.0) / 116.0).powf(3.0)
+        };
+        let up = u / 13.0 / l + u0;
+        let vp = v / 13.0 / l + v0;
+        let den = 6.0 + 3.0 * up - 8.0 * vp;
+        let cx = 4.5 * up / den;
+        let cy = 2.0 * vp / den;
+        (cx / cy * y, y, (1.0 - cx - cy) / cy * y)
     } else {
-        l / 903.3
+        (0.0, 0.0, 0.0)
     };
-    let up = u / (13.0 * l) + u0;
-    let vp = v / (13.0 * l) + v0;
-    // Invert u' = 4x/(-2x+12y+3), v' = 9y/(-2x+12y+3) for the chromaticities x, y.
-    let den = 6.0 * up - 16.0 * vp + 12.0;
-    let (cx, cy) = (9.0 * up / den, 4.0 * vp / den);
-    if cy <= 0.0 {
-        return [0, 0, 0];
-    }
-    let big_x = cx * y / cy;
-    let big_z = (1.0 - cx - cy) * y / cy;
-    let r = 3.240479 * big_x - 1.537150 * y - 0.498535 * big_z;
-    let g = -0.969256 * big_x + 1.875992 * y + 0.041556 * big_z;
-    let b = 0.055648 * big_x - 0.204043 * y + 1.057311 * big_z;
+    let r = 3.240479 * big_x - 1.537150 * big_y - 0.498536 * big_z;
+    let g = -0.969256 * big_x + 1.875992 * big_y + 0.041556 * big_z;
+    let b = 0.055648 * big_x - 0.204043 * big_y + 1.057311 * big_z;
     let enc = |t: f64| {
-        let e = if t <= 0.018 {
+        let mut e = if t <= 0.018 {
             255.0 * 4.5 * t
         } else {
             255.0 * (1.099 * t.powf(0.45) - 0.099)
         };
-        (e.clamp(0.0, 255.0) + 0.5).floor() as u8
+        if e > 255.0 {
+            e = 255.0;
+        } else if e < 0.0 {
+            e = 0.0;
+        }
+        // `lroundf((float)e)`; a NaN (degenerate chromaticity) maps to 0 instead of the C UB.
+        let f = e as f32;
+        if f.is_nan() {
+            0
+        } else {
+            f.round() as u8
+        }
     };
     [enc(r), enc(g), enc(b)]
 }

@@ -1,11 +1,53 @@
-//! Dominant Color Descriptor (placeholder until the implementation lands).
+//! Dominant Color Descriptor (DCD): extraction (XM `DominantColorExtraction`) and matching
+//! (XM `DominantColorSearch`), value for value as `docs/mpeg7.md` sections 2 and 7 specify.
+//!
+//! The perception stage calls [`DcdExtractor::extract`] every frame on the 320x240 whole frame
+//! and its 160x120 centre, and the `descriptors` command calls it on the six regions; the
+//! network compares descriptors with [`distance`]. The module owns the generalised Lloyd
+//! clustering with splitting, the agglomerative merge, the quantisation to the MPEG-7 binary
+//! ranges, the spatial coherency and the XM matching functions.
+//!
+//! Decisions and XM quirks (mpeg7.md sections 0 and 8):
+//! - Pure-colour failure (quirk 6): fixed as XM-2015 does it: the Lloyd loop stops when the
+//!   distortion is exactly 0, an empty cluster is removed (and the loop ends, as in XM-2015)
+//!   instead of being reset to black, so no phantom colour and no NaN can appear; colours
+//!   whose quantised percentage is 0 are then dropped, as MPEG7FEX and the golden JSON do.
+//! - Reproduced: weights divided by the region area (7; there is no mask here, so this equals
+//!   XM-2015's mask count); the split divides by the weights of the previous centroid pass
+//!   (8); colours stay in cluster creation order (9); the spatial-coherency neighbourhood
+//!   wraps across rows and is only bounds-checked on the linear index (10); matching
+//!   dequantises to bin corners (index·8) and scales by 1e9 as XM-2015 (11); percentages use
+//!   MPEG7FEX's 31.99999 and the counts of the final centroid pass (2.2 step 6); `i == 0`
+//!   always splits, even when `max_colors` is 1 (so at most `max(max_colors, 2)` colours).
+//! - Deliberate numeric deviation, invisible in the golden data: each pixel's L*u*v* (the
+//!   XM's f32 values) is put on a fixed-point grid of 2^-32 (exact for every |value| >=
+//!   2^-9, otherwise rounded by at most 1.2e-10), and centroids, distortions and variances are
+//!   computed exactly in integers (the mean is rounded to the grid) instead of the XM's f32
+//!   running sums, whose result depends on pixel order. This is what makes the fast path
+//!   exact (see below) and it changes nothing in the 30 golden regions.
+//! - Matching with variance is clamped at 0 (it can round slightly negative for identical
+//!   descriptors). Without variance the XM value of `distance(x, x)` is not always 0: it is
+//!   `sqrt|Σ_{i≠j, d_ij<Td} 2(1-d_ij/dmax)p_i p_j|`, non-zero when two dequantised colours of
+//!   `x` lie within √255, and otherwise up to 3.5e-4 (3.5e5 after scaling) because the XM
+//!   squares the f32 percentages in f32 before the square root; both XM properties are kept.
+//!
+//! Fast path (same bits as the per-pixel reference in the tests, proven by proptest):
+//! identical colours are grouped (a radix sort on the Morton code of RGB, so that runs of the
+//! sorted list are compact in colour space); the clustering works on these weighted colours
+//! with exact integer cluster moments updated only for colours that change cluster; a colour
+//! is re-assigned only when its distance margin (nearest vs second nearest, stored as a key)
+//! may have been used up by the centroid drifts since (Hamerly-style bounds with conservative
+//! floating-point margins, and an exact full evaluation otherwise), and blocks of 64 sorted
+//! colours are skipped as a whole when their smallest margin exceeds the largest drift since
+//! they were last looked at; the L*u*v* of each colour is cached across calls.
 
+use super::color::{luv_to_rgb, rgb_to_luv};
 use super::RgbView;
 
 /// Extraction settings.
 #[derive(Clone, Copy, Debug)]
 pub struct DcdParams {
-    /// MaximumDCNumber (XM default 8).
+    /// MaximumDCNumber (XM default 8), clamped to 1..=8.
     pub max_colors: usize,
     /// Compute the 5-bit spatial coherency (MPEG7FEX default: on).
     pub spatial_coherency: bool,
@@ -13,7 +55,10 @@ pub struct DcdParams {
 
 impl Default for DcdParams {
     fn default() -> Self {
-        Self { max_colors: 8, spatial_coherency: true }
+        Self {
+            max_colors: 8,
+            spatial_coherency: true,
+        }
     }
 }
 
@@ -30,6 +75,7 @@ pub struct DominantColorEntry {
 
 #[derive(Clone, Debug, PartialEq, Eq, Default)]
 pub struct DominantColor {
+    /// Colours in cluster creation order; colours with percentage 0 are dropped.
     pub colors: Vec<DominantColorEntry>,
     /// 5-bit spatial coherency; 0 = not computed.
     pub spatial_coherency: u8,
@@ -38,30 +84,1563 @@ pub struct DominantColor {
 /// Matching options.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct DcdMatch {
+    /// Gaussian-mixture distance with variances reconstructed as 60/90 (XM default when both
+    /// descriptors carry variances). Not square-rooted; clamped at 0.
     pub variance: bool,
+    /// Weight by the spatial coherency difference when both SC values are non-zero:
+    /// 0.3/0.7 without variance, 0.6/0.4 (XM-2015) with variance.
     pub spatial_coherency: bool,
 }
 
-/// Reusable extractor holding scratch buffers.
+/// Unquantised extraction result, for information and tests.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DcdRaw {
+    /// Centroids in L*u*v* (f32), creation order, empty clusters removed.
+    pub luv: Vec<[f32; 3]>,
+    /// Centroids converted back to RGB 0..255 (XM `luv2rgb`).
+    pub rgb: Vec<[u8; 3]>,
+    /// Pixel counts of the final centroid pass.
+    pub counts: Vec<u64>,
+    /// count / pixels, as the XM's f32 weights.
+    pub weights: Vec<f32>,
+    /// Per-component L*u*v* variances.
+    pub variances: Vec<[f64; 3]>,
+    /// 5-bit spatial coherency (0 when not computed).
+    pub spatial_coherency: u8,
+}
+
+impl DcdRaw {
+    fn empty() -> Self {
+        Self {
+            luv: vec![],
+            rgb: vec![],
+            counts: vec![],
+            weights: vec![],
+            variances: vec![],
+            spatial_coherency: 0,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Constants of the XM (DominantColorExtraction.cpp, DominantColorSearch.cpp)
+
+const EPSGLOB: f64 = 0.01;
+const EPSSPLT: f64 = 0.02;
+const DCNMAX: usize = 8;
+/// `float splfct = SPLFCT`: the split factor is an f32 0.1 promoted to double.
+const SPLFCT: f64 = 0.1f32 as f64;
+const DSTMIN: f64 = 255.0;
+const VARTHR: f64 = 50.0;
+/// MPEG7FEX percentage scale (XM-2015 uses 31.9999).
+const PCT_SCALE: f64 = 31.99999;
+/// `Td2` of DominantColorSearch.
+const TD2: f64 = 255.0;
+const VAR_RECL: f32 = 60.0;
+const VAR_RECH: f32 = 90.0;
+
+/// L*u*v* values live on a fixed-point grid of 2^-32 so that cluster sums are exact integers.
+const GRID: f64 = 4_294_967_296.0;
+/// 2^-64: squared grid units to L*u*v*².
+const GRID2_INV: f64 = 1.0 / (GRID * GRID);
+/// Colours per block of the fast path.
+const BLOCK: usize = 64;
+/// Relative and absolute (grid units) safety margins of the bounds; the floating-point
+/// error of every bound is below 1e-15 relative plus 2^-6 grid units.
+const REL_MARGIN: f64 = 1e-12;
+const ABS_MARGIN: f64 = 1.0;
+/// Lower bound stand-in when there is a single cluster (larger than any distance, small
+/// enough that sums with it stay exact to well under a grid unit... it is never summed).
+const FAR: f64 = 1e30;
+/// Direct-mapped L*u*v* cache size (entries).
+const CACHE_BITS: u32 = 16;
+
+/// f32 L*u*v* component to the grid, rounding half away from zero (exact for |v| >= 2^-9).
+#[inline]
+fn to_grid(v: f32) -> i64 {
+    // v·2^32 keeps v's 24 significant bits, so adding 0.5 is exact and `as` truncates.
+    let x = v as f64 * GRID;
+    if x >= 0.0 {
+        (x + 0.5) as i64
+    } else {
+        -((-x + 0.5) as i64)
+    }
+}
+
+#[inline]
+fn from_grid(v: i64) -> f32 {
+    (v as f64 / GRID) as f32
+}
+
+/// Round-half-away-from-zero integer division, b > 0.
+#[inline]
+fn div_round(a: i128, b: i128) -> i128 {
+    if a >= 0 {
+        (2 * a + b) / (2 * b)
+    } else {
+        -((-2 * a + b) / (2 * b))
+    }
+}
+
+/// Squared distance in grid units: the single definition every assignment uses. The
+/// coordinates are integers below 2^42, so the differences are exact.
+#[inline]
+fn dist2(p: [f64; 3], c: [f64; 3]) -> f64 {
+    let d0 = p[0] - c[0];
+    let d1 = p[1] - c[1];
+    let d2 = p[2] - c[2];
+    d0 * d0 + d1 * d1 + d2 * d2
+}
+
+#[inline]
+fn as_f64(c: [i64; 3]) -> [f64; 3] {
+    [c[0] as f64, c[1] as f64, c[2] as f64]
+}
+
+/// The spatial-coherency colour test `sqrt(d²) < (float)sqrt(DSTMIN)`.
+#[inline]
+fn within_allow(d2_grid: f64) -> bool {
+    (d2_grid * GRID2_INV).sqrt() < sc_allow()
+}
+
+#[inline]
+fn sc_allow() -> f64 {
+    (DSTMIN.sqrt() as f32) as f64
+}
+
+/// Exact first and second moments of a set of grid points.
+#[derive(Clone, Copy, Default, Debug, PartialEq)]
+struct Moments {
+    n: u64,
+    s1: [i128; 3],
+    s2: [i128; 3],
+}
+
+impl Moments {
+    #[inline]
+    fn add(&mut self, m: u64, x: [i64; 3]) {
+        self.n += m;
+        for k in 0..3 {
+            let mx = m as i128 * x[k] as i128;
+            self.s1[k] += mx;
+            self.s2[k] += mx * x[k] as i128;
+        }
+    }
+    #[inline]
+    fn sub(&mut self, m: u64, x: [i64; 3]) {
+        self.n -= m;
+        for k in 0..3 {
+            let mx = m as i128 * x[k] as i128;
+            self.s1[k] -= mx;
+            self.s2[k] -= mx * x[k] as i128;
+        }
+    }
+    /// Exact Σ (x_k - c_k)² per component, grid² units.
+    #[inline]
+    fn err(&self, c: [i64; 3]) -> [i128; 3] {
+        let mut e = [0i128; 3];
+        for k in 0..3 {
+            let ck = c[k] as i128;
+            e[k] = self.s2[k] - 2 * ck * self.s1[k] + self.n as i128 * ck * ck;
+        }
+        e
+    }
+    /// The mean rounded to the grid.
+    fn mean(&self) -> [i64; 3] {
+        let n = self.n as i128;
+        [
+            div_round(self.s1[0], n) as i64,
+            div_round(self.s1[1], n) as i64,
+            div_round(self.s1[2], n) as i64,
+        ]
+    }
+}
+
+/// The codebook: centroids, weights of the last centroid pass and the moments of the
+/// current assignment, in cluster creation order.
+#[derive(Clone, Debug)]
+struct Clusters {
+    k: usize,
+    c: [[i64; 3]; DCNMAX],
+    w: [u64; DCNMAX],
+    m: [Moments; DCNMAX],
+}
+
+impl Clusters {
+    fn new() -> Self {
+        Self {
+            k: 1,
+            c: [[0; 3]; DCNMAX],
+            w: [0; DCNMAX],
+            m: [Moments::default(); DCNMAX],
+        }
+    }
+
+    /// XM-2015 `Centroids`: each centroid becomes the mean of its cluster and its weight the
+    /// cluster's count. Empty clusters are removed (`mergeEmpty`); returns false if any was.
+    fn centroids(&mut self) -> bool {
+        let mut ok = true;
+        let mut j = 0;
+        while j < self.k {
+            if self.m[j].n == 0 {
+                ok = false;
+                for t in j..self.k - 1 {
+                    self.c[t] = self.c[t + 1];
+                    self.w[t] = self.w[t + 1];
+                    self.m[t] = self.m[t + 1];
+                }
+                self.k -= 1;
+                continue;
+            }
+            self.c[j] = self.m[j].mean();
+            self.w[j] = self.m[j].n;
+            j += 1;
+        }
+        ok
+    }
+
+    /// Total distortion Σ |x - c(x)|², exact, grid² units.
+    fn distortion(&self) -> f64 {
+        let mut t: i128 = 0;
+        for j in 0..self.k {
+            let e = self.m[j].err(self.c[j]);
+            t += e[0] + e[1] + e[2];
+        }
+        t as f64
+    }
+
+    /// XM `Split`: the cluster with the largest total error (strict `>` from 0) is split
+    /// along δ = 0.1·σ per component, σ² = error / weight of the previous centroid pass.
+    /// Returns the index of the split cluster; the new one is `k - 1`.
+    fn split(&mut self) -> usize {
+        let mut jmax = 0;
+        let mut distmax: i128 = 0;
+        let mut errs = [[0i128; 3]; DCNMAX];
+        for j in 0..self.k {
+            errs[j] = self.m[j].err(self.c[j]);
+            let d = errs[j][0] + errs[j][1] + errs[j][2];
+            if d > distmax {
+                distmax = d;
+                jmax = j;
+            }
+        }
+        // The weight is > 0: every cluster had pixels at the last centroid pass (empty ones
+        // end the loop), and the split cluster is an existing one.
+        let w = self.w[jmax].max(1) as f64;
+        let c = self.c[jmax];
+        let kn = self.k;
+        for k in 0..3 {
+            let delta = (SPLFCT * (errs[jmax][k] as f64 / w).sqrt()).round() as i64;
+            self.c[kn][k] = c[k] + delta;
+            self.c[jmax][k] = c[k] - delta;
+        }
+        self.w[kn] = 0;
+        self.m[kn] = Moments::default();
+        self.k += 1;
+        jmax
+    }
+
+    /// XM `agglom`: merge the closest pair (strict `<`, lowest pair first) while its squared
+    /// distance is <= 255, into the weight-weighted mean.
+    fn agglom(&mut self) {
+        let thr = (DSTMIN * GRID * GRID) as i128;
+        loop {
+            let mut distmin = i128::MAX;
+            let (mut ja_min, mut jb_min) = (0, 0);
+            for ja in 0..self.k {
+                for jb in 0..ja {
+                    let mut d: i128 = 0;
+                    for k in 0..3 {
+                        let t = (self.c[ja][k] - self.c[jb][k]) as i128;
+                        d += t * t;
+                    }
+                    if d < distmin {
+                        distmin = d;
+                        ja_min = ja;
+                        jb_min = jb;
+                    }
+                }
+            }
+            if distmin > thr {
+                break;
+            }
+            let (w1, w2) = (self.w[ja_min] as i128, self.w[jb_min] as i128);
+            // Weights are counts of non-empty clusters, so w1 + w2 > 0.
+            let wt = (w1 + w2).max(1);
+            for k in 0..3 {
+                let num = w1 * self.c[ja_min][k] as i128 + w2 * self.c[jb_min][k] as i128;
+                self.c[jb_min][k] = div_round(num, wt) as i64;
+            }
+            self.w[jb_min] += self.w[ja_min];
+            for t in ja_min..self.k - 1 {
+                self.c[t] = self.c[t + 1];
+                self.w[t] = self.w[t + 1];
+            }
+            self.k -= 1;
+            if !(self.k > 1 && distmin < thr) {
+                break;
+            }
+        }
+    }
+
+    /// Variances of the final assignment, divided by the final centroid-pass weights.
+    fn variances(&self) -> Vec<[f64; 3]> {
+        (0..self.k)
+            .map(|j| {
+                let e = self.m[j].err(self.c[j]);
+                let w = self.w[j].max(1) as f64;
+                e.map(|v| v as f64 * GRID2_INV / w)
+            })
+            .collect()
+    }
+
+    fn raw(&self, npx: usize, spatial_coherency: u8) -> DcdRaw {
+        let luv: Vec<[f32; 3]> = (0..self.k).map(|j| self.c[j].map(from_grid)).collect();
+        DcdRaw {
+            rgb: luv.iter().map(|&c| luv_to_rgb(c)).collect(),
+            luv,
+            counts: self.w[..self.k].to_vec(),
+            weights: self.w[..self.k]
+                .iter()
+                .map(|&w| w as f32 / npx as f32)
+                .collect(),
+            variances: self.variances(),
+            spatial_coherency,
+        }
+    }
+}
+
+/// The shape of the XM main loop, shared by the fast extractor and the test reference: both
+/// provide "assign every pixel to its nearest centroid" (`assign`, or `fresh` after the
+/// cluster indices changed) and keep the cluster moments of their assignment.
+trait Assigner {
+    fn fresh(&mut self, cl: &mut Clusters);
+    /// `split_parent`: the cluster split since the last assignment, if any.
+    fn assign(&mut self, cl: &mut Clusters, split_parent: Option<usize>);
+}
+
+/// XM-2015 `Extract` up to the variances.
+fn cluster<A: Assigner>(a: &mut A, npx: usize, max_colors: usize) -> Clusters {
+    let mut cl = Clusters::new();
+    a.fresh(&mut cl);
+    let max_k = max_colors.clamp(1, DCNMAX);
+    let npx_f = npx as f64;
+    // distold = FLT_MAX in L*u*v*² units.
+    let mut distold = f32::MAX as f64 * GRID * GRID;
+    let mut eps = 1.0f64;
+    let mut i = 0usize;
+    while eps > EPSGLOB {
+        if !cl.centroids() {
+            // XM-2015: an empty cluster was removed; assign and stop.
+            a.fresh(&mut cl);
+            break;
+        }
+        a.assign(&mut cl, None);
+        let distnew = cl.distortion() / npx_f;
+        eps = if distold > 0.0 {
+            (distold - distnew) / distold
+        } else {
+            0.0
+        };
+        distold = distnew;
+        if distnew == 0.0 {
+            break;
+        }
+        if (i == 0 || (eps < EPSSPLT && cl.k < max_k)) && cl.k < DCNMAX {
+            let parent = cl.split();
+            a.assign(&mut cl, Some(parent));
+            eps = 1.0;
+        }
+        i += 1;
+    }
+    cl.agglom();
+    a.fresh(&mut cl);
+    if cl.centroids() {
+        a.assign(&mut cl, None);
+    } else {
+        a.fresh(&mut cl);
+    }
+    cl
+}
+
+/// `QuantizeSC`.
+fn quantize_sc(cm: f64) -> u8 {
+    if cm < 0.70 {
+        1
+    } else {
+        let q = ((cm - 0.70) / (1.0 - 0.70) * (2f64.powi(5) - 3.0) + 0.5) as i32 + 2;
+        q.clamp(2, 31) as u8
+    }
+}
+
+/// CM from the per-cluster pixel and neighbour counts, summed in cluster order as the XM.
+fn coherency_from_counts(pix: &[u64], nbr: &[u64], all: usize) -> u8 {
+    let all = all as f64;
+    let mut cm = 0.0f64;
+    for (p, n) in pix.iter().zip(nbr) {
+        let coh = if *p == 0 {
+            0.0
+        } else {
+            *n as f64 / *p as f64 / 8.0
+        };
+        cm += coh * *p as f64 / all;
+    }
+    quantize_sc(cm)
+}
+
+/// Quantisation to the MPEG-7 binary form, dropping 0 % colours.
+fn quantise(raw: &DcdRaw) -> DominantColor {
+    let mut colors = Vec::with_capacity(raw.luv.len());
+    for j in 0..raw.luv.len() {
+        let p = ((PCT_SCALE * raw.weights[j] as f64) as i32).clamp(0, 31) as u8;
+        if p == 0 {
+            continue;
+        }
+        let rgb = raw.rgb[j];
+        colors.push(DominantColorEntry {
+            percentage: p,
+            color: [rgb[0] >> 3, rgb[1] >> 3, rgb[2] >> 3],
+            variance: raw.variances[j].map(|v| (v > VARTHR) as u8),
+        });
+    }
+    DominantColor {
+        colors,
+        spatial_coherency: raw.spatial_coherency,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fast extractor
+
+/// Spreads the 8 bits of `v` to every third bit (Morton code helper).
+const fn spread3(v: u32) -> u32 {
+    let mut x = v & 0xff;
+    x = (x | (x << 8)) & 0x0000_f00f;
+    x = (x | (x << 4)) & 0x000c_30c3;
+    x = (x | (x << 2)) & 0x0024_9249;
+    x
+}
+
+const fn compact3(v: u32) -> u32 {
+    let mut x = v & 0x0024_9249;
+    x = (x | (x >> 2)) & 0x000c_30c3;
+    x = (x | (x >> 4)) & 0x0000_f00f;
+    x = (x | (x >> 8)) & 0x0000_00ff;
+    x
+}
+
+#[inline]
+fn morton(r: u8, g: u8, b: u8, t: &[u32; 256]) -> u32 {
+    (t[r as usize] << 2) | (t[g as usize] << 1) | t[b as usize]
+}
+
+#[inline]
+fn unmorton(m: u32) -> [u8; 3] {
+    [
+        compact3(m >> 2) as u8,
+        compact3(m >> 1) as u8,
+        compact3(m) as u8,
+    ]
+}
+
+/// Distinct colours of the region (Morton order), their blocks and the bound state.
 #[derive(Default)]
+struct Points {
+    /// Grid coordinates as f64 (exact integers) and as integers.
+    x: Vec<[f64; 3]>,
+    xi: Vec<[i64; 3]>,
+    /// Pixels of each colour.
+    n: Vec<u32>,
+    /// Current cluster.
+    asg: Vec<u8>,
+    /// Wake-up key: the point keeps its cluster while `key > t[asg]`.
+    key: Vec<f64>,
+    /// Spatial-coherency colour mask.
+    mask: Vec<u8>,
+    // blocks of BLOCK consecutive points
+    b_margin: Vec<f64>,
+    b_time: Vec<u32>,
+    b_clusters: Vec<u8>,
+    b_lo: Vec<[f64; 3]>,
+    b_hi: Vec<[f64; 3]>,
+    // bounds
+    t: [f64; DCNMAX],
+    t_hist: Vec<[f64; DCNMAX]>,
+    dmax: Vec<f64>,
+    prev: [[i64; 3]; DCNMAX],
+    prev_k: usize,
+    /// Work counters (tests and benches).
+    evals: usize,
+}
+
+impl Points {
+    fn clear(&mut self) {
+        self.x.clear();
+        self.xi.clear();
+        self.n.clear();
+    }
+
+    fn push(&mut self, xi: [i64; 3]) {
+        self.xi.push(xi);
+        self.x.push(as_f64(xi));
+        self.n.push(0);
+    }
+
+    /// Allocates the per-point state and computes the block boxes.
+    fn finish(&mut self) {
+        let g = self.n.len();
+        self.asg.clear();
+        self.asg.resize(g, 0);
+        self.key.clear();
+        self.key.resize(g, 0.0);
+        let nb = g.div_ceil(BLOCK);
+        self.b_margin.clear();
+        self.b_margin.resize(nb, 0.0);
+        self.b_time.clear();
+        self.b_time.resize(nb, 0);
+        self.b_clusters.clear();
+        self.b_clusters.resize(nb, 0);
+        self.b_lo.clear();
+        self.b_hi.clear();
+        for b in 0..nb {
+            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(g));
+            let mut lo = [f64::MAX; 3];
+            let mut hi = [f64::MIN; 3];
+            for p in &self.x[s..e] {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(p[k]);
+                    hi[k] = hi[k].max(p[k]);
+                }
+            }
+            self.b_lo.push(lo);
+            self.b_hi.push(hi);
+        }
+    }
+
+    /// Exact nearest centroid (strict `<`, lowest index on ties) and the wake-up key.
+    #[inline]
+    fn full_eval(&mut self, g: usize, cf: &[[f64; 3]], t: &[f64; DCNMAX]) -> (usize, f64) {
+        let p = self.x[g];
+        let mut best = dist2(p, cf[0]);
+        let mut second = f64::INFINITY;
+        let mut a = 0;
+        for (j, c) in cf.iter().enumerate().skip(1) {
+            let d = dist2(p, *c);
+            if d < best {
+                second = best;
+                best = d;
+                a = j;
+            } else if d < second {
+                second = d;
+            }
+        }
+        self.evals += cf.len();
+        let ub = best.sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN;
+        let slack = if cf.len() > 1 {
+            second.sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN - ub
+        } else {
+            FAR
+        };
+        (a, slack + t[a])
+    }
+}
+
+impl Assigner for Points {
+    fn fresh(&mut self, cl: &mut Clusters) {
+        let cf: Vec<[f64; 3]> = (0..cl.k).map(|j| as_f64(cl.c[j])).collect();
+        for m in cl.m.iter_mut() {
+            *m = Moments::default();
+        }
+        self.t = [0.0; DCNMAX];
+        self.t_hist.clear();
+        self.t_hist.push(self.t);
+        let t = self.t;
+        for b in 0..self.b_margin.len() {
+            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(self.n.len()));
+            let mut margin = f64::INFINITY;
+            let mut present = 0u8;
+            for g in s..e {
+                let (a, key) = self.full_eval(g, &cf, &t);
+                self.asg[g] = a as u8;
+                self.key[g] = key;
+                cl.m[a].add(self.n[g] as u64, self.xi[g]);
+                margin = margin.min(key - t[a]);
+                present |= 1 << a;
+            }
+            self.b_margin[b] = margin;
+            self.b_time[b] = 0;
+            self.b_clusters[b] = present;
+        }
+        self.prev = cl.c;
+        self.prev_k = cl.k;
+    }
+
+    fn assign(&mut self, cl: &mut Clusters, split_parent: Option<usize>) {
+        let k = cl.k;
+        let cf: Vec<[f64; 3]> = (0..k).map(|j| as_f64(cl.c[j])).collect();
+        // Drift of each centroid since the last assignment (rounded up). A new centroid is
+        // measured from its parent's previous position, which bounds its distance from below
+        // for every point that was not in the parent.
+        let drift = |a: [i64; 3], b: [i64; 3]| {
+            dist2(as_f64(a), as_f64(b)).sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN
+        };
+        let mut ubd = [0.0f64; DCNMAX];
+        let mut lbd = [0.0f64; DCNMAX];
+        for j in 0..self.prev_k.min(k) {
+            ubd[j] = drift(cl.c[j], self.prev[j]);
+            lbd[j] = ubd[j];
+        }
+        let mut force = 0u8;
+        if let Some(p) = split_parent {
+            for j in self.prev_k..k {
+                lbd[j] = drift(cl.c[j], self.prev[p]);
+            }
+            // Points of the split cluster have no lower bound for the new centroid.
+            force = 1 << p;
+        }
+        let (mut m1, mut m1j, mut m2) = (0.0f64, usize::MAX, 0.0f64);
+        for (j, &d) in lbd.iter().enumerate().take(k) {
+            if d > m1 {
+                m2 = m1;
+                m1 = d;
+                m1j = j;
+            } else if d > m2 {
+                m2 = d;
+            }
+        }
+        for a in 0..k {
+            self.t[a] += ubd[a] + if a == m1j { m2 } else { m1 };
+        }
+        let t = self.t;
+        let now = self.t_hist.len();
+        self.t_hist.push(t);
+        self.dmax.clear();
+        for past in &self.t_hist {
+            let mut d = 0.0f64;
+            for a in 0..k {
+                d = d.max(t[a] - past[a]);
+            }
+            self.dmax.push(d);
+        }
+        for b in 0..self.b_margin.len() {
+            if self.b_clusters[b] & force == 0
+                && self.b_margin[b] > self.dmax[self.b_time[b] as usize]
+            {
+                continue;
+            }
+            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(self.n.len()));
+            let mut margin = f64::INFINITY;
+            let mut present = 0u8;
+            for g in s..e {
+                let old = self.asg[g] as usize;
+                if (force >> old) & 1 == 0 && self.key[g] > t[old] {
+                    margin = margin.min(self.key[g] - t[old]);
+                    present |= 1 << old;
+                    continue;
+                }
+                let (a, key) = self.full_eval(g, &cf, &t);
+                self.key[g] = key;
+                if a != old {
+                    self.asg[g] = a as u8;
+                    cl.m[old].sub(self.n[g] as u64, self.xi[g]);
+                    cl.m[a].add(self.n[g] as u64, self.xi[g]);
+                }
+                margin = margin.min(key - t[a]);
+                present |= 1 << a;
+            }
+            self.b_margin[b] = margin;
+            self.b_time[b] = now as u32;
+            self.b_clusters[b] = present;
+        }
+        self.prev = cl.c;
+        self.prev_k = k;
+    }
+}
+
+/// Reusable extractor holding scratch buffers and the L*u*v* cache.
 pub struct DcdExtractor {
     pub params: DcdParams,
+    morton: [u32; 256],
+    keys: Vec<u32>,
+    order_a: Vec<u32>,
+    order_b: Vec<u32>,
+    hist: Vec<u32>,
+    /// Point (distinct colour) index of each pixel, raster order.
+    gid: Vec<u32>,
+    px_mask: Vec<u8>,
+    pts: Points,
+    cache_tag: Vec<u32>,
+    cache_luv: Vec<[f32; 3]>,
+}
+
+impl Default for DcdExtractor {
+    fn default() -> Self {
+        Self::new(DcdParams::default())
+    }
+}
+
+/// Work counters of the last extraction (for tests and benches).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct DcdWork {
+    /// Distinct colours.
+    pub colors: usize,
+    /// Point-centroid distance evaluations of the clustering.
+    pub evals: usize,
 }
 
 impl DcdExtractor {
     pub fn new(params: DcdParams) -> Self {
-        Self { params }
+        Self {
+            params,
+            morton: std::array::from_fn(|v| spread3(v as u32)),
+            keys: Vec::new(),
+            order_a: Vec::new(),
+            order_b: Vec::new(),
+            hist: vec![0; 4096],
+            gid: Vec::new(),
+            px_mask: Vec::new(),
+            pts: Points::default(),
+            cache_tag: vec![u32::MAX; 1 << CACHE_BITS],
+            cache_luv: vec![[0.0; 3]; 1 << CACHE_BITS],
+        }
     }
-    pub fn extract(&mut self, _view: &RgbView) -> DominantColor {
-        DominantColor::default()
+
+    pub fn extract(&mut self, view: &RgbView) -> DominantColor {
+        let raw = self.extract_raw(view);
+        quantise(&raw)
+    }
+
+    /// The unquantised result (centroids, counts, variances) of the same extraction.
+    pub fn extract_raw(&mut self, view: &RgbView) -> DcdRaw {
+        let npx = view.len();
+        if npx == 0 {
+            return DcdRaw::empty();
+        }
+        self.group(view);
+        self.pts.evals = 0;
+        let cl = cluster(&mut self.pts, npx, self.params.max_colors);
+        let sc = if self.params.spatial_coherency {
+            self.spatial_coherency(view, &cl)
+        } else {
+            0
+        };
+        cl.raw(npx, sc)
+    }
+
+    /// Work counters of the last extraction.
+    pub fn work(&self) -> DcdWork {
+        DcdWork {
+            colors: self.pts.n.len(),
+            evals: self.pts.evals,
+        }
+    }
+
+    /// Drops the cached L*u*v* values (benches measure the cold cost with it).
+    pub fn clear_cache(&mut self) {
+        self.cache_tag.fill(u32::MAX);
+    }
+
+    #[inline]
+    fn luv_cached(&mut self, rgb: [u8; 3]) -> [f32; 3] {
+        let c = ((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32;
+        let slot = (c.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize;
+        if self.cache_tag[slot] == c {
+            return self.cache_luv[slot];
+        }
+        let luv = rgb_to_luv(rgb);
+        self.cache_tag[slot] = c;
+        self.cache_luv[slot] = luv;
+        luv
+    }
+
+    /// Groups identical colours: an LSD radix sort (2 x 12 bits) of the Morton codes.
+    fn group(&mut self, view: &RgbView) {
+        let n = view.len();
+        self.keys.clear();
+        for y in 0..view.height() {
+            let t = &self.morton;
+            self.keys.extend(
+                view.row(y)
+                    .chunks_exact(3)
+                    .map(|p| morton(p[0], p[1], p[2], t)),
+            );
+        }
+        self.order_a.resize(n, 0);
+        self.order_b.resize(n, 0);
+        self.gid.resize(n, 0);
+        counting_pass(&self.keys, 0, None, &mut self.order_a, &mut self.hist);
+        counting_pass(
+            &self.keys,
+            12,
+            Some(&self.order_a),
+            &mut self.order_b,
+            &mut self.hist,
+        );
+        self.pts.clear();
+        let mut last = u32::MAX;
+        let order = std::mem::take(&mut self.order_b);
+        for &i in &order {
+            let k = self.keys[i as usize];
+            if k != last {
+                last = k;
+                let luv = self.luv_cached(unmorton(k));
+                self.pts.push(luv.map(to_grid));
+            }
+            let g = self.pts.n.len() - 1;
+            self.pts.n[g] += 1;
+            self.gid[i as usize] = g as u32;
+        }
+        self.order_b = order;
+        self.pts.finish();
+    }
+
+    /// LG spatial coherency. A pixel counts for the first centroid (in order) it lies within
+    /// √255 of, exactly as the XM's per-centroid raster scans with the visited mask; its
+    /// neighbours count when they lie within √255 of that centroid.
+    fn spatial_coherency(&mut self, view: &RgbView, cl: &Clusters) -> u8 {
+        let allow = sc_allow();
+        let k = cl.k;
+        let cf: Vec<[f64; 3]> = (0..k).map(|j| as_f64(cl.c[j])).collect();
+        let pts = &mut self.pts;
+        let g_total = pts.n.len();
+        pts.mask.clear();
+        pts.mask.resize(g_total, 0);
+        for b in 0..pts.b_lo.len() {
+            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(g_total));
+            let (lo, hi) = (pts.b_lo[b], pts.b_hi[b]);
+            for (j, c) in cf.iter().enumerate() {
+                let bit = 1u8 << j;
+                let (mut near2, mut far2) = (0.0f64, 0.0f64);
+                for q in 0..3 {
+                    let dn = (lo[q] - c[q]).max(c[q] - hi[q]).max(0.0);
+                    let df = (c[q] - lo[q]).abs().max((hi[q] - c[q]).abs());
+                    near2 += dn * dn;
+                    far2 += df * df;
+                }
+                let near = (near2 * GRID2_INV).sqrt();
+                let far = (far2 * GRID2_INV).sqrt();
+                if near > allow * (1.0 + 1e-9) {
+                    continue;
+                }
+                if far * (1.0 + 1e-9) < allow {
+                    for m in &mut pts.mask[s..e] {
+                        *m |= bit;
+                    }
+                    continue;
+                }
+                for g in s..e {
+                    if within_allow(dist2(pts.x[g], *c)) {
+                        pts.mask[g] |= bit;
+                    }
+                }
+            }
+        }
+        let n = view.len();
+        self.px_mask.clear();
+        self.px_mask
+            .extend(self.gid[..n].iter().map(|&g| pts.mask[g as usize]));
+        let (pix, nbr) = neighbour_counts(&self.px_mask, view.width());
+        coherency_from_counts(&pix[..k], &nbr[..k], n)
     }
 }
 
+/// One stable counting pass on 12 bits of the keys.
+fn counting_pass(
+    keys: &[u32],
+    shift: u32,
+    input: Option<&[u32]>,
+    out: &mut [u32],
+    hist: &mut [u32],
+) {
+    hist.fill(0);
+    for &k in keys {
+        hist[((k >> shift) & 0xfff) as usize] += 1;
+    }
+    let mut acc = 0;
+    for h in hist.iter_mut() {
+        let c = *h;
+        *h = acc;
+        acc += c;
+    }
+    match input {
+        None => {
+            for (i, &k) in keys.iter().enumerate() {
+                let b = ((k >> shift) & 0xfff) as usize;
+                out[hist[b] as usize] = i as u32;
+                hist[b] += 1;
+            }
+        }
+        Some(order) => {
+            for &i in order {
+                let b = ((keys[i as usize] >> shift) & 0xfff) as usize;
+                out[hist[b] as usize] = i;
+                hist[b] += 1;
+            }
+        }
+    }
+}
+
+/// Per first-centroid pixel and neighbour counts over the pixel masks (raster order, 8
+/// neighbours bounds-checked on the linear index only, so rows wrap).
+fn neighbour_counts(mask: &[u8], width: usize) -> ([u64; DCNMAX], [u64; DCNMAX]) {
+    let n = mask.len();
+    let w = width as isize;
+    let offs = [-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1];
+    let mut pix = [0u64; DCNMAX];
+    let mut nbr = [0u64; DCNMAX];
+    let count_at = |p: usize, bit: u8| -> u64 {
+        let mut c = 0;
+        for &o in &offs {
+            let q = p as isize + o;
+            if q >= 0 && (q as usize) < n && mask[q as usize] & bit != 0 {
+                c += 1;
+            }
+        }
+        c
+    };
+    // Interior pixels have all 8 linear neighbours in range.
+    let lo = (width + 1).min(n);
+    let hi = n.saturating_sub(width + 1).max(lo);
+    for p in (0..lo).chain(hi..n) {
+        let m = mask[p];
+        if m != 0 {
+            let j = m.trailing_zeros() as usize;
+            pix[j] += 1;
+            nbr[j] += count_at(p, 1 << j);
+        }
+    }
+    let wu = width;
+    for p in lo..hi {
+        let m = mask[p];
+        if m == 0 {
+            continue;
+        }
+        let bit = m & m.wrapping_neg();
+        let j = bit.trailing_zeros() as usize;
+        let c = ((mask[p - wu - 1] & bit != 0) as u64)
+            + ((mask[p - wu] & bit != 0) as u64)
+            + ((mask[p - wu + 1] & bit != 0) as u64)
+            + ((mask[p - 1] & bit != 0) as u64)
+            + ((mask[p + 1] & bit != 0) as u64)
+            + ((mask[p + wu - 1] & bit != 0) as u64)
+            + ((mask[p + wu] & bit != 0) as u64)
+            + ((mask[p + wu + 1] & bit != 0) as u64);
+        pix[j] += 1;
+        nbr[j] += c;
+    }
+    (pix, nbr)
+}
+
+/// Extracts the DCD of a view with a fresh extractor (use [`DcdExtractor`] in loops).
 pub fn extract(view: &RgbView, params: &DcdParams) -> DominantColor {
     DcdExtractor::new(*params).extract(view)
 }
 
-/// XM matching value scaled by 1e9.
-pub fn distance(_a: &DominantColor, _b: &DominantColor, _opts: DcdMatch) -> f64 {
-    0.0
+// ---------------------------------------------------------------------------------------------
+// Matching
+
+/// Dequantised descriptor: normalised f32 percentages and f32 L*u*v* of the bin corners.
+fn dequantise(d: &DominantColor) -> (Vec<f32>, Vec<[f32; 3]>) {
+    let mut per: Vec<f32> = Vec::with_capacity(d.colors.len());
+    let mut luv = Vec::with_capacity(d.colors.len());
+    let mut total = 0.0f64;
+    for c in &d.colors {
+        // icnts = index·256/32: the bin corner.
+        luv.push(rgb_to_luv(
+            c.color.map(|v| ((v as u32 * 256 / 32).min(255)) as u8),
+        ));
+        let p = ((c.percentage as f32 as f64 + 0.5) / 31.9999) as f32;
+        total += p as f64;
+        per.push(p);
+    }
+    if total > 0.0 {
+        for p in per.iter_mut() {
+            *p = (*p as f64 / total) as f32;
+        }
+    }
+    (per, luv)
+}
+
+/// `GetDistanceVariance`: ∫(f - g)² of the two Gaussian mixtures, expanded as ff + gg - 2fg.
+fn distance_variance(
+    per1: &[f32],
+    col1: &[[f32; 3]],
+    var1: &[[f32; 3]],
+    per2: &[f32],
+    col2: &[[f32; 3]],
+    var2: &[[f32; 3]],
+) -> f64 {
+    let twopi = 2.0 * std::f64::consts::PI;
+    let term = |pa: f32, ca: [f32; 3], va: [f32; 3], pb: f32, cb: [f32; 3], vb: [f32; 3]| {
+        let d0 = (ca[0] - cb[0]) as f64;
+        let d1 = (ca[1] - cb[1]) as f64;
+        let d2 = (ca[2] - cb[2]) as f64;
+        let v0 = (va[0] + vb[0]) as f64;
+        let v1 = (va[1] + vb[1]) as f64;
+        let v2 = (va[2] + vb[2]) as f64;
+        let arg1 = (d0 * d0 / v0 + d1 * d1 / v1 + d2 * d2 / v2) / 2.0;
+        let arg2 = twopi * (twopi * v0 * v1 * v2).sqrt();
+        (pa * pb) as f64 * (-arg1).exp() / arg2
+    };
+    let mut val = 0.0f64;
+    for i in 0..per1.len() {
+        for j in 0..per1.len() {
+            val += term(per1[i], col1[i], var1[i], per1[j], col1[j], var1[j]);
+        }
+    }
+    for i in 0..per2.len() {
+        for j in 0..per2.len() {
+            val += term(per2[i], col2[i], var2[i], per2[j], col2[j], var2[j]);
+        }
+    }
+    for i in 0..per1.len() {
+        for j in 0..per2.len() {
+            val -= 2.0 * term(per1[i], col1[i], var1[i], per2[j], col2[j], var2[j]);
+        }
+    }
+    val
+}
+
+/// XM `DominantColorSearch::GetDistance` scaled by 1e9 (XM-2015; libmpeg7 scales by 1e8).
+///
+/// Without variance: `sqrt|Σp² + Σq² - Σ_{d<Td} 2(1 - d/dmax)pq|`, Td = √255, dmax = 1.2·Td.
+/// With variance: the Gaussian-mixture integral (not square-rooted), clamped at 0. With
+/// `spatial_coherency` and both SC non-zero: `0.3·D·|Δsc|/31 + 0.7·D` without variance,
+/// `0.6·D·|Δsc|/31 + 0.4·D` with variance (XM-2015's form; libmpeg7 always uses 0.3/0.7).
+pub fn distance(a: &DominantColor, b: &DominantColor, opts: DcdMatch) -> f64 {
+    let (per1, col1) = dequantise(a);
+    let (per2, col2) = dequantise(b);
+    let mut dist = if opts.variance {
+        let rec = |d: &DominantColor| -> Vec<[f32; 3]> {
+            d.colors
+                .iter()
+                .map(|c| c.variance.map(|v| if v > 0 { VAR_RECH } else { VAR_RECL }))
+                .collect()
+        };
+        let v = distance_variance(&per1, &col1, &rec(a), &per2, &col2, &rec(b));
+        // Documented deviation: identical inputs can round slightly below 0.
+        v.max(0.0)
+    } else {
+        let td = TD2.sqrt();
+        let dmax = 1.2 * td;
+        let mut dist = 0.0f64;
+        for p in &per1 {
+            dist += (p * p) as f64;
+        }
+        for q in &per2 {
+            dist += (q * q) as f64;
+        }
+        for i in 0..per1.len() {
+            for j in 0..per2.len() {
+                let (c1, c2) = (col1[i], col2[j]);
+                let s = (c1[0] - c2[0]) * (c1[0] - c2[0])
+                    + (c1[1] - c2[1]) * (c1[1] - c2[1])
+                    + (c1[2] - c2[2]) * (c1[2] - c2[2]);
+                let d = (s as f64).sqrt();
+                if d < td {
+                    dist -= 2.0 * (1.0 - d / dmax) * per1[i] as f64 * per2[j] as f64;
+                }
+            }
+        }
+        dist.abs().sqrt()
+    };
+    let (sc1, sc2) = (a.spatial_coherency, b.spatial_coherency);
+    if opts.spatial_coherency && sc1 != 0 && sc2 != 0 {
+        let fsc1 = (sc1 as f32 as f64 / 31.0) as f32;
+        let fsc2 = (sc2 as f32 as f64 / 31.0) as f32;
+        let dsc = (fsc1 - fsc2).abs() as f64;
+        dist = if opts.variance {
+            0.6 * dist * dsc + 0.4 * dist
+        } else {
+            0.3 * dist * dsc + 0.7 * dist
+        };
+    }
+    1_000_000_000.0 * dist
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::{Region, RgbImage};
+    use proptest::prelude::*;
+
+    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpeg7-golden/");
+    const IMAGES: [&str; 5] = [
+        "corridor_320x240",
+        "flat_green_320x240",
+        "pinknoise_320x240",
+        "texture_320x240",
+        "two_colors_320x240",
+    ];
+
+    // -----------------------------------------------------------------------------------------
+    // Naive reference: the spec literally, one pixel at a time, raster order.
+
+    /// Per-pixel assignment with moments summed pixel by pixel.
+    struct NaivePixels {
+        x: Vec<[i64; 3]>,
+        asg: Vec<usize>,
+    }
+
+    impl NaivePixels {
+        fn assign_all(&mut self, cl: &mut Clusters) {
+            for m in cl.m.iter_mut() {
+                *m = Moments::default();
+            }
+            for (i, p) in self.x.iter().enumerate() {
+                let pf = as_f64(*p);
+                let mut jmin = 0;
+                let mut distmin = dist2(pf, as_f64(cl.c[0]));
+                for j in 1..cl.k {
+                    let d = dist2(pf, as_f64(cl.c[j]));
+                    if d < distmin {
+                        jmin = j;
+                        distmin = d;
+                    }
+                }
+                self.asg[i] = jmin;
+                cl.m[jmin].add(1, *p);
+            }
+        }
+    }
+
+    /// The whole extraction, literally: every step recomputed from the pixels.
+    fn naive_raw(view: &RgbView, params: &DcdParams) -> DcdRaw {
+        let npx = view.len();
+        if npx == 0 {
+            return DcdRaw::empty();
+        }
+        let x: Vec<[i64; 3]> = view.pixels().map(|p| rgb_to_luv(p).map(to_grid)).collect();
+        let mut px = NaivePixels {
+            asg: vec![0; npx],
+            x: x.clone(),
+        };
+        let cl = naive_cluster(&mut px, npx, params.max_colors);
+        // Moments of the final assignment recomputed literally from the pixels.
+        for j in 0..cl.k {
+            let mut m = Moments::default();
+            for (i, p) in x.iter().enumerate() {
+                if px.asg[i] == j {
+                    m.add(1, *p);
+                }
+            }
+            assert_eq!(m, cl.m[j]);
+        }
+        let sc = if params.spatial_coherency {
+            naive_sc(&x, view.width(), &cl)
+        } else {
+            0
+        };
+        cl.raw(npx, sc)
+    }
+
+    /// The main loop written out again (not shared with the fast path), per mpeg7.md 2.2.
+    fn naive_cluster(px: &mut NaivePixels, npx: usize, max_colors: usize) -> Clusters {
+        let mut cl = Clusters::new();
+        px.assign_all(&mut cl);
+        let max_k = max_colors.clamp(1, DCNMAX);
+        let mut distold = f32::MAX as f64 * GRID * GRID;
+        let mut eps = 1.0f64;
+        let mut i = 0;
+        // Exact per-pixel distortion of the current assignment.
+        let distortion = |px: &NaivePixels, cl: &Clusters| -> f64 {
+            let mut t: i128 = 0;
+            for (p, &a) in px.x.iter().zip(&px.asg) {
+                for k in 0..3 {
+                    let d = (p[k] - cl.c[a][k]) as i128;
+                    t += d * d;
+                }
+            }
+            t as f64
+        };
+        while eps > EPSGLOB {
+            if !cl.centroids() {
+                px.assign_all(&mut cl);
+                break;
+            }
+            px.assign_all(&mut cl);
+            let distnew = distortion(px, &cl) / npx as f64;
+            assert_eq!(distnew, cl.distortion() / npx as f64);
+            eps = if distold > 0.0 {
+                (distold - distnew) / distold
+            } else {
+                0.0
+            };
+            distold = distnew;
+            if distnew == 0.0 {
+                break;
+            }
+            if (i == 0 || (eps < EPSSPLT && cl.k < max_k)) && cl.k < DCNMAX {
+                cl.split();
+                px.assign_all(&mut cl);
+                eps = 1.0;
+            }
+            i += 1;
+        }
+        cl.agglom();
+        px.assign_all(&mut cl);
+        if !cl.centroids() {
+            px.assign_all(&mut cl);
+        } else {
+            px.assign_all(&mut cl);
+        }
+        cl
+    }
+
+    /// `GetSpatialCoherency` / `GetCoherencyWithColorAllow`, literally.
+    fn naive_sc(x: &[[i64; 3]], width: usize, cl: &Clusters) -> u8 {
+        let n = x.len();
+        let mut visited = vec![false; n];
+        let mut pix = vec![0u64; cl.k];
+        let mut nbr = vec![0u64; cl.k];
+        let within = |p: [i64; 3], c: [i64; 3]| within_allow(dist2(as_f64(p), as_f64(c)));
+        for j in 0..cl.k {
+            let c = cl.c[j];
+            for idx in 0..n {
+                let (i, jj) = ((idx % width) as isize, (idx / width) as isize);
+                if within(x[idx], c) && !visited[idx] {
+                    visited[idx] = true;
+                    pix[j] += 1;
+                    for yy in jj - 1..=jj + 1 {
+                        for xx in i - 1..=i + 1 {
+                            if !(xx == i && yy == jj) {
+                                let q = yy * width as isize + xx;
+                                if q >= 0 && (q as usize) < n && within(x[q as usize], c) {
+                                    nbr[j] += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        coherency_from_counts(&pix, &nbr, n)
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Golden data
+
+    fn golden(name: &str) -> (RgbImage, serde_json::Value) {
+        let img = RgbImage::open(std::path::Path::new(&format!("{GOLDEN}{name}.png")))
+            .expect("golden png");
+        let json = serde_json::from_str(
+            &std::fs::read_to_string(format!("{GOLDEN}{name}.json")).expect("golden json"),
+        )
+        .expect("golden json parses");
+        (img, json)
+    }
+
+    fn from_json(v: &serde_json::Value) -> DominantColor {
+        let u8s = |a: &serde_json::Value| -> [u8; 3] {
+            let a = a.as_array().expect("array");
+            [0, 1, 2].map(|i| a[i].as_u64().expect("int") as u8)
+        };
+        DominantColor {
+            colors: v["colors"]
+                .as_array()
+                .expect("colors")
+                .iter()
+                .map(|c| DominantColorEntry {
+                    percentage: c["p"].as_u64().expect("p") as u8,
+                    color: u8s(&c["c"]),
+                    variance: u8s(&c["v"]),
+                })
+                .collect(),
+            spatial_coherency: v["spatial_coherency"].as_u64().expect("sc") as u8,
+        }
+    }
+
+    #[test]
+    fn golden_descriptors_match_exactly() {
+        let mut ex = DcdExtractor::new(DcdParams::default());
+        let mut bad = vec![];
+        for name in IMAGES {
+            let (img, json) = golden(name);
+            for (ri, reg) in Region::ALL.iter().enumerate() {
+                let v = img.crop(reg.rect(img.width(), img.height()));
+                let got = ex.extract(&v);
+                let want = from_json(&json["regions"][ri]["dcd"]);
+                assert_eq!(
+                    json["regions"][ri]["dcd"]["n"].as_u64(),
+                    Some(want.colors.len() as u64)
+                );
+                if got != want {
+                    bad.push(format!("{name} {reg}:\n got  {got:?}\n want {want:?}"));
+                }
+            }
+        }
+        assert!(bad.is_empty(), "{}", bad.join("\n"));
+    }
+
+    #[test]
+    fn golden_raw_rgb_matches_where_colour_survives() {
+        // dcd_raw (informational) lists the unquantised RGB of every colour with percent >= 1
+        // of 100; our colours with percentage >= 1 of 32 are a subset in the same order.
+        let mut ex = DcdExtractor::new(DcdParams::default());
+        for name in IMAGES {
+            let (img, json) = golden(name);
+            for (ri, reg) in Region::ALL.iter().enumerate() {
+                let raw = ex.extract_raw(&img.crop(reg.rect(img.width(), img.height())));
+                let want: Vec<[u8; 3]> = json["regions"][ri]["dcd_raw"]["colors"]
+                    .as_array()
+                    .expect("raw colors")
+                    .iter()
+                    .map(|c| {
+                        let a = c["rgb"].as_array().expect("rgb");
+                        [0, 1, 2].map(|i| a[i].as_u64().expect("int") as u8)
+                    })
+                    .collect();
+                let got: Vec<[u8; 3]> = raw
+                    .rgb
+                    .iter()
+                    .zip(&raw.counts)
+                    .filter(|(_, &c)| c * 100 >= raw.counts.iter().sum::<u64>())
+                    .map(|(rgb, _)| *rgb)
+                    .collect();
+                assert_eq!(got, want, "{name} {reg}");
+            }
+        }
+    }
+
+    #[test]
+    fn golden_distances_match() {
+        let mut ex = DcdExtractor::new(DcdParams::default());
+        let mut descs = std::collections::HashMap::new();
+        for name in IMAGES {
+            let (img, json) = golden(name);
+            for (ri, reg) in Region::ALL.iter().enumerate() {
+                let d = ex.extract(&img.crop(reg.rect(img.width(), img.height())));
+                assert_eq!(d, from_json(&json["regions"][ri]["dcd"]));
+                descs.insert(format!("{name}/{reg}"), d);
+            }
+        }
+        let csv = std::fs::read_to_string(format!("{GOLDEN}distances.csv")).expect("csv");
+        let mut lines = csv.lines();
+        let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+        let col = |n: &str| header.iter().position(|h| *h == n).expect("column");
+        let (cd, cv, cs) = (col("dcd"), col("dcd_variance"), col("dcd_sc"));
+        let mut checked = 0;
+        for line in lines {
+            let f: Vec<&str> = line.split(',').collect();
+            let a = &descs[&format!("{}/{}", f[0], f[1])];
+            let b = &descs[&format!("{}/{}", f[2], f[3])];
+            for (c, opts) in [
+                (cd, DcdMatch::default()),
+                (
+                    cv,
+                    DcdMatch {
+                        variance: true,
+                        spatial_coherency: false,
+                    },
+                ),
+                (
+                    cs,
+                    DcdMatch {
+                        variance: false,
+                        spatial_coherency: true,
+                    },
+                ),
+            ] {
+                let want: f64 = f[c].parse().expect("number");
+                let got = distance(a, b, opts);
+                if want == 0.0 {
+                    assert!(got.abs() <= 1e-9, "{line} col {c}: got {got}");
+                } else {
+                    assert!(
+                        ((got - want) / want).abs() <= 1e-6,
+                        "{line} col {c}: got {got} want {want}"
+                    );
+                }
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 35 * 3);
+    }
+
+    #[test]
+    fn fast_equals_naive_on_golden_regions() {
+        let mut ex = DcdExtractor::new(DcdParams::default());
+        for name in IMAGES {
+            let (img, _) = golden(name);
+            for reg in [Region::Center, Region::Top] {
+                let v = img.crop(reg.rect(img.width(), img.height()));
+                assert_eq!(
+                    ex.extract_raw(&v),
+                    naive_raw(&v, &ex.params),
+                    "{name} {reg}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn variance_with_sc_uses_the_xm2015_form() {
+        let (img, _) = golden("corridor_320x240");
+        let mut ex = DcdExtractor::new(DcdParams::default());
+        let a = ex.extract(&img.crop(Region::Left.rect(320, 240)));
+        let b = ex.extract(&img.crop(Region::Right.rect(320, 240)));
+        let v = distance(
+            &a,
+            &b,
+            DcdMatch {
+                variance: true,
+                spatial_coherency: false,
+            },
+        );
+        let vs = distance(
+            &a,
+            &b,
+            DcdMatch {
+                variance: true,
+                spatial_coherency: true,
+            },
+        );
+        let dsc = ((a.spatial_coherency as f32 / 31.0) - (b.spatial_coherency as f32 / 31.0)).abs()
+            as f64;
+        assert!((vs - (0.6 * v * dsc + 0.4 * v)).abs() <= 1e-9 * v);
+    }
+
+    #[test]
+    fn tiny_views_and_empty_views() {
+        let img = RgbImage::from_fn(40, 36, |x, y| [(x * 7) as u8, (y * 5) as u8, 90]).unwrap();
+        let mut ex = DcdExtractor::default();
+        for (w, h) in [(1, 1), (1, 7), (7, 1), (2, 2), (8, 8)] {
+            let v = img.crop(crate::vision::Rect::new(3, 2, w, h));
+            let d = ex.extract(&v);
+            assert!(!d.colors.is_empty());
+            assert_eq!(ex.extract_raw(&v), naive_raw(&v, &ex.params));
+        }
+        let empty = img.crop(crate::vision::Rect::new(100, 100, 4, 4));
+        assert_eq!(ex.extract(&empty), DominantColor::default());
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Property tests
+
+    /// Random images: flat, few-colour, noisy (colour or grey), smooth with noise.
+    fn image_strategy(max_side: usize) -> impl Strategy<Value = (RgbImage, usize, usize)> {
+        (
+            8usize..=max_side,
+            8usize..=max_side,
+            0u8..5,
+            any::<u64>(),
+            1u32..40,
+        )
+            .prop_map(|(w, h, kind, seed, amp)| {
+                let mut s = seed | 1;
+                let mut rnd = move || {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    s
+                };
+                let palette: Vec<[u8; 3]> = (0..4)
+                    .map(|_| [rnd() as u8, rnd() as u8, rnd() as u8])
+                    .collect();
+                let data: Vec<u8> = (0..w * h)
+                    .flat_map(|i| {
+                        let (x, y) = (i % w, i / w);
+                        let r = rnd();
+                        let px = match kind {
+                            0 => palette[0],
+                            1 => palette[(r % 3) as usize],
+                            2 => [r as u8, (r >> 8) as u8, (r >> 16) as u8],
+                            3 => [r as u8; 3],
+                            _ => {
+                                let base = palette[(x * 3 / w + 2 * (y * 2 / h)) % 4];
+                                let n = |v: u8, k: u64| {
+                                    (v as i32 + ((k % (2 * amp as u64 + 1)) as i32 - amp as i32))
+                                        .clamp(0, 255) as u8
+                                };
+                                [n(base[0], r), n(base[1], r >> 16), n(base[2], r >> 32)]
+                            }
+                        };
+                        px
+                    })
+                    .collect();
+                // RgbImage refuses frames under 32x32; build a padded one and crop in tests.
+                let (pw, ph) = (w.max(32), h.max(32));
+                let mut padded = vec![0u8; pw * ph * 3];
+                for y in 0..h {
+                    padded[y * pw * 3..y * pw * 3 + w * 3]
+                        .copy_from_slice(&data[y * w * 3..(y + 1) * w * 3]);
+                }
+                (RgbImage::new(pw, ph, padded).expect("valid image"), w, h)
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 40, ..ProptestConfig::default() })]
+
+        #[test]
+        fn fast_path_equals_naive((img, w, h) in image_strategy(96), x0 in 0usize..4, y0 in 0usize..4) {
+            let v = img.crop(crate::vision::Rect::new(x0.min(w - 1), y0.min(h - 1), w - x0.min(w - 1), h - y0.min(h - 1)));
+            let mut ex = DcdExtractor::new(DcdParams::default());
+            let fast = ex.extract_raw(&v);
+            prop_assert_eq!(&fast, &naive_raw(&v, &ex.params));
+            // A second call (warm cache, reused buffers) gives the same bits.
+            prop_assert_eq!(&ex.extract_raw(&v), &fast);
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 12, ..ProptestConfig::default() })]
+
+        #[test]
+        fn outputs_in_range_and_distances_sane(
+            (a, aw, ah) in image_strategy(640),
+            (b, bw, bh) in image_strategy(200),
+            maxc in 1usize..=8,
+        ) {
+            let mut ex = DcdExtractor::new(DcdParams { max_colors: maxc, spatial_coherency: true });
+            let va = a.crop(crate::vision::Rect::new(0, 0, aw, ah));
+            let vb = b.crop(crate::vision::Rect::new(0, 0, bw, bh));
+            let da = ex.extract(&va);
+            let db = ex.extract(&vb);
+            let ra = ex.extract_raw(&va);
+            for d in [&da, &db] {
+                prop_assert!(!d.colors.is_empty() && d.colors.len() <= 8);
+                prop_assert!(d.colors.len() <= maxc.max(2));
+                prop_assert!((1..=31).contains(&d.spatial_coherency));
+                for c in &d.colors {
+                    prop_assert!((1..=31).contains(&c.percentage));
+                    prop_assert!(c.color.iter().all(|&v| v < 32));
+                    prop_assert!(c.variance.iter().all(|&v| v <= 1));
+                }
+            }
+            prop_assert!(ra.luv.iter().flatten().all(|v| v.is_finite()));
+            prop_assert!(ra.variances.iter().flatten().all(|v| v.is_finite() && *v >= 0.0));
+            prop_assert_eq!(ra.counts.iter().sum::<u64>(), va.len() as u64);
+            for variance in [false, true] {
+                for sc in [false, true] {
+                    let o = DcdMatch { variance, spatial_coherency: sc };
+                    let dab = distance(&da, &db, o);
+                    prop_assert!(dab.is_finite() && dab >= 0.0);
+                    let daa = distance(&da, &da, o);
+                    prop_assert!(daa.is_finite() && daa >= 0.0);
+                    if variance {
+                        prop_assert!(daa <= 1e-9 * distance(&da, &DominantColor::default(), o) + 1e-3);
+                    } else if pairwise_far(&da) {
+                        // The XM squares the f32 percentages in f32: |D²| <= 2·Σp²·2^-24 <=
+                        // 2^-23, so D(x, x) <= 3.5e-4 before the 1e9 scale.
+                        prop_assert!(daa <= 3.5e5, "self distance {}", daa);
+                    }
+                }
+            }
+        }
+    }
+
+    /// True when no two dequantised colours lie within √255 (then the XM self-distance is 0).
+    fn pairwise_far(d: &DominantColor) -> bool {
+        let (_, col) = dequantise(d);
+        for i in 0..col.len() {
+            for j in 0..i {
+                let s: f32 = (0..3).map(|k| (col[i][k] - col[j][k]).powi(2)).sum();
+                if (s as f64).sqrt() < TD2.sqrt() {
+                    return false;
+                }
+            }
+        }
+        true
+    }
 }
