@@ -145,13 +145,10 @@ const GRID: f64 = 4_294_967_296.0;
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
 /// Colours per block of the fast path.
 const BLOCK: usize = 64;
-/// Relative and absolute (grid units) safety margins of the bounds; the floating-point
-/// error of every bound is below 1e-15 relative plus 2^-6 grid units.
+/// Relative and absolute (grid units) safety margins of the distance bounds; the f64
+/// distances carry a relative error below 1e-15.
 const REL_MARGIN: f64 = 1e-12;
 const ABS_MARGIN: f64 = 1.0;
-/// Lower bound stand-in when there is a single cluster (larger than any distance, small
-/// enough that sums with it stay exact to well under a grid unit... it is never summed).
-const FAR: f64 = 1e30;
 /// Direct-mapped L*u*v* cache size (entries).
 const CACHE_BITS: u32 = 16;
 
@@ -217,22 +214,24 @@ struct Moments {
 }
 
 impl Moments {
+    /// Adds `m` copies of `x`; `m·x` fits i64 (m < 2^22 pixels, |x| < 2^41), so each
+    /// product is a single widening multiply.
     #[inline]
     fn add(&mut self, m: u64, x: [i64; 3]) {
         self.n += m;
         for k in 0..3 {
-            let mx = m as i128 * x[k] as i128;
-            self.s1[k] += mx;
-            self.s2[k] += mx * x[k] as i128;
+            let mx = m as i64 * x[k];
+            self.s1[k] += mx as i128;
+            self.s2[k] += mx as i128 * x[k] as i128;
         }
     }
     #[inline]
     fn sub(&mut self, m: u64, x: [i64; 3]) {
         self.n -= m;
         for k in 0..3 {
-            let mx = m as i128 * x[k] as i128;
-            self.s1[k] -= mx;
-            self.s2[k] -= mx * x[k] as i128;
+            let mx = m as i64 * x[k];
+            self.s1[k] -= mx as i128;
+            self.s2[k] -= mx as i128 * x[k] as i128;
         }
     }
     /// Exact Σ (x_k - c_k)² per component, grid² units.
@@ -342,8 +341,10 @@ impl Clusters {
 
     /// XM `agglom`: merge the closest pair (strict `<`, lowest pair first) while its squared
     /// distance is <= 255, into the weight-weighted mean.
-    fn agglom(&mut self) {
+    /// Returns whether any pair was merged.
+    fn agglom(&mut self) -> bool {
         let thr = (DSTMIN * GRID * GRID) as i128;
+        let mut merged = false;
         loop {
             let mut distmin = i128::MAX;
             let (mut ja_min, mut jb_min) = (0, 0);
@@ -364,6 +365,7 @@ impl Clusters {
             if distmin > thr {
                 break;
             }
+            merged = true;
             let (w1, w2) = (self.w[ja_min] as i128, self.w[jb_min] as i128);
             // Weights are counts of non-empty clusters, so w1 + w2 > 0.
             let wt = (w1 + w2).max(1);
@@ -381,6 +383,7 @@ impl Clusters {
                 break;
             }
         }
+        merged
     }
 
     /// Variances of the final assignment, divided by the final centroid-pass weights.
@@ -453,8 +456,12 @@ fn cluster<A: Assigner>(a: &mut A, npx: usize, max_colors: usize) -> Clusters {
         }
         i += 1;
     }
-    cl.agglom();
-    a.fresh(&mut cl);
+    if cl.agglom() {
+        a.fresh(&mut cl);
+    } else {
+        // Nothing merged: the centroids (and so the assignment) are unchanged.
+        a.assign(&mut cl, None);
+    }
     if cl.centroids() {
         a.assign(&mut cl, None);
     } else {
@@ -543,7 +550,46 @@ fn unmorton(m: u32) -> [u8; 3] {
     ]
 }
 
+/// Lanes of the per-colour key vector: one per possible cluster.
+type Keys = [f32; DCNMAX];
+
+/// Extra amount (L*u*v* units) subtracted at every key update: it covers the f32 rounding of
+/// the update (keys and drifts stay below 512, so half an ulp is below 3.1e-5).
+const KEY_SAFETY: f32 = 1e-4;
+
+/// `x` as an f32 that is not above it: rounding to nearest moves by at most |x|·2^-24 (or
+/// 2^-150 near zero), less than what is subtracted first. Branch-free so that loops over the
+/// eight lanes vectorise.
+#[inline]
+fn f32_down(x: f64) -> f32 {
+    (x - x.abs() * (1.0 / 4_194_304.0) - 1e-30) as f32
+}
+
+/// `x` as an f32 that is not below it.
+#[inline]
+fn f32_up(x: f64) -> f32 {
+    (x + x.abs() * (1.0 / 4_194_304.0) + 1e-30) as f32
+}
+
+#[inline]
+fn min_f32(a: f32, b: f32) -> f32 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
 /// Distinct colours of the region (Morton order), their blocks and the bound state.
+///
+/// Bounds (Elkan-style, one per centroid): after an exact evaluation a colour stores, for
+/// every other centroid j, `key_j = lb_j - ub` in L*u*v* units (rounded down to f32), where
+/// `ub` bounds its distance to its own centroid from above and `lb_j` its distance to j from
+/// below. Centroid j drifting by δ_j lowers `key_j` by at most δ_a + δ_j (triangle
+/// inequality), so the colour's nearest centroid provably stays `a`, strictly and by more than
+/// the f64 rounding of the distances, while every `key_j > 0`. Keys are rebased lazily: each
+/// block of colours remembers the pass it was last updated and the per-lane minimum of its
+/// keys, and the cumulative drift of every centroid is kept per pass.
 #[derive(Default)]
 struct Points {
     /// Grid coordinates as f64 (exact integers) and as integers.
@@ -553,23 +599,20 @@ struct Points {
     n: Vec<u32>,
     /// Current cluster.
     asg: Vec<u8>,
-    /// Wake-up key: the point keeps its cluster while `key > t[asg]`.
-    key: Vec<f64>,
+    keys: Vec<Keys>,
     /// Spatial-coherency colour mask.
     mask: Vec<u8>,
-    // blocks of BLOCK consecutive points
-    b_margin: Vec<f64>,
+    // blocks of BLOCK consecutive colours
+    b_margin: Vec<Keys>,
     b_time: Vec<u32>,
     b_clusters: Vec<u8>,
     b_lo: Vec<[f64; 3]>,
     b_hi: Vec<[f64; 3]>,
-    // bounds
-    t: [f64; DCNMAX],
-    t_hist: Vec<[f64; DCNMAX]>,
-    dmax: Vec<f64>,
+    /// Cumulative drift (L*u*v*, rounded up) of each centroid, per assignment pass.
+    d_hist: Vec<[f64; DCNMAX]>,
     prev: [[i64; 3]; DCNMAX],
     prev_k: usize,
-    /// Work counters (tests and benches).
+    /// Work counter: point-centroid distance evaluations.
     evals: usize,
 }
 
@@ -586,16 +629,16 @@ impl Points {
         self.n.push(0);
     }
 
-    /// Allocates the per-point state and computes the block boxes.
+    /// Allocates the per-colour state and computes the block boxes.
     fn finish(&mut self) {
         let g = self.n.len();
         self.asg.clear();
         self.asg.resize(g, 0);
-        self.key.clear();
-        self.key.resize(g, 0.0);
+        self.keys.clear();
+        self.keys.resize(g, [f32::INFINITY; DCNMAX]);
         let nb = g.div_ceil(BLOCK);
         self.b_margin.clear();
-        self.b_margin.resize(nb, 0.0);
+        self.b_margin.resize(nb, [f32::INFINITY; DCNMAX]);
         self.b_time.clear();
         self.b_time.resize(nb, 0);
         self.b_clusters.clear();
@@ -617,54 +660,58 @@ impl Points {
         }
     }
 
-    /// Exact nearest centroid (strict `<`, lowest index on ties) and the wake-up key.
     #[inline]
-    fn full_eval(&mut self, g: usize, cf: &[[f64; 3]], t: &[f64; DCNMAX]) -> (usize, f64) {
+    fn block_range(&self, b: usize) -> std::ops::Range<usize> {
+        b * BLOCK..((b + 1) * BLOCK).min(self.n.len())
+    }
+
+    /// Exact nearest centroid (strict `<`, lowest index on ties) and fresh keys.
+    #[inline]
+    fn full_eval(&mut self, g: usize, cf: &[[f64; 3]; DCNMAX], k: usize) -> usize {
         let p = self.x[g];
-        let mut best = dist2(p, cf[0]);
-        let mut second = f64::INFINITY;
+        // Unused lanes sit at distance 2^100 (cf is padded), so they never win and their
+        // keys are huge.
+        let mut d = [0.0f64; DCNMAX];
+        for j in 0..DCNMAX {
+            d[j] = dist2(p, cf[j]);
+        }
         let mut a = 0;
-        for (j, c) in cf.iter().enumerate().skip(1) {
-            let d = dist2(p, *c);
-            if d < best {
-                second = best;
-                best = d;
+        for j in 1..k {
+            if d[j] < d[a] {
                 a = j;
-            } else if d < second {
-                second = d;
             }
         }
-        self.evals += cf.len();
-        let ub = best.sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN;
-        let slack = if cf.len() > 1 {
-            second.sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN - ub
-        } else {
-            FAR
-        };
-        (a, slack + t[a])
+        self.evals += k;
+        let ub = d[a].sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN;
+        let mut keys = [0.0f32; DCNMAX];
+        for j in 0..DCNMAX {
+            let lb = d[j].sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN;
+            keys[j] = f32_down((lb - ub) * (1.0 / GRID));
+        }
+        keys[a] = f32::INFINITY;
+        self.keys[g] = keys;
+        a
     }
 }
 
 impl Assigner for Points {
     fn fresh(&mut self, cl: &mut Clusters) {
-        let cf: Vec<[f64; 3]> = (0..cl.k).map(|j| as_f64(cl.c[j])).collect();
+        let cf = padded_centroids(cl);
         for m in cl.m.iter_mut() {
             *m = Moments::default();
         }
-        self.t = [0.0; DCNMAX];
-        self.t_hist.clear();
-        self.t_hist.push(self.t);
-        let t = self.t;
+        self.d_hist.clear();
+        self.d_hist.push([0.0; DCNMAX]);
         for b in 0..self.b_margin.len() {
-            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(self.n.len()));
-            let mut margin = f64::INFINITY;
+            let mut margin = [f32::INFINITY; DCNMAX];
             let mut present = 0u8;
-            for g in s..e {
-                let (a, key) = self.full_eval(g, &cf, &t);
+            for g in self.block_range(b) {
+                let a = self.full_eval(g, &cf, cl.k);
                 self.asg[g] = a as u8;
-                self.key[g] = key;
                 cl.m[a].add(self.n[g] as u64, self.xi[g]);
-                margin = margin.min(key - t[a]);
+                for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
+                    *m = min_f32(*m, *key);
+                }
                 present |= 1 << a;
             }
             self.b_margin[b] = margin;
@@ -677,75 +724,89 @@ impl Assigner for Points {
 
     fn assign(&mut self, cl: &mut Clusters, split_parent: Option<usize>) {
         let k = cl.k;
-        let cf: Vec<[f64; 3]> = (0..k).map(|j| as_f64(cl.c[j])).collect();
-        // Drift of each centroid since the last assignment (rounded up). A new centroid is
-        // measured from its parent's previous position, which bounds its distance from below
-        // for every point that was not in the parent.
+        let cf = padded_centroids(cl);
+        // Drift of each centroid since the last assignment, rounded up, L*u*v* units.
         let drift = |a: [i64; 3], b: [i64; 3]| {
-            dist2(as_f64(a), as_f64(b)).sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN
+            (dist2(as_f64(a), as_f64(b)).sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN) / GRID
         };
-        let mut ubd = [0.0f64; DCNMAX];
-        let mut lbd = [0.0f64; DCNMAX];
+        let last = *self.d_hist.last().unwrap_or(&[0.0; DCNMAX]);
+        let mut now_d = last;
         for j in 0..self.prev_k.min(k) {
-            ubd[j] = drift(cl.c[j], self.prev[j]);
-            lbd[j] = ubd[j];
+            now_d[j] += drift(cl.c[j], self.prev[j]);
         }
         let mut force = 0u8;
         if let Some(p) = split_parent {
-            for j in self.prev_k..k {
-                lbd[j] = drift(cl.c[j], self.prev[p]);
+            // A new centroid inherits its parent's drift history and is measured from the
+            // parent's previous position: that bounds its distance from below for every
+            // colour outside the parent. Colours of the parent are re-evaluated.
+            for n in self.prev_k..k {
+                for h in self.d_hist.iter_mut() {
+                    h[n] = h[p];
+                }
+                now_d[n] = last[p] + drift(cl.c[n], self.prev[p]);
+                for keys in self.keys.iter_mut() {
+                    keys[n] = keys[p];
+                }
+                for m in self.b_margin.iter_mut() {
+                    m[n] = m[p];
+                }
             }
-            // Points of the split cluster have no lower bound for the new centroid.
             force = 1 << p;
         }
-        let (mut m1, mut m1j, mut m2) = (0.0f64, usize::MAX, 0.0f64);
-        for (j, &d) in lbd.iter().enumerate().take(k) {
-            if d > m1 {
-                m2 = m1;
-                m1 = d;
-                m1j = j;
-            } else if d > m2 {
-                m2 = d;
-            }
-        }
-        for a in 0..k {
-            self.t[a] += ubd[a] + if a == m1j { m2 } else { m1 };
-        }
-        let t = self.t;
-        let now = self.t_hist.len();
-        self.t_hist.push(t);
-        self.dmax.clear();
-        for past in &self.t_hist {
-            let mut d = 0.0f64;
-            for a in 0..k {
-                d = d.max(t[a] - past[a]);
-            }
-            self.dmax.push(d);
-        }
+        let now = self.d_hist.len();
+        self.d_hist.push(now_d);
         for b in 0..self.b_margin.len() {
-            if self.b_clusters[b] & force == 0
-                && self.b_margin[b] > self.dmax[self.b_time[b] as usize]
-            {
-                continue;
+            let then = self.d_hist[self.b_time[b] as usize];
+            let mut dd = [0.0f64; DCNMAX];
+            for j in 0..k {
+                dd[j] = now_d[j] - then[j];
             }
-            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(self.n.len()));
-            let mut margin = f64::INFINITY;
-            let mut present = 0u8;
-            for g in s..e {
-                let old = self.asg[g] as usize;
-                if (force >> old) & 1 == 0 && self.key[g] > t[old] {
-                    margin = margin.min(self.key[g] - t[old]);
-                    present |= 1 << old;
+            let present = self.b_clusters[b];
+            if present & force == 0 {
+                let mut own = 0.0f64;
+                for (j, d) in dd.iter().enumerate().take(k) {
+                    if (present >> j) & 1 != 0 {
+                        own = own.max(*d);
+                    }
+                }
+                let margin = &self.b_margin[b];
+                let safe =
+                    (0..k).all(|j| margin[j] as f64 - (own + dd[j]) > 2.0 * KEY_SAFETY as f64);
+                if safe {
                     continue;
                 }
-                let (a, key) = self.full_eval(g, &cf, &t);
-                self.key[g] = key;
-                if a != old {
-                    self.asg[g] = a as u8;
-                    cl.m[old].sub(self.n[g] as u64, self.xi[g]);
-                    cl.m[a].add(self.n[g] as u64, self.xi[g]);
+            }
+            // Per-cluster key decrements of this block, rounded up.
+            let mut sub = [[0.0f32; DCNMAX]; DCNMAX];
+            for a in 0..k {
+                for j in 0..DCNMAX {
+                    sub[a][j] = f32_up(dd[a] + dd[j]) + KEY_SAFETY;
                 }
-                margin = margin.min(key - t[a]);
+            }
+            let mut margin = [f32::INFINITY; DCNMAX];
+            let mut present = 0u8;
+            for g in self.block_range(b) {
+                let old = self.asg[g] as usize;
+                let keys = &mut self.keys[g];
+                let mut low = f32::INFINITY;
+                for j in 0..DCNMAX {
+                    keys[j] -= sub[old][j];
+                    low = min_f32(low, keys[j]);
+                }
+                let a = if low > 0.0 && (force >> old) & 1 == 0 {
+                    old
+                } else {
+                    let a = self.full_eval(g, &cf, k);
+                    if a != old {
+                        self.asg[g] = a as u8;
+                        cl.m[old].sub(self.n[g] as u64, self.xi[g]);
+                        cl.m[a].add(self.n[g] as u64, self.xi[g]);
+                    }
+                    a
+                };
+                for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
+                    *m = min_f32(*m, *key);
+                }
                 present |= 1 << a;
             }
             self.b_margin[b] = margin;
@@ -755,6 +816,15 @@ impl Assigner for Points {
         self.prev = cl.c;
         self.prev_k = k;
     }
+}
+
+/// The centroids as f64, unused lanes far away (2^100 grid units, beyond any colour).
+fn padded_centroids(cl: &Clusters) -> [[f64; 3]; DCNMAX] {
+    let mut cf = [[1.2676506002282294e30; 3]; DCNMAX];
+    for (j, c) in cf.iter_mut().enumerate().take(cl.k) {
+        *c = as_f64(cl.c[j]);
+    }
+    cf
 }
 
 /// Reusable extractor holding scratch buffers and the L*u*v* cache.
