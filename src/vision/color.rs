@@ -97,11 +97,8 @@ pub fn luv_to_rgb(luv: [f32; 3]) -> [u8; 3] {
         } else {
             255.0 * (1.099 * t.powf(0.45) - 0.099)
         };
-        if e > 255.0 {
-            e = 255.0;
-        } else if e < 0.0 {
-            e = 0.0;
-        }
+        // The XM's `if (e > 255) e = 255; else if (e < 0) e = 0;`, which also keeps a NaN.
+        e = e.clamp(0.0, 255.0);
         // `lroundf((float)e)`; a NaN (degenerate chromaticity) maps to 0 instead of the C UB.
         let f = e as f32;
         if f.is_nan() {

@@ -32,14 +32,24 @@
 //!   squares the f32 percentages in f32 before the square root; both XM properties are kept.
 //!
 //! Fast path (same bits as the per-pixel reference in the tests, proven by proptest):
-//! identical colours are grouped (a radix sort on the Morton code of RGB, so that runs of the
-//! sorted list are compact in colour space); the clustering works on these weighted colours
-//! with exact integer cluster moments updated only for colours that change cluster; a colour
-//! is re-assigned only when its distance margin (nearest vs second nearest, stored as a key)
-//! may have been used up by the centroid drifts since (Hamerly-style bounds with conservative
-//! floating-point margins, and an exact full evaluation otherwise), and blocks of 64 sorted
-//! colours are skipped as a whole when their smallest margin exceeds the largest drift since
-//! they were last looked at; the L*u*v* of each colour is cached across calls.
+//! - identical colours are grouped by an LSD radix sort of the Morton code of RGB, so the
+//!   clustering runs on weighted distinct colours and runs of the sorted list are compact in
+//!   colour space; their L*u*v* is cached across calls (direct-mapped, exact values);
+//! - cluster sums are exact integers (first and second moments per component), updated only
+//!   for colours that change cluster, so distortion, split variances and final variances
+//!   are O(K) and independent of the pixel order;
+//! - Elkan-style bounds: each colour keeps an upper bound of its own distance and a lower
+//!   bound per other centroid (f32, rounded conservatively, inflated by relative and
+//!   absolute margins that dominate the f64 rounding of the distances); a centroid drift
+//!   loosens them by the drift (triangle inequality); when one fails, the own distance is
+//!   recomputed and only the centroids whose bound no longer clears it are evaluated
+//!   exactly. A split forces the colours of the split cluster to a full evaluation.
+//! - blocks of 32 sorted colours keep their per-centroid minimum margin and the pass of their
+//!   last update; a block is skipped, without touching its colours, while no margin can
+//!   have been used up by the cumulative drifts since.
+// Index loops over the 3 components and the 8 cluster lanes mirror the XM code and keep
+// several parallel arrays in step; iterator chains would hide that.
+#![allow(clippy::needless_range_loop)]
 
 use super::color::{luv_to_rgb, rgb_to_luv};
 use super::RgbView;
@@ -144,7 +154,7 @@ const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
 /// Colours per block of the fast path.
-const BLOCK: usize = 64;
+const BLOCK: usize = 32;
 /// Relative and absolute (grid units) safety margins of the distance bounds; the f64
 /// distances carry a relative error below 1e-15.
 const REL_MARGIN: f64 = 1e-12;
@@ -599,6 +609,10 @@ struct Points {
     n: Vec<u32>,
     /// Current cluster.
     asg: Vec<u8>,
+    /// Upper bound of the distance to the own centroid (L*u*v*, f32 rounded up).
+    ub: Vec<f32>,
+    /// Lower bounds of the distances to the other centroids (L*u*v*, f32 rounded down;
+    /// +inf in the own lane and in unused lanes).
     keys: Vec<Keys>,
     /// Spatial-coherency colour mask.
     mask: Vec<u8>,
@@ -636,6 +650,8 @@ impl Points {
         self.asg.resize(g, 0);
         self.keys.clear();
         self.keys.resize(g, [f32::INFINITY; DCNMAX]);
+        self.ub.clear();
+        self.ub.resize(g, 0.0);
         let nb = g.div_ceil(BLOCK);
         self.b_margin.clear();
         self.b_margin.resize(nb, [f32::INFINITY; DCNMAX]);
@@ -665,12 +681,11 @@ impl Points {
         b * BLOCK..((b + 1) * BLOCK).min(self.n.len())
     }
 
-    /// Exact nearest centroid (strict `<`, lowest index on ties) and fresh keys.
+    /// Exact nearest centroid (strict `<`, lowest index on ties) and fresh bounds.
     #[inline]
     fn full_eval(&mut self, g: usize, cf: &[[f64; 3]; DCNMAX], k: usize) -> usize {
         let p = self.x[g];
-        // Unused lanes sit at distance 2^100 (cf is padded), so they never win and their
-        // keys are huge.
+        // Unused lanes sit at distance 2^100 (cf is padded), so they never win.
         let mut d = [0.0f64; DCNMAX];
         for j in 0..DCNMAX {
             d[j] = dist2(p, cf[j]);
@@ -682,16 +697,61 @@ impl Points {
             }
         }
         self.evals += k;
-        let ub = d[a].sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN;
         let mut keys = [0.0f32; DCNMAX];
         for j in 0..DCNMAX {
-            let lb = d[j].sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN;
-            keys[j] = f32_down((lb - ub) * (1.0 / GRID));
+            let lb = f32_down((d[j].sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN) * (1.0 / GRID));
+            keys[j] = if j == a { f32::INFINITY } else { lb };
         }
-        keys[a] = f32::INFINITY;
         self.keys[g] = keys;
+        self.ub[g] = upper_bound(d[a]);
         a
     }
+
+    /// Elkan step for a colour whose bounds failed: tighten the own distance, then evaluate
+    /// exactly only the centroids whose lower bound no longer clears it. Centroids left out
+    /// are provably farther (by more than the f64 rounding), so the argmin over the evaluated
+    /// ones, lowest index on ties, is the exact nearest centroid.
+    #[inline]
+    fn partial_eval(&mut self, g: usize, a: usize, cf: &[[f64; 3]; DCNMAX], k: usize) -> usize {
+        let p = self.x[g];
+        let da = dist2(p, cf[a]);
+        let ub = upper_bound(da);
+        let (mut best, mut bestd) = (a, da);
+        let mut n = 1;
+        for j in 0..k {
+            if j == a || self.keys[g][j] > ub {
+                continue;
+            }
+            let dj = dist2(p, cf[j]);
+            n += 1;
+            self.keys[g][j] = lower_bound(dj);
+            if dj < bestd || (dj == bestd && j < best) {
+                best = j;
+                bestd = dj;
+            }
+        }
+        self.evals += n;
+        if best != a {
+            self.keys[g][a] = lower_bound(da);
+            self.keys[g][best] = f32::INFINITY;
+            self.ub[g] = upper_bound(bestd);
+        } else {
+            self.ub[g] = ub;
+        }
+        best
+    }
+}
+
+/// Upper bound (L*u*v*, f32) of the distance whose computed square is `d2` (grid units).
+#[inline]
+fn upper_bound(d2: f64) -> f32 {
+    f32_up((d2.sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN) * (1.0 / GRID))
+}
+
+/// Lower bound (L*u*v*, f32) of the distance whose computed square is `d2` (grid units).
+#[inline]
+fn lower_bound(d2: f64) -> f32 {
+    f32_down((d2.sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN) * (1.0 / GRID))
 }
 
 impl Assigner for Points {
@@ -709,8 +769,9 @@ impl Assigner for Points {
                 let a = self.full_eval(g, &cf, cl.k);
                 self.asg[g] = a as u8;
                 cl.m[a].add(self.n[g] as u64, self.xi[g]);
+                let ub = self.ub[g];
                 for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
-                    *m = min_f32(*m, *key);
+                    *m = min_f32(*m, *key - ub);
                 }
                 present |= 1 << a;
             }
@@ -776,36 +837,39 @@ impl Assigner for Points {
                     continue;
                 }
             }
-            // Per-cluster key decrements of this block, rounded up.
-            let mut sub = [[0.0f32; DCNMAX]; DCNMAX];
-            for a in 0..k {
-                for j in 0..DCNMAX {
-                    sub[a][j] = f32_up(dd[a] + dd[j]) + KEY_SAFETY;
-                }
+            // Bound updates of this block: drifts rounded up, plus the f32 rounding margin.
+            let mut sub = [0.0f32; DCNMAX];
+            for j in 0..DCNMAX {
+                sub[j] = f32_up(dd[j]) + KEY_SAFETY;
             }
             let mut margin = [f32::INFINITY; DCNMAX];
             let mut present = 0u8;
             for g in self.block_range(b) {
                 let old = self.asg[g] as usize;
+                let ub = self.ub[g] + sub[old];
+                self.ub[g] = ub;
                 let keys = &mut self.keys[g];
                 let mut low = f32::INFINITY;
                 for j in 0..DCNMAX {
-                    keys[j] -= sub[old][j];
-                    low = min_f32(low, keys[j]);
+                    keys[j] -= sub[j];
+                    low = min_f32(low, keys[j] - ub);
                 }
-                let a = if low > 0.0 && (force >> old) & 1 == 0 {
+                // Colours of a split cluster have no bound for the new centroid.
+                let a = if (force >> old) & 1 != 0 {
+                    self.full_eval(g, &cf, k)
+                } else if low > 0.0 {
                     old
                 } else {
-                    let a = self.full_eval(g, &cf, k);
-                    if a != old {
-                        self.asg[g] = a as u8;
-                        cl.m[old].sub(self.n[g] as u64, self.xi[g]);
-                        cl.m[a].add(self.n[g] as u64, self.xi[g]);
-                    }
-                    a
+                    self.partial_eval(g, old, &cf, k)
                 };
+                if a != old {
+                    self.asg[g] = a as u8;
+                    cl.m[old].sub(self.n[g] as u64, self.xi[g]);
+                    cl.m[a].add(self.n[g] as u64, self.xi[g]);
+                }
+                let ub = self.ub[g];
                 for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
-                    *m = min_f32(*m, *key);
+                    *m = min_f32(*m, *key - ub);
                 }
                 present |= 1 << a;
             }
@@ -1349,11 +1413,9 @@ mod tests {
         }
         cl.agglom();
         px.assign_all(&mut cl);
-        if !cl.centroids() {
-            px.assign_all(&mut cl);
-        } else {
-            px.assign_all(&mut cl);
-        }
+        // (b) centroids, removing empty clusters, then (c) assign.
+        cl.centroids();
+        px.assign_all(&mut cl);
         cl
     }
 
@@ -1611,7 +1673,7 @@ mod tests {
                     .flat_map(|i| {
                         let (x, y) = (i % w, i / w);
                         let r = rnd();
-                        let px = match kind {
+                        match kind {
                             0 => palette[0],
                             1 => palette[(r % 3) as usize],
                             2 => [r as u8, (r >> 8) as u8, (r >> 16) as u8],
@@ -1624,8 +1686,7 @@ mod tests {
                                 };
                                 [n(base[0], r), n(base[1], r >> 16), n(base[2], r >> 32)]
                             }
-                        };
-                        px
+                        }
                     })
                     .collect();
                 // RgbImage refuses frames under 32x32; build a padded one and crop in tests.
