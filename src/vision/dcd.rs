@@ -1634,7 +1634,7 @@ mod tests {
 
     #[test]
     fn tiny_views_and_empty_views() {
-        let img = RgbImage::from_fn(40, 36, |x, y| [(x * 7) as u8, (y * 5) as u8, 90]).unwrap();
+        let img = RgbImage::from_fn(40, 36, |x, y| [(x * 7) as u8, (y * 5) as u8, 90]);
         let mut ex = DcdExtractor::default();
         for (w, h) in [(1, 1), (1, 7), (7, 1), (2, 2), (8, 8)] {
             let v = img.crop(crate::vision::Rect::new(3, 2, w, h));

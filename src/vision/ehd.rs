@@ -688,8 +688,7 @@ mod tests {
             320,
             240,
             |x, _| if x < 160 { [255, 0, 0] } else { [0, 0, 255] },
-        )
-        .unwrap();
+        );
         assert_eq!(extract(&img.view()).bins, [0; 80]);
     }
 
@@ -763,8 +762,7 @@ mod tests {
         let img = RgbImage::from_fn(200, 200, |x, y| {
             let v = ((x * 37) ^ (y * 91)) as u8;
             [v, v.wrapping_mul(3), (x + y) as u8]
-        })
-        .unwrap();
+        });
         let mut ex = EhdExtractor::new();
         let sizes = (1..=12).flat_map(|w| (1..=12).map(move |h| (w, h))).chain([
             (1, 200),
@@ -789,7 +787,7 @@ mod tests {
     #[test]
     fn extremely_elongated_regions_leave_sub_images_empty_without_nan() {
         // 1 x 640 is upsampled to 70 x 44800 with 52 px blocks: one block column only.
-        let img = RgbImage::from_fn(32, 640, |x, y| [(x * 7) as u8, (y * 13) as u8, 9]).unwrap();
+        let img = RgbImage::from_fn(32, 640, |x, y| [(x * 7) as u8, (y * 13) as u8, 9]);
         let v = img.crop(Rect::new(5, 0, 1, 640));
         let d = extract(&v);
         assert_eq!(d, naive_extract(&v));
@@ -822,7 +820,6 @@ mod tests {
                     _ => palette[(v % 2) as usize],
                 }
             })
-            .unwrap()
         })
     }
 

@@ -716,7 +716,7 @@ mod tests {
 
     #[test]
     fn tiny_and_empty_views_do_not_panic() {
-        let img = RgbImage::from_fn(32, 32, |x, y| [x as u8 * 8, y as u8 * 8, 77]).unwrap();
+        let img = RgbImage::from_fn(32, 32, |x, y| [x as u8 * 8, y as u8 * 8, 77]);
         let mut ex = ScdExtractor::new();
         for (w, h) in [(1, 1), (1, 32), (32, 1), (3, 5), (0, 0), (0, 5)] {
             let v = img.crop(crate::vision::Rect::new(0, 0, w, h));
@@ -762,7 +762,6 @@ mod tests {
                     _ => [v as u8, (v >> 8) as u8, (v >> 8) as u8],
                 }
             })
-            .unwrap()
         })
     }
 
