@@ -33,19 +33,28 @@
 //!
 //! Fast path. The spectrum is the 2-D DFT of the 128x128 block zero-padded to 384x384 and
 //! rolled by (-64, -64), sampled bilinearly in polar coordinates. Instead of a full 384x384
-//! complex FFT the extractor (a) transforms only the 128 non-zero rows, two real rows packed into
-//! one complex FFT and separated by Hermitian symmetry; (b) transforms only the 191 columns of
-//! the half-plane `col >= 192` that the polar sampling reads (the other half is the mirror image
-//! of a real input's spectrum and is never needed); (c) reads the spectrum through the fftshift
-//! index map instead of moving it; (d) uses that the 30 channel kernels are separable
-//! (angular x radial), so `sum t = sum_i A_m(i) sum_k G_n(k) P(i,k)` and
-//! `sum t^2 = sum_i A_m(i)^2 sum_k G_n(k)^2 P(i,k)^2` cost 10 radial sums per angle plus
-//! 2 x 30 angular sums, and it skips radial kernel values that are exactly 0.0 in `f64`.
+//! complex FFT the extractor
+//! - transforms only the 128 non-zero rows, two real rows packed into one complex transform and
+//!   separated by Hermitian symmetry;
+//! - transforms only the 191 columns of the half-plane `col >= 192` that the polar sampling
+//!   reads (the other half mirrors a real input's spectrum and is never needed);
+//! - computes each 384-point DFT of 128 consecutive non-zero inputs as three 128-point FFTs of
+//!   twisted inputs (`F[3s + t] = FFT128(x_j w384^(t (j - 64)))[s]`), so no zeros are
+//!   transformed;
+//! - transforms and samples the columns in blocks of 8 that stay in cache, reads the spectrum
+//!   through the fftshift index map instead of moving it, and takes the bilinear indices and
+//!   weights of the 11340 polar samples from a table built in [`HtdExtractor::new`];
+//! - uses that the 30 channel kernels are separable (angular x radial), so
+//!   `sum t = sum_i A_m(i) sum_k G_n(k) P(i,k)` and
+//!   `sum t^2 = sum_i A_m(i)^2 sum_k G_n(k)^2 P(i,k)^2` cost 10 radial sums per angle plus
+//!   2 x 30 angular sums, skipping radial kernel values that are exactly 0.0 in `f64`.
+//!
 //! These are exact identities, but floating-point sums in another order are not bit-identical,
-//! so what the tests prove against the naive reference (in the test module, a literal full
-//! 384x384 FFT, fftshift, 180x64 array and per-channel sums) is: the quantised 62-value
-//! descriptor is equal on random images (flat, few-colour, smooth, noisy), and the unquantised
-//! dc/std/energies/deviations agree to 1e-9 relative.
+//! so what the tests prove against the naive reference (in the test module: a literal full
+//! 384x384 FFT, fftshift, 180x64 array and per-channel sums of t and t^2, and a direct 2-D
+//! evaluation of the resampling weights) is: the quantised 62-value descriptor is equal on
+//! random images (flat, few-colour, smooth, noisy; both modes; sizes 1x1 up), and the
+//! unquantised dc/std/energies/deviations agree to 1e-9 relative.
 
 use super::color;
 use super::RgbView;
@@ -65,7 +74,8 @@ const N_ANGLES: usize = 180;
 /// Columns of the polar array: k = 64 - r, r = 1..63 in 128-point bins; k = 0 stays 0.
 const N_RADIAL_COLS: usize = 64;
 const MAX_RADIUS_BINS: usize = 63;
-/// Spectrum columns transformed and sampled together (16 x 384 complex = 96 KiB, L2-sized).
+/// Spectrum columns transformed and sampled together (9 x 384 complex = 54 KiB, so a block
+/// stays in L1/L2 between its FFTs and its samples; 8 measured faster than 4, 16 or 32).
 const COL_BLOCK: usize = 8;
 /// Samples each channel average runs over (180 x 64, the always-zero column included).
 const N_POLAR_SAMPLES: f64 = (N_ANGLES * N_RADIAL_COLS) as f64;
@@ -258,47 +268,105 @@ fn lam_rac(r_bins: f64) -> f64 {
     r_bins * r_bins / 16.0
 }
 
-/// Per-axis resampling taps: output sample `o` is `sum weights[j] * src[start + j]`.
+/// Per-axis resampling taps, `taps` per output sample (shorter spans are padded with zero
+/// weights, which add exactly nothing): output `o` is
+/// `sum_j weights[o * taps + j] * src[starts[o] + j]`.
 #[derive(Default)]
 struct AxisTaps {
-    /// (first source index, first weight index, tap count) per output sample.
-    spans: Vec<(usize, usize, usize)>,
+    taps: usize,
+    starts: Vec<usize>,
     weights: Vec<f64>,
 }
 
 impl AxisTaps {
     /// Rebuilds the taps for a source of `len >= 1` samples (see the module doc).
     fn build(&mut self, len: usize) {
-        self.spans.clear();
-        self.weights.clear();
         let out_len = XM_BLOCK_PX;
         let scale = len as f64 / out_len as f64;
+        // Upper bound of a box footprint's pixel count (a footprint of width s touches at most
+        // ceil(s) + 1 pixels); 2 for linear interpolation.
+        self.taps = if len <= out_len {
+            2.min(len)
+        } else {
+            (scale.ceil() as usize + 1).min(len)
+        };
+        let taps = self.taps;
+        self.starts.clear();
+        self.weights.clear();
+        self.weights.resize(out_len * taps, 0.0);
         for o in 0..out_len {
-            let first_weight = self.weights.len();
-            if len <= out_len {
+            // The natural span: first source index and its weights (at most `taps`).
+            let (start, count) = if len <= out_len {
                 // Linear interpolation, pixel-centre aligned, clamped at the borders.
                 let x = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (len - 1) as f64);
                 let x0 = (x.floor() as usize).min(len - 1);
                 let frac = x - x0 as f64;
+                let w = &mut self.weights[o * taps..(o + 1) * taps];
                 if frac > 0.0 && x0 + 1 < len {
-                    self.weights.extend_from_slice(&[1.0 - frac, frac]);
-                    self.spans.push((x0, first_weight, 2));
+                    w[0] = 1.0 - frac;
+                    w[1] = frac;
                 } else {
-                    self.weights.push(1.0);
-                    self.spans.push((x0, first_weight, 1));
+                    w[0] = 1.0;
                 }
+                (x0, taps)
             } else {
                 // Box filter over the footprint [o*s, (o+1)*s): area-weighted mean.
                 let lo = o as f64 * scale;
                 let hi = (o + 1) as f64 * scale;
                 let start = (lo.floor() as usize).min(len - 1);
-                let end = (hi.ceil() as usize).clamp(start + 1, len);
-                for j in start..end {
+                let end = (hi.ceil() as usize).clamp(start + 1, len).min(start + taps);
+                let w = &mut self.weights[o * taps..(o + 1) * taps];
+                for (wj, j) in w.iter_mut().zip(start..end) {
                     let overlap = (hi.min((j + 1) as f64) - lo.max(j as f64)).max(0.0);
-                    self.weights.push(overlap / scale);
+                    *wj = overlap / scale;
                 }
-                self.spans.push((start, first_weight, end - start));
+                (start, taps)
+            };
+            // Keep the window inside the source: move it left and the weights right.
+            let shift = (start + count).saturating_sub(len);
+            if shift > 0 {
+                let w = &mut self.weights[o * taps..(o + 1) * taps];
+                w.rotate_right(shift);
             }
+            self.starts.push(start - shift);
+        }
+    }
+
+    /// Applies the taps to one source line.
+    fn apply(&self, src: &[f64], out: &mut [f64]) {
+        match self.taps {
+            1 => self.apply_fixed::<1>(src, out),
+            2 => self.apply_fixed::<2>(src, out),
+            3 => self.apply_fixed::<3>(src, out),
+            4 => self.apply_fixed::<4>(src, out),
+            taps => {
+                for ((d, &start), w) in out
+                    .iter_mut()
+                    .zip(&self.starts)
+                    .zip(self.weights.chunks_exact(taps))
+                {
+                    *d = src[start..start + taps]
+                        .iter()
+                        .zip(w)
+                        .map(|(s, w)| s * w)
+                        .sum();
+                }
+            }
+        }
+    }
+
+    fn apply_fixed<const T: usize>(&self, src: &[f64], out: &mut [f64]) {
+        for ((d, &start), w) in out
+            .iter_mut()
+            .zip(&self.starts)
+            .zip(self.weights.chunks_exact(T))
+        {
+            let s = &src[start..start + T];
+            let mut acc = 0.0;
+            for j in 0..T {
+                acc += s[j] * w[j];
+            }
+            *d = acc;
         }
     }
 }
@@ -321,23 +389,21 @@ impl Resampler {
         self.taps_y.build(h);
         self.rows.clear();
         self.rows.resize(h * XM_BLOCK_PX, 0.0);
-        for y in 0..h {
+        for (y, dst) in self.rows.chunks_exact_mut(XM_BLOCK_PX).enumerate() {
             self.luma_row.clear();
             self.luma_row.extend(
                 view.row(y)
                     .chunks_exact(3)
                     .map(|p| color::luma_bt601([p[0], p[1], p[2]]) as f64),
             );
-            let dst = &mut self.rows[y * XM_BLOCK_PX..(y + 1) * XM_BLOCK_PX];
-            for (d, &(start, wi, count)) in dst.iter_mut().zip(&self.taps_x.spans) {
-                let src = &self.luma_row[start..start + count];
-                let wts = &self.taps_x.weights[wi..wi + count];
-                *d = src.iter().zip(wts).map(|(s, w)| s * w).sum();
-            }
+            self.taps_x.apply(&self.luma_row, dst);
         }
-        for (oy, &(start, wi, count)) in self.taps_y.spans.iter().enumerate() {
-            let dst = &mut out[oy * XM_BLOCK_PX..(oy + 1) * XM_BLOCK_PX];
-            let wts = &self.taps_y.weights[wi..wi + count];
+        let taps = self.taps_y.taps;
+        for ((dst, &start), wts) in out
+            .chunks_exact_mut(XM_BLOCK_PX)
+            .zip(&self.taps_y.starts)
+            .zip(self.taps_y.weights.chunks_exact(taps))
+        {
             let first = &self.rows[start * XM_BLOCK_PX..(start + 1) * XM_BLOCK_PX];
             for (d, s) in dst.iter_mut().zip(first) {
                 *d = s * wts[0];
@@ -365,9 +431,11 @@ pub struct HtdExtractor {
     perm: [u16; PAD_PX],
     /// The 128x128 grey block, row-major.
     block: Vec<f64>,
-    /// 64 complex rows of 384: block rows 2j (real part) and 2j + 1 (imaginary part), padded.
+    /// 64 row DFTs of 384 values in the oversampled layout (`perm`): block rows 2j (real part)
+    /// and 2j + 1 (imaginary part) of the padded, rolled array.
     row_spectra: Vec<Complex64>,
-    /// `COL_BLOCK + 1` columns of 384 (column-major) of the unshifted 2-D DFT.
+    /// `COL_BLOCK + 1` columns of the unshifted 2-D DFT, 384 values each in the oversampled
+    /// layout (`perm`).
     col_block: Vec<Complex64>,
     /// Spectrum columns v = 0..n_cols (shifted col 192..) the sampling reads.
     n_cols: usize,
@@ -414,7 +482,9 @@ impl HtdExtractor {
         let mut twist = [[Complex64::default(); XM_BLOCK_PX]; 2];
         for (t, row) in twist.iter_mut().enumerate() {
             for (j, w) in row.iter_mut().enumerate() {
-                let angle = -2.0 * std::f64::consts::PI * ((t + 1) as f64)
+                let angle = -2.0
+                    * std::f64::consts::PI
+                    * ((t + 1) as f64)
                     * (j as f64 - (XM_BLOCK_PX / 2) as f64)
                     / PAD_PX as f64;
                 let (sin, cos) = angle.sin_cos();
@@ -568,7 +638,8 @@ impl HtdExtractor {
             let (fresh_from, fresh_to) = if blk == 0 {
                 (0, (COL_BLOCK + 1).min(self.n_cols))
             } else {
-                self.col_block.copy_within(COL_BLOCK * PAD_PX..(COL_BLOCK + 1) * PAD_PX, 0);
+                self.col_block
+                    .copy_within(COL_BLOCK * PAD_PX..(COL_BLOCK + 1) * PAD_PX, 0);
                 (first_col + 1, (first_col + COL_BLOCK + 1).min(self.n_cols))
             };
             self.column_pass(first_col, fresh_from, fresh_to);
@@ -637,18 +708,19 @@ impl HtdExtractor {
         for (i, prow) in self.power.chunks_exact(N_RADIAL_COLS).enumerate() {
             for n in 0..RADIAL {
                 let (lo, hi) = self.radial_support[n];
-                radial_sum[n][i] = dot4(&prow[lo..hi], &self.radial[n][lo..hi], |p, g| p * g);
+                radial_sum[n][i] = dot8(&prow[lo..hi], &self.radial[n][lo..hi], |p, g| p * g);
                 let (lo, hi) = self.radial_sq_support[n];
-                radial_sum_sq[n][i] =
-                    dot4(&prow[lo..hi], &self.radial_sq[n][lo..hi], |p, g2| p * p * g2);
+                radial_sum_sq[n][i] = dot8(&prow[lo..hi], &self.radial_sq[n][lo..hi], |p, g2| {
+                    (p * p) * g2
+                });
             }
         }
         let mut energy = [0.0; CHANNELS];
         let mut deviation = [0.0; CHANNELS];
         for n in 0..RADIAL {
             for m in 0..ANGULAR {
-                let sum_t = dot4(&self.angular[m], &radial_sum[n], |a, s| a * s);
-                let sum_t_sq = dot4(&self.angular_sq[m], &radial_sum_sq[n], |a2, s| a2 * s);
+                let sum_t = dot8(&self.angular[m], &radial_sum[n], |a, s| a * s);
+                let sum_t_sq = dot8(&self.angular_sq[m], &radial_sum_sq[n], |a2, s| a2 * s);
                 let (e, dev) = mean_and_deviation(sum_t, sum_t_sq);
                 energy[ANGULAR * n + m] = e.ln_1p();
                 deviation[ANGULAR * n + m] = dev.ln_1p();
@@ -708,23 +780,23 @@ fn sample_polar(cols: &[Complex64], first_col: usize, samples: &[PolarSample], p
     }
 }
 
-/// `sum f(a[j], b[j])` with four interleaved accumulators, so the compiler can keep them in one
-/// SIMD register (a different summation order than a serial loop, covered by the tests'
+/// `sum f(a[j], b[j])` with eight interleaved accumulators, so the compiler can keep them in
+/// SIMD registers (a different summation order than a serial loop, covered by the tests'
 /// tolerance).
 #[inline]
-fn dot4(a: &[f64], b: &[f64], f: impl Fn(f64, f64) -> f64) -> f64 {
+fn dot8(a: &[f64], b: &[f64], f: impl Fn(f64, f64) -> f64) -> f64 {
     let len = a.len().min(b.len());
     let (a, b) = (&a[..len], &b[..len]);
-    let mut acc = [0.0f64; 4];
-    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let mut acc = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let (ra, rb) = (ca.remainder(), cb.remainder());
     for (x, y) in ca.zip(cb) {
-        for j in 0..4 {
+        for j in 0..8 {
             acc[j] += f(x[j], y[j]);
         }
     }
     let tail: f64 = ra.iter().zip(rb).map(|(&x, &y)| f(x, y)).sum();
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
 }
 
 /// e = sum t / 11520, dev = sqrt(sum t^2 / 11520 - e^2), the variance clamped at 0 against
@@ -1448,7 +1520,7 @@ mod tests {
     // ---------------------------------------------------------------- properties
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(24))]
+        #![proptest_config(ProptestConfig::with_cases(40))]
 
         /// Fast extractor == naive reference: same quantised descriptor, features to 1e-9.
         #[test]
@@ -1532,33 +1604,5 @@ mod tests {
                 }
             }
         }
-    }
-}
-#[cfg(test)]
-mod scratch_timing {
-    use super::*;
-    fn min_time(n: usize, mut f: impl FnMut()) -> std::time::Duration {
-        (0..n).map(|_| { let t = std::time::Instant::now(); f(); t.elapsed() }).min().unwrap()
-    }
-    #[test]
-    fn stage_times() {
-        let mut ex = HtdExtractor::new(HtdMode::Xm);
-        for (i, b) in ex.block.iter_mut().enumerate() { *b = ((i * 7919) % 251) as f64; }
-        let n = 500;
-        let a = min_time(n, || ex.row_pass());
-        let b = min_time(n, || ex.polar_power());
-        let c = min_time(n, || { std::hint::black_box(ex.channel_features()); });
-        let d = min_time(n, || { std::hint::black_box(ex.describe_block()); });
-        let img = crate::vision::RgbImage::from_fn(320, 240, |x, y| [(x * y) as u8, x as u8, y as u8]).unwrap();
-        let v = img.crop(crate::vision::Rect::new(80, 60, 160, 120));
-        let mut rs = HtdExtractor::new(HtdMode::Resample);
-        let e = min_time(n, || { rs.load_block(&v).unwrap(); });
-        let f = min_time(n, || { std::hint::black_box(rs.extract(&v).unwrap()); });
-        let nb = ex.sample_block_starts.len() - 1;
-        let k = min_time(n, || { for blk in 0..nb { let r = ex.sample_block_starts[blk]..ex.sample_block_starts[blk + 1]; ex.sample_block(blk * COL_BLOCK, r); } });
-        let g = min_time(n, || { for blk in 0..nb { ex.column_pass(blk * COL_BLOCK, blk * COL_BLOCK + 1, blk * COL_BLOCK + COL_BLOCK + 1); } });
-        let h = min_time(n, || { for _ in 0..nb { let l = ex.col_block.len(); ex.fft.process_with_scratch(&mut ex.col_block[..l - PAD_PX], &mut ex.fft_scratch); } });
-        eprintln!("sampling {k:?} colpass {g:?} (fft {h:?})");
-        eprintln!("rowpass {a:?} polar(all) {b:?} channels {c:?} describe {d:?} resample {e:?} extract {f:?}");
     }
 }
