@@ -602,12 +602,6 @@ impl HtdExtractor {
         Ok(())
     }
 
-    /// Describes a 128x128 grey block given directly (row-major, any finite values).
-    pub fn describe_gray_block(&mut self, block: &[f64; BLOCK_AREA_PX]) -> HtdFeatures {
-        self.block.copy_from_slice(block);
-        self.describe_block()
-    }
-
     fn describe_block(&mut self) -> HtdFeatures {
         // Two passes: E[x^2] - dc^2 would cancel to rounding noise on flat blocks.
         let dc = self.block.iter().sum::<f64>() / BLOCK_AREA_PX as f64;
