@@ -2,6 +2,7 @@
 //! `odbot::cli`. Exit status: 0 success, 2 bad usage or unreadable input, 1 runtime failure.
 
 use clap::{Parser, Subcommand, ValueEnum};
+use odbot::perception::mlp::{DescriptorGroup, InputMask};
 use odbot::vision::htd::HtdMode;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -41,6 +42,55 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Writes one of the thesis' synthetic videos (c: training, d/e: test, v: validation stand-in).
+    Synth {
+        /// c, d, e or v.
+        kind: String,
+        /// A directory (numbered PNG frames, lossless) or a .y4m file (4:4:4).
+        #[arg(long)]
+        out: PathBuf,
+        /// CSV of the desired presence per frame.
+        #[arg(long)]
+        truth: PathBuf,
+    },
+    /// Per-frame features and obstacle presence of a recorded video (first frame = reference).
+    Presence {
+        /// Y4M file or `-` (stdin), MJPEG file, or a directory of frames.
+        input: PathBuf,
+        /// Model file (default: the built-in model, identical to config/model.json).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Write the per-frame CSV here instead of stdout.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        /// Plot (SVG or PNG) of features, smoothed features and presence.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// CSV with columns frame and presence: prints the MSE and trend.
+        #[arg(long)]
+        truth: Option<PathBuf>,
+        /// Descriptor groups whose network inputs are zeroed: color, texture, edge.
+        #[arg(long)]
+        zero: Option<String>,
+    },
+    /// Trains and selects the presence network (thesis chapter 8) and writes the model file.
+    Train {
+        /// Model file to write.
+        #[arg(long, default_value = "config/model.json")]
+        out: PathBuf,
+        /// Master seed of the 64 training restarts.
+        #[arg(long, default_value_t = odbot::cli::train::DEFAULT_SEED)]
+        seed: u64,
+        /// JSON report of every candidate network and the selection.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Plot (SVG or PNG) of the selected network's response on the training and validation sets.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Descriptor groups to zero (ablation): color, texture, edge.
+        #[arg(long, value_delimiter = ',')]
+        zero: Vec<String>,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -58,6 +108,59 @@ impl From<HtdModeArg> for HtdMode {
     }
 }
 
+fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
+    match command {
+        Command::Descriptors {
+            image,
+            json,
+            htd_mode,
+        } => Ok(odbot::cli::descriptors::run(&image, json, htd_mode.into())?),
+        Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
+        Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),
+        Command::Presence {
+            input,
+            model,
+            csv,
+            plot,
+            truth,
+            zero,
+        } => {
+            let zero = zero
+                .map(|z| InputMask::parse_groups(&z))
+                .transpose()
+                .map_err(anyhow::Error::from)?;
+            odbot::cli::presence::run(odbot::cli::presence::PresenceArgs {
+                input: &input,
+                model: model.as_deref(),
+                csv: csv.as_deref(),
+                plot: plot.as_deref(),
+                truth: truth.as_deref(),
+                zero,
+            })
+        }
+        Command::Train {
+            out,
+            seed,
+            report,
+            plot,
+            zero,
+        } => {
+            let groups = zero
+                .iter()
+                .map(|g| g.parse::<DescriptorGroup>())
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(anyhow::Error::from)?;
+            Ok(odbot::cli::train::run(
+                &out,
+                seed,
+                report.as_deref(),
+                plot.as_deref(),
+                &groups,
+            )?)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -65,21 +168,15 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Descriptors {
-            image,
-            json,
-            htd_mode,
-        } => odbot::cli::descriptors::run(&image, json, htd_mode.into()),
-        Command::Gps { source, baud, json } => odbot::cli::gps::run(&source, baud, json),
-    };
+    let result = dispatch(cli.command);
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("odbot: {e:#}");
-            ExitCode::from(2)
+            eprintln!("odbot: {e}");
+            ExitCode::from(e.exit_code())
         }
     }
 }

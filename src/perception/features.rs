@@ -22,49 +22,6 @@ use thiserror::Error;
 /// Names of the five features, in vector order (CSV columns, model inputs).
 pub const FEATURE_NAMES: [&str; 5] = ["dcd_ref", "dcd_whole", "htd_ref", "ehd_ref", "ehd_amount"];
 
-/// The thesis' descriptor groups, for ablation (`--zero color,texture,edge`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FeatureGroup {
-    /// DCD: features 0 and 1.
-    Color,
-    /// HTD: feature 2.
-    Texture,
-    /// EHD: features 3 and 4.
-    Edge,
-}
-
-impl FeatureGroup {
-    pub fn indices(self) -> &'static [usize] {
-        match self {
-            Self::Color => &[0, 1],
-            Self::Texture => &[2],
-            Self::Edge => &[3, 4],
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Self> {
-        match s.trim().to_ascii_lowercase().as_str() {
-            "color" | "colour" => Some(Self::Color),
-            "texture" => Some(Self::Texture),
-            "edge" | "edges" => Some(Self::Edge),
-            _ => None,
-        }
-    }
-
-    /// Parses a comma-separated list such as `color,edge`.
-    pub fn parse_list(s: &str) -> Result<Vec<Self>, String> {
-        s.split(',')
-            .filter(|p| !p.trim().is_empty())
-            .map(|p| {
-                Self::parse(p).ok_or_else(|| {
-                    format!("unknown feature group {p:?} (use color, texture, edge)")
-                })
-            })
-            .collect()
-    }
-}
-
 /// How the descriptors behind the features are computed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FeatureSettings {
@@ -88,6 +45,47 @@ impl From<HtdModeSetting> for HtdMode {
             HtdModeSetting::Xm => HtdMode::Xm,
             HtdModeSetting::Resample => HtdMode::Resample,
         }
+    }
+}
+
+/// Name of this feature vector definition, stored in model files: a model only runs on
+/// features computed the way it was trained.
+pub const FEATURE_SET: &str = "senlet2006-table5";
+
+impl FeatureSettings {
+    /// The HTD mode as model files name it.
+    pub fn htd_mode_name(&self) -> &'static str {
+        match self.htd_mode {
+            HtdModeSetting::Xm => "xm",
+            HtdModeSetting::Resample => "resample",
+        }
+    }
+
+    /// The DCD matching variant as model files name it.
+    pub fn dcd_variant_name(&self) -> &'static str {
+        if self.dcd_variance {
+            "variance"
+        } else {
+            "plain"
+        }
+    }
+
+    /// Reads the settings back from a model's names; `None` for names this code does not know.
+    pub fn from_names(htd_mode: &str, dcd_variant: &str) -> Option<Self> {
+        let htd_mode = match htd_mode {
+            "xm" => HtdModeSetting::Xm,
+            "resample" => HtdModeSetting::Resample,
+            _ => return None,
+        };
+        let dcd_variance = match dcd_variant {
+            "plain" => false,
+            "variance" => true,
+            _ => return None,
+        };
+        Some(Self {
+            htd_mode,
+            dcd_variance,
+        })
     }
 }
 
@@ -237,17 +235,6 @@ pub fn smooth(series: &[f64], window: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn groups_parse_and_map_to_inputs() {
-        assert_eq!(
-            FeatureGroup::parse_list("color,edge").unwrap(),
-            vec![FeatureGroup::Color, FeatureGroup::Edge]
-        );
-        assert!(FeatureGroup::parse_list("colour, texture").is_ok());
-        assert!(FeatureGroup::parse_list("shape").is_err());
-        assert_eq!(FeatureGroup::Edge.indices(), &[3, 4]);
-    }
 
     #[test]
     fn smoothing_keeps_length_and_constant_series() {

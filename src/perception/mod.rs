@@ -10,7 +10,9 @@
 //! - [`train`]: training of the candidate networks and the thesis' selection rule, called by
 //!   `odbot train`.
 
+pub mod dataset;
 pub mod features;
 pub mod mlp;
 pub mod model;
+pub mod pipeline;
 pub mod train;
