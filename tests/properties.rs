@@ -71,8 +71,7 @@ proptest! {
             ] {
                 let self_d = dcd::distance(&d, &d, m);
                 prop_assert!(self_d.is_finite() && self_d >= 0.0);
-                // The XM scales DCD distances by 1e9; "zero to rounding" is relative to that.
-                prop_assert!(self_d <= 1e-3, "{region} {m:?}: self distance {self_d}");
+                prop_assert!(self_d == 0.0, "{region} {m:?}: self distance {self_d}");
             }
             let e = ehd::extract(&view);
             prop_assert!(e.bins.iter().all(|&b| b < 8));

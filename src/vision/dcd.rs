@@ -26,10 +26,14 @@
 //!   running sums, whose result depends on pixel order. This is what makes the fast path
 //!   exact (see below) and it changes nothing in the 30 golden regions.
 //! - Matching with variance is clamped at 0 (it can round slightly negative for identical
-//!   descriptors). Without variance the XM value of `distance(x, x)` is not always 0: it is
-//!   `sqrt|Σ_{i≠j, d_ij<Td} 2(1-d_ij/dmax)p_i p_j|`, non-zero when two dequantised colours of
-//!   `x` lie within √255, and otherwise up to 3.5e-4 (3.5e5 after scaling) because the XM
-//!   squares the f32 percentages in f32 before the square root; both XM properties are kept.
+//!   descriptors).
+//! - The distance of a descriptor to an identical one is exactly 0 (a deviation). The XM
+//!   value is not: without variance it is `sqrt|Σ_{i≠j, d_ij<Td} 2(1-d_ij/dmax)p_i p_j|`,
+//!   non-zero when two dequantised colours of `x` lie within √255 of each other, and otherwise
+//!   up to 3.5e-4 (3.5e5 after scaling) because the XM squares the f32 percentages in f32
+//!   before the square root. For every pair of different descriptors the XM formula is kept
+//!   as it is; the golden data's one identical pair (flat green, centre vs whole) is 0 either
+//!   way.
 //!
 //! Fast path (same bits as the per-pixel reference in the tests, proven by proptest):
 //! - identical colours are grouped by an LSD radix sort of the Morton code of RGB, so the
@@ -1242,6 +1246,9 @@ fn distance_variance(
 /// `spatial_coherency` and both SC non-zero: `0.3·D·|Δsc|/31 + 0.7·D` without variance,
 /// `0.6·D·|Δsc|/31 + 0.4·D` with variance (XM-2015's form; libmpeg7 always uses 0.3/0.7).
 pub fn distance(a: &DominantColor, b: &DominantColor, opts: DcdMatch) -> f64 {
+    if a == b {
+        return 0.0;
+    }
     let (per1, col1) = dequantise(a);
     let (per2, col2) = dequantise(b);
     let mut dist = if opts.variance {
@@ -1747,31 +1754,10 @@ mod tests {
                     let o = DcdMatch { variance, spatial_coherency: sc };
                     let dab = distance(&da, &db, o);
                     prop_assert!(dab.is_finite() && dab >= 0.0);
-                    let daa = distance(&da, &da, o);
-                    prop_assert!(daa.is_finite() && daa >= 0.0);
-                    if variance {
-                        prop_assert!(daa <= 1e-9 * distance(&da, &DominantColor::default(), o) + 1e-3);
-                    } else if pairwise_far(&da) {
-                        // The XM squares the f32 percentages in f32: |D²| <= 2·Σp²·2^-24 <=
-                        // 2^-23, so D(x, x) <= 3.5e-4 before the 1e9 scale.
-                        prop_assert!(daa <= 3.5e5, "self distance {}", daa);
-                    }
+                    // Identical descriptors are at distance 0 (documented deviation).
+                    prop_assert_eq!(distance(&da, &da, o), 0.0);
                 }
             }
         }
-    }
-
-    /// True when no two dequantised colours lie within √255 (then the XM self-distance is 0).
-    fn pairwise_far(d: &DominantColor) -> bool {
-        let (_, col) = dequantise(d);
-        for i in 0..col.len() {
-            for j in 0..i {
-                let s: f32 = (0..3).map(|k| (col[i][k] - col[j][k]).powi(2)).sum();
-                if (s as f64).sqrt() < TD2.sqrt() {
-                    return false;
-                }
-            }
-        }
-        true
     }
 }
