@@ -20,6 +20,30 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The closed loop in the simulated world: vision pipeline vs the ideal reference.
+    Simulate {
+        /// Scenario TOML (default: the thesis' Table 6, config/scenarios/table6.toml).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Run N randomised scenarios instead and print success statistics.
+        #[arg(long)]
+        random: Option<usize>,
+        /// Seed of the random scenarios.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Plot (SVG or PNG) of the routes, obstacles, turning points and presence.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Per-step trace CSV of every run.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        /// Print the result as JSON.
+        #[arg(long)]
+        json: bool,
+        /// Presence model (default: the built-in model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+    },
     /// MPEG-7 DCD, HTD, EHD and SCD of the six regions of one image.
     Descriptors {
         /// Image file (PNG for conformance; JPEG decoders differ).
@@ -115,6 +139,23 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             json,
             htd_mode,
         } => Ok(odbot::cli::descriptors::run(&image, json, htd_mode.into())?),
+        Command::Simulate {
+            scenario,
+            random,
+            seed,
+            plot,
+            csv,
+            json,
+            model,
+        } => odbot::cli::simulate::run(odbot::cli::simulate::SimulateArgs {
+            scenario,
+            random,
+            seed,
+            plot,
+            csv,
+            json,
+            model,
+        }),
         Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
         Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),
         Command::Presence {

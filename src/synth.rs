@@ -2,7 +2,8 @@
 //! noise) and E (D's background, solid unhatched obstacle), each with its desired obstacle
 //! presence p = w/160 (capped at 1), plus the validation stand-in V (C's construction with
 //! another obstacle colour, background and noise seed) used until rendered approach sequences
-//! exist. `odbot synth` and the training command call [`generate`].
+//! exist, and the simulator's rendered approach sequences r1, r2, r3
+//! ([`crate::sim::approach`]). `odbot synth` and the training command call [`generate`].
 //!
 //! Where the thesis is vague, this module decides (documented for users in the README):
 //! - Frames are 320x240, horizon at row 120 (sky above, ground below), obstacle a square of
@@ -33,6 +34,9 @@ pub enum SynthKind {
     E,
     /// Validation stand-in: like C with another obstacle colour, background and seed.
     V,
+    /// A rendered approach sequence of the simulator (1, 2 or 3), see
+    /// [`crate::sim::approach`].
+    Rendered(usize),
 }
 
 impl SynthKind {
@@ -42,16 +46,20 @@ impl SynthKind {
             "d" => Some(Self::D),
             "e" => Some(Self::E),
             "v" => Some(Self::V),
+            "r1" => Some(Self::Rendered(1)),
+            "r2" => Some(Self::Rendered(2)),
+            "r3" => Some(Self::Rendered(3)),
             _ => None,
         }
     }
 
-    pub fn name(self) -> &'static str {
+    pub fn name(self) -> String {
         match self {
-            Self::C => "c",
-            Self::D => "d",
-            Self::E => "e",
-            Self::V => "v",
+            Self::C => "c".into(),
+            Self::D => "d".into(),
+            Self::E => "e".into(),
+            Self::V => "v".into(),
+            Self::Rendered(i) => format!("r{i}"),
         }
     }
 }
@@ -68,6 +76,7 @@ pub struct SynthStyle {
 }
 
 impl SynthKind {
+    /// The drawing style of the thesis-like kinds (rendered sequences have none).
     pub fn style(self) -> SynthStyle {
         let edge = [20, 20, 20];
         match self {
@@ -92,7 +101,7 @@ impl SynthKind {
                 noise_seed: 0xE0,
                 ..Self::D.style()
             },
-            Self::V => SynthStyle {
+            Self::V | Self::Rendered(_) => SynthStyle {
                 sky: [120, 160, 200],
                 ground: [95, 110, 75],
                 obstacle: [200, 70, 50],
@@ -166,10 +175,20 @@ fn add_noise(img: &mut RgbImage, rng: &mut Rng) {
 }
 
 /// Generates every frame of a synthetic video, in order.
-pub fn generate(kind: SynthKind) -> impl Iterator<Item = SynthFrame> {
+pub fn generate(kind: SynthKind) -> Box<dyn Iterator<Item = SynthFrame>> {
+    if let SynthKind::Rendered(i) = kind {
+        let frames = crate::sim::approach::style(i)
+            .map(crate::sim::approach::frames)
+            .unwrap_or_default();
+        return Box::new(frames.into_iter().map(|(image, presence)| SynthFrame {
+            image,
+            side_px: (presence * 160.0).round() as usize,
+            presence,
+        }));
+    }
     let style = kind.style();
     let mut rng = Rng::new(style.noise_seed);
-    (FIRST_SIDE_PX..=LAST_SIDE_PX).map(move |side_px| {
+    Box::new((FIRST_SIDE_PX..=LAST_SIDE_PX).map(move |side_px| {
         let mut image = draw(&style, side_px);
         add_noise(&mut image, &mut rng);
         SynthFrame {
@@ -177,7 +196,7 @@ pub fn generate(kind: SynthKind) -> impl Iterator<Item = SynthFrame> {
             side_px,
             presence: presence_of_width(side_px as f64),
         }
-    })
+    }))
 }
 
 #[cfg(test)]

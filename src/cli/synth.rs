@@ -11,8 +11,9 @@ use std::io::Write;
 use std::path::Path;
 
 pub fn run(kind: &str, out: &Path, truth: &Path) -> anyhow::Result<()> {
-    let kind = SynthKind::parse(kind)
-        .with_context(|| format!("unknown synthetic video {kind:?}: use c, d, e or v"))?;
+    let kind = SynthKind::parse(kind).with_context(|| {
+        format!("unknown synthetic video {kind:?}: use c, d, e, v, r1, r2 or r3")
+    })?;
     let mut truth_file = std::io::BufWriter::new(
         std::fs::File::create(truth)
             .with_context(|| format!("{}: cannot create", truth.display()))?,

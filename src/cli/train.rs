@@ -1,9 +1,10 @@
 //! `odbot train [--out FILE] [--seed S] [--report FILE] [--plot FILE] [--zero GROUPS]`:
 //! trains and selects the presence network as in thesis chapter 8 and writes the model file.
 //!
-//! Training set: the synthetic video C (153 frames). Validation set: the stand-in V (built
-//! like C with another obstacle colour, background and noise seed) until rendered approach
-//! sequences replace it. The test videos D and E are never used here. The shipped default
+//! Training set: the synthetic video C (153 frames), as in the thesis. Validation set: the
+//! simulator's rendered approach sequences r1, r2, r3 (393 frames; the thesis used a real
+//! video, K). The stand-in V (C's construction with other colours and noise) is still
+//! available as `odbot synth v`. The test videos D and E are never used here. The shipped default
 //! `config/model.json` is exactly `odbot train --out config/model.json` (the default seed),
 //! and `.ci/run` checks that it reproduces bit for bit.
 
@@ -29,15 +30,21 @@ pub struct TrainingData {
     pub validation_name: String,
 }
 
-/// Builds the datasets with the default feature settings.
+/// Builds the datasets with the default feature settings: training on video C, validation
+/// on the three rendered approach sequences (each with its own first frame as reference).
 pub fn default_data(settings: FeatureSettings) -> anyhow::Result<TrainingData> {
     let train = dataset::synthetic(SynthKind::C, settings).context("features of video C")?;
-    let validation = dataset::synthetic(SynthKind::V, settings).context("features of video V")?;
+    let parts = (1..=3)
+        .map(|i| {
+            dataset::synthetic(SynthKind::Rendered(i), settings)
+                .with_context(|| format!("features of sequence r{i}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(TrainingData {
         train,
         train_name: "synthetic video C".into(),
-        validation,
-        validation_name: "synthetic stand-in V (C-like, other colours and noise seed)".into(),
+        validation: dataset::concat(&parts),
+        validation_name: "rendered approach sequences r1, r2, r3".into(),
     })
 }
 
@@ -132,7 +139,11 @@ pub fn run(
                 &train_out,
                 &data.train.targets,
             ))
-            .panel(panel("Validation set", &val_out, &data.validation.targets))
+            .panel(panel(
+                "Validation set (rendered approach sequences r1, r2, r3)",
+                &val_out,
+                &data.validation.targets,
+            ))
             .save(path)?;
         eprintln!("odbot train: plot written to {}", path.display());
     }

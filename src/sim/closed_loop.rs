@@ -13,6 +13,7 @@ use super::vehicle::{Vehicle, VehicleState};
 use super::world::World;
 use crate::control::avoid::PresenceReading;
 use crate::control::{Controller, EventKind, Located, Mode, Perceived, TickInput};
+use crate::perception::pipeline::Perception;
 use crate::rng::Rng;
 use crate::vision::RgbImage;
 use serde::Serialize;
@@ -23,7 +24,84 @@ pub trait Estimator {
     /// Whether it looks at the rendered frame (the ideal reference does not, which makes its
     /// runs fast).
     fn needs_frame(&self) -> bool;
+    /// Called once before a run (the vision estimator takes its reference frame here).
+    fn start(&mut self, _world: &World) {}
     fn estimate(&mut self, frame: Option<&RgbImage>, pose: Pose, world: &World) -> PresenceReading;
+}
+
+/// The vision pipeline in the loop: the same [`Perception`] stage the robot runs.
+///
+/// Reference frame: the thesis' simulator "builds the reference frame" before the run
+/// (section 9.4.2); here it is the view from the start pose with no obstacles, rendered with
+/// the scenario's camera effects. (On the robot the reference is the first camera frame.)
+pub struct VisionEstimator {
+    pub perception: Perception,
+    /// Frames whose features could not be computed (counted, presence taken as 0).
+    pub errors: usize,
+}
+
+impl VisionEstimator {
+    pub fn new(perception: Perception) -> Self {
+        Self {
+            perception,
+            errors: 0,
+        }
+    }
+}
+
+impl Estimator for VisionEstimator {
+    fn name(&self) -> &'static str {
+        "vision"
+    }
+
+    fn needs_frame(&self) -> bool {
+        true
+    }
+
+    fn start(&mut self, world: &World) {
+        self.perception.reset_reference();
+        let s = &world.scenario;
+        let pose = Pose {
+            x_m: s.robot.x_m,
+            y_m: s.robot.y_m,
+            heading_deg: s.robot.heading_deg,
+        };
+        let effects = SensorEffects {
+            gain: s.camera.gain,
+            noise_sigma: s.camera.noise_sigma,
+        };
+        let mut rng = Rng::new(s.world.seed ^ 0x5EF);
+        let mut buf = Vec::new();
+        world
+            .renderer
+            .render_into(pose, &[], effects, &mut rng, &mut buf);
+        let cam = world.renderer.camera;
+        if let Ok(img) = RgbImage::new(cam.width_px, cam.height_px, buf) {
+            if self.perception.process(&img).is_err() {
+                self.errors += 1;
+            }
+        }
+    }
+
+    fn estimate(
+        &mut self,
+        frame: Option<&RgbImage>,
+        _pose: Pose,
+        _world: &World,
+    ) -> PresenceReading {
+        let centre = match frame.map(|f| self.perception.process(f)) {
+            Some(Ok(r)) => r.presence,
+            _ => {
+                self.errors += 1;
+                0.0
+            }
+        };
+        PresenceReading {
+            centre,
+            left: None,
+            right: None,
+        }
+    }
 }
 
 /// The thesis' ideal reference.
@@ -118,6 +196,7 @@ fn frame_effects(world: &World, rng: &mut Rng, iris_phase: &mut f64) -> (SensorE
 
 /// Runs the scenario once with `estimator` in the loop.
 pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
+    estimator.start(world);
     let s = &world.scenario;
     let dt_s = s.step_m / s.control.cruise_speed_mps;
     let mut vehicle = Vehicle::new(

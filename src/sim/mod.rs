@@ -2,9 +2,11 @@
 //! model and its default images. The vehicle model, simulated GPS and scenarios plug in here
 //! as further modules.
 
+pub mod approach;
 pub mod closed_loop;
 pub mod gps;
 pub mod ideal;
+pub mod random;
 pub mod render;
 pub mod scenario;
 pub mod texture;

@@ -1,0 +1,436 @@
+//! `odbot simulate [--scenario PATH] [--random N --seed S] [--plot FILE] [--csv FILE] [--json]`:
+//! the closed loop in the simulated world, with the vision pipeline and with the thesis'
+//! ideal reference (presence from the known geometry, both rules), as in thesis chapter 9.4.
+//! Exit 0 whatever the outcome (a collision is a result); 2 for a bad scenario.
+
+use super::presence::load_model;
+use super::CliError;
+use crate::perception::pipeline::Perception;
+use crate::plot::{Color, Dash, Figure, LegendPos, Marker, Panel, Series};
+use crate::sim::closed_loop::{self, IdealEstimator, RunResult, VisionEstimator};
+use crate::sim::ideal::IdealRule;
+use crate::sim::random;
+use crate::sim::scenario::Scenario;
+use crate::sim::world::World;
+use anyhow::Context;
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// The thesis' Table 6 scenario, built in so `odbot simulate` runs on a fresh machine.
+pub const TABLE6_TOML: &str = include_str!("../../config/scenarios/table6.toml");
+
+pub struct SimulateArgs {
+    pub scenario: Option<PathBuf>,
+    pub random: Option<usize>,
+    pub seed: u64,
+    pub plot: Option<PathBuf>,
+    pub csv: Option<PathBuf>,
+    pub json: bool,
+    pub model: Option<PathBuf>,
+}
+
+#[derive(Serialize)]
+struct ScenarioReport<'a> {
+    scenario: String,
+    runs: &'a [RunResult],
+    turning_point_discrepancy_m: Option<f64>,
+}
+
+fn load_world(path: Option<&Path>) -> Result<(World, String), CliError> {
+    let (scenario, name) = match path {
+        Some(p) => (
+            Scenario::load(p).map_err(|e| CliError::Input(e.into()))?,
+            p.file_stem()
+                .map_or("scenario".into(), |s| s.to_string_lossy().into_owned()),
+        ),
+        None => (
+            Scenario::parse(
+                TABLE6_TOML,
+                "config/scenarios/table6.toml",
+                PathBuf::from("config/scenarios"),
+            )
+            .map_err(|e| CliError::Input(e.into()))?,
+            "table6".to_string(),
+        ),
+    };
+    let label = path.map_or("config/scenarios/table6.toml (built in)".into(), |p| {
+        p.display().to_string()
+    });
+    let world = World::new(scenario, &label).map_err(|e| CliError::Input(e.into()))?;
+    Ok((world, name))
+}
+
+pub fn run(args: SimulateArgs) -> Result<(), CliError> {
+    let model = load_model(args.model.as_deref())?;
+    let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
+    if let Some(n) = args.random {
+        return run_random(n, args.seed, perception()?, args.json);
+    }
+    let (world, name) = load_world(args.scenario.as_deref())?;
+    let t0 = std::time::Instant::now();
+    let mut vision = VisionEstimator::new(perception()?);
+    let runs = vec![
+        closed_loop::run(&world, &mut vision),
+        closed_loop::run(
+            &world,
+            &mut IdealEstimator {
+                rule: IdealRule::Thesis,
+            },
+        ),
+        closed_loop::run(
+            &world,
+            &mut IdealEstimator {
+                rule: IdealRule::VisibleWidth,
+            },
+        ),
+    ];
+    let wall_s = t0.elapsed().as_secs_f64();
+    let discrepancy = closed_loop::turning_point_discrepancy_m(&runs[0], &runs[1]);
+    if args.json {
+        let report = ScenarioReport {
+            scenario: name.clone(),
+            runs: &runs,
+            turning_point_discrepancy_m: discrepancy,
+        };
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?
+        );
+    } else {
+        print_summary(&world, &name, &runs, discrepancy, wall_s);
+    }
+    if vision.errors > 0 {
+        eprintln!(
+            "odbot simulate: {} frames had no features (presence taken as 0)",
+            vision.errors
+        );
+    }
+    if let Some(path) = &args.csv {
+        write_csv(path, &runs).map_err(CliError::Runtime)?;
+        eprintln!(
+            "odbot simulate: per-step trace written to {}",
+            path.display()
+        );
+    }
+    if let Some(path) = &args.plot {
+        plot(path, &world, &name, &runs).map_err(CliError::Runtime)?;
+        eprintln!("odbot simulate: plot written to {}", path.display());
+    }
+    Ok(())
+}
+
+fn print_summary(
+    world: &World,
+    name: &str,
+    runs: &[RunResult],
+    discrepancy: Option<f64>,
+    wall_s: f64,
+) {
+    let s = &world.scenario;
+    let route: Vec<String> = world
+        .route
+        .iter()
+        .map(|p| format!("({:.2}, {:.2})", p.x_m, p.y_m))
+        .collect();
+    println!(
+        "scenario {name}: start ({:.2}, {:.2}) heading {:.1} deg, target {}, {} obstacle(s), step {:.2} m",
+        s.robot.x_m,
+        s.robot.y_m,
+        s.robot.heading_deg,
+        route.join(" -> "),
+        s.obstacles.len(),
+        s.step_m
+    );
+    println!(
+        "{:<14} {:<8} {:<9} {:>6}  {:<22} {:>14} {:>12} {:>6}",
+        "controller",
+        "reached",
+        "collided",
+        "turns",
+        "first turning point",
+        "min clearance",
+        "path length",
+        "steps"
+    );
+    for r in runs {
+        let tp = r
+            .turning_points
+            .first()
+            .map_or("-".to_string(), |p| format!("({:.2}, {:.2})", p[0], p[1]));
+        println!(
+            "{:<14} {:<8} {:<9} {:>6}  {:<22} {:>12.2} m {:>10.2} m {:>6}",
+            r.controller,
+            if r.reached { "yes" } else { "no" },
+            if r.collided { "YES" } else { "no" },
+            r.turning_points.len(),
+            tp,
+            r.min_clearance_m,
+            r.path_length_m,
+            r.steps
+        );
+    }
+    match discrepancy {
+        Some(d) => println!(
+            "turning-point discrepancy, vision vs ideal: {:.3} m (the thesis measured 0.30 m)",
+            d
+        ),
+        None => println!("turning-point discrepancy: none (a run did not avoid)"),
+    }
+    let v = &runs[0];
+    println!(
+        "time: {:.2} s in all; vision run {} steps, {:.2} ms/step rendering, {:.2} ms/step perception",
+        wall_s,
+        v.steps,
+        v.render_ms / v.steps.max(1) as f64,
+        v.estimate_ms / v.steps.max(1) as f64
+    );
+}
+
+fn write_csv(path: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
+    let mut f = std::io::BufWriter::new(
+        std::fs::File::create(path)
+            .with_context(|| format!("{}: cannot create", path.display()))?,
+    );
+    writeln!(
+        f,
+        "controller,step,t_ms,x_m,y_m,heading_deg,presence,ideal_thesis,ideal_visible,avoiding,speed_mps,steer_deg,clearance_m"
+    )?;
+    for r in runs {
+        for s in &r.trace {
+            writeln!(
+                f,
+                "{},{},{},{:.4},{:.4},{:.3},{:.5},{:.5},{:.5},{},{:.3},{:.3},{:.4}",
+                r.controller,
+                s.step,
+                s.t_ms,
+                s.x_m,
+                s.y_m,
+                s.heading_deg,
+                s.presence,
+                s.ideal_thesis,
+                s.ideal_visible,
+                s.avoiding,
+                s.speed_mps,
+                s.steer_deg,
+                s.clearance_m
+            )?;
+        }
+    }
+    f.flush()?;
+    Ok(())
+}
+
+fn plot(path: &Path, world: &World, name: &str, runs: &[RunResult]) -> anyhow::Result<()> {
+    let mut map = Panel::new()
+        .title("Routes (top view, metres; x east, y north)")
+        .x_label("x (m)")
+        .y_label("y (m)")
+        .equal_aspect(true)
+        .legend(LegendPos::OutsideRight)
+        .height_weight(1.6);
+    map = map.series(
+        Series::discs(
+            "obstacles",
+            world
+                .discs
+                .iter()
+                .map(|d| (d.x_m, d.y_m, d.diameter_m / 2.0)),
+        )
+        .color(Color::palette(7)),
+    );
+    let styles = [
+        (Color::palette(0), Dash::Solid),
+        (Color::palette(1), Dash::Dashed),
+        (Color::palette(2), Dash::Dotted),
+    ];
+    for (r, (c, dash)) in runs.iter().zip(styles) {
+        map = map.series(
+            Series::line(
+                &format!("{} route", r.controller),
+                r.trace.iter().map(|s| (s.x_m, s.y_m)),
+            )
+            .color(c)
+            .dash(dash)
+            .width(2.0),
+        );
+        map = map.series(
+            Series::points(
+                &format!("{} turning points", r.controller),
+                r.turning_points.iter().map(|p| (p[0], p[1])),
+                Marker::Circle,
+            )
+            .color(c)
+            .marker_size(9.0),
+        );
+    }
+    let s = &world.scenario;
+    map = map
+        .series(
+            Series::points("start", [(s.robot.x_m, s.robot.y_m)], Marker::Square)
+                .color(Color::palette(4)),
+        )
+        .series(
+            Series::points(
+                "target",
+                world.route.iter().map(|p| (p.x_m, p.y_m)),
+                Marker::Cross,
+            )
+            .color(Color::palette(3))
+            .marker_size(14.0),
+        );
+    let mut pres = Panel::new()
+        .title("Obstacle presence along the runs")
+        .x_label("step (0.10 m)")
+        .y_label("presence")
+        .y_range(0.0, 1.05)
+        .legend(LegendPos::OutsideRight);
+    for (r, (c, dash)) in runs.iter().zip(styles) {
+        let ys: Vec<f64> = r.trace.iter().map(|s| s.presence).collect();
+        pres = pres.series(
+            Series::line_y(&r.controller, &ys)
+                .color(c)
+                .dash(dash)
+                .width(2.0),
+        );
+    }
+    pres = pres.series(
+        Series::hline(
+            &format!("threshold {}", s.control.avoid_threshold),
+            s.control.avoid_threshold,
+        )
+        .dash(Dash::Dotted),
+    );
+    Figure::new(1000, 900)
+        .title(&format!("odbot simulate: {name}"))
+        .panel(map)
+        .panel(pres)
+        .save(path)?;
+    Ok(())
+}
+
+#[derive(Default, Serialize)]
+struct Stats {
+    success_rate: f64,
+    collisions: usize,
+    not_reached: usize,
+    mean_min_clearance_m: f64,
+    mean_path_length_ratio: f64,
+    #[serde(skip)]
+    successes: usize,
+    #[serde(skip)]
+    clearance_sum: f64,
+    #[serde(skip)]
+    ratio_sum: f64,
+    #[serde(skip)]
+    ratio_count: usize,
+}
+
+impl Stats {
+    fn add(&mut self, r: &RunResult, ideal_length_m: f64) {
+        if r.reached && !r.collided {
+            self.successes += 1;
+        }
+        if r.collided {
+            self.collisions += 1;
+        } else if !r.reached {
+            self.not_reached += 1;
+        }
+        self.clearance_sum += r.min_clearance_m;
+        if ideal_length_m > 0.0 {
+            self.ratio_sum += r.path_length_m / ideal_length_m;
+            self.ratio_count += 1;
+        }
+    }
+
+    fn finish(&mut self, n: usize) {
+        self.success_rate = self.successes as f64 / n.max(1) as f64;
+        self.mean_min_clearance_m = self.clearance_sum / n.max(1) as f64;
+        self.mean_path_length_ratio = self.ratio_sum / self.ratio_count.max(1) as f64;
+    }
+}
+
+fn run_random(n: usize, seed: u64, perception: Perception, json: bool) -> Result<(), CliError> {
+    let t0 = std::time::Instant::now();
+    let mut vision_est = VisionEstimator::new(perception);
+    let (mut vision, mut ideal) = (Stats::default(), Stats::default());
+    let mut failures = Vec::new();
+    let mut steps = 0usize;
+    for i in 0..n {
+        let world = World::new(random::scenario(seed, i), &format!("random scenario {i}"))
+            .map_err(|e| CliError::Runtime(e.into()))?;
+        let v = closed_loop::run(&world, &mut vision_est);
+        let id = closed_loop::run(
+            &world,
+            &mut IdealEstimator {
+                rule: IdealRule::Thesis,
+            },
+        );
+        steps += v.steps;
+        vision.add(&v, id.path_length_m);
+        ideal.add(&id, id.path_length_m);
+        if !(v.reached && !v.collided) {
+            failures.push(format!(
+                "scenario {i}: vision {} (min clearance {:.2} m); ideal {}",
+                if v.collided {
+                    "collided"
+                } else {
+                    "did not reach the target"
+                },
+                v.min_clearance_m,
+                if id.collided {
+                    "collided"
+                } else if id.reached {
+                    "reached"
+                } else {
+                    "did not reach"
+                }
+            ));
+        }
+        if !json && (i + 1) % 10 == 0 {
+            eprintln!(
+                "  {}/{} scenarios, {:.0} s",
+                i + 1,
+                n,
+                t0.elapsed().as_secs_f64()
+            );
+        }
+    }
+    vision.finish(n);
+    ideal.finish(n);
+    let secs = t0.elapsed().as_secs_f64();
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "scenarios": n, "seed": seed, "vision": vision, "ideal": ideal,
+                "wall_time_s": secs, "vision_steps": steps,
+            }))
+            .map_err(anyhow::Error::from)?
+        );
+    } else {
+        println!("{n} random scenarios, seed {seed}:");
+        for (name, s) in [("vision", &vision), ("ideal", &ideal)] {
+            println!(
+                "  {:<7} success {:>5.1} % ({} of {n}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}",
+                name,
+                100.0 * s.success_rate,
+                s.successes,
+                s.collisions,
+                s.not_reached,
+                s.mean_min_clearance_m,
+                s.mean_path_length_ratio
+            );
+        }
+        for f in &failures {
+            println!("  {f}");
+        }
+        println!(
+            "  time {:.1} s ({:.1} ms per vision step incl. rendering, {} steps)",
+            secs,
+            1e3 * secs / steps.max(1) as f64,
+            steps
+        );
+    }
+    Ok(())
+}
