@@ -1,0 +1,111 @@
+//! Criterion benchmarks of the simulator's closed loop at 320x240: one step (render the
+//! camera frame, perceive, control, move the vehicle) and the whole Table 6 run with the
+//! vision pipeline.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use odbot::cli::presence::load_model;
+use odbot::control::{Controller, Located, Mode, Perceived, TickInput};
+use odbot::perception::pipeline::Perception;
+use odbot::rng::Rng;
+use odbot::sim::closed_loop::{self, VisionEstimator};
+use odbot::sim::render::{Pose, SensorEffects};
+use odbot::sim::vehicle::{Vehicle, VehicleState};
+use odbot::sim::world::World;
+use odbot::vision::RgbImage;
+use std::hint::black_box;
+use std::path::Path;
+
+fn table6() -> World {
+    World::load(Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/scenarios/table6.toml"
+    )))
+    .expect("shipped scenario")
+}
+
+fn closed_loop_step(c: &mut Criterion) {
+    let world = table6();
+    let model = load_model(None).expect("built-in model");
+    let mut perception = Perception::new(&model, None, None).expect("model matches");
+    let mut controller = Controller::new(world.control, Mode::Auto, world.route.clone());
+    let mut vehicle = Vehicle::new(
+        world.scenario.vehicle,
+        VehicleState {
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_deg: world.scenario.robot.heading_deg,
+            speed_mps: 1.0,
+            steer_deg: 0.0,
+        },
+    );
+    let mut rng = Rng::new(1);
+    let mut buf = Vec::new();
+    let effects = SensorEffects {
+        gain: 1.0,
+        noise_sigma: 2.0,
+    };
+    let mut t_ms = 0u64;
+    c.bench_function("closed_loop/step_320x240", |b| {
+        b.iter(|| {
+            // Keep the robot on the approach so every step sees the obstacle.
+            if vehicle.state.x_m > 2.0 {
+                vehicle.state.x_m = 0.0;
+                vehicle.state.y_m = 0.0;
+            }
+            let st = vehicle.state;
+            let pose = Pose {
+                x_m: st.x_m,
+                y_m: st.y_m,
+                heading_deg: st.heading_deg,
+            };
+            world
+                .renderer
+                .render_into(pose, &world.obstacles, effects, &mut rng, &mut buf);
+            let img = RgbImage::new(320, 240, std::mem::take(&mut buf)).expect("frame");
+            let presence = perception.process(&img).map(|r| r.presence).unwrap_or(0.0);
+            buf = img.into_raw();
+            let per = Perceived {
+                presence: odbot::control::avoid::PresenceReading {
+                    centre: presence,
+                    left: None,
+                    right: None,
+                },
+                frame: t_ms / 100,
+                captured_ms: t_ms,
+                latency_ms: 0.0,
+            };
+            let loc = Located {
+                position: odbot::control::Enu::new(st.x_m, st.y_m),
+                heading_deg: st.heading_deg,
+                fix_ms: t_ms,
+                fix_ok: true,
+            };
+            let out = controller.step(TickInput {
+                t_ms,
+                perceived: Some(&per),
+                located: Some(&loc),
+                commands: &[],
+            });
+            vehicle.step(out.command, 0.1);
+            t_ms += 100;
+            black_box(out.command)
+        })
+    });
+}
+
+fn table6_run(c: &mut Criterion) {
+    let world = table6();
+    let model = load_model(None).expect("built-in model");
+    let mut g = c.benchmark_group("closed_loop");
+    g.sample_size(10);
+    g.bench_function("table6_vision_run", |b| {
+        b.iter(|| {
+            let mut est = VisionEstimator::new(Perception::new(&model, None, None).expect("model"));
+            black_box(closed_loop::run(&world, &mut est).steps)
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, closed_loop_step, table6_run);
+criterion_main!(benches);
