@@ -15,7 +15,8 @@ fn video_bytes() -> (Vec<u8>, u64) {
     let rate = FrameRate::new(30, 1).expect("rate");
     let mut n = 0;
     {
-        let mut w = Y4mWriter::new(&mut out, "bench.y4m", 320, 240, WriteChroma::C444, rate).expect("writer");
+        let mut w = Y4mWriter::new(&mut out, "bench.y4m", 320, 240, WriteChroma::C444, rate)
+            .expect("writer");
         for f in synth::generate(SynthKind::C) {
             w.write_frame(&f.image).expect("frame");
             n += 1;
@@ -34,7 +35,8 @@ fn presence_throughput(c: &mut Criterion) {
     g.bench_function("y4m_320x240_decode_to_presence", |b| {
         b.iter(|| {
             let mut p = Perception::new(&model, None, None).expect("model");
-            let src = VideoSource::y4m(std::io::Cursor::new(bytes.clone()), "bench.y4m").expect("y4m");
+            let src =
+                VideoSource::y4m(std::io::Cursor::new(bytes.clone()), "bench.y4m").expect("y4m");
             let mut sum = 0.0;
             for f in src {
                 let f = f.expect("frame");

@@ -43,6 +43,10 @@ enum Command {
         /// Presence model (default: the built-in model).
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Avoidance policy: `scenario` (as the scenario file says; the thesis' by default) or
+        /// `hysteresis` (turn until presence <= 0.35, then 1 m straight before navigating).
+        #[arg(long, value_enum, default_value_t = PolicyArg::Scenario)]
+        policy: PolicyArg,
     },
     /// MPEG-7 DCD, HTD, EHD and SCD of the six regions of one image.
     Descriptors {
@@ -118,6 +122,12 @@ enum Command {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum PolicyArg {
+    Scenario,
+    Hysteresis,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum HtdModeArg {
     Xm,
     Resample,
@@ -147,6 +157,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             csv,
             json,
             model,
+            policy,
         } => odbot::cli::simulate::run(odbot::cli::simulate::SimulateArgs {
             scenario,
             random,
@@ -155,6 +166,10 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             csv,
             json,
             model,
+            policy: match policy {
+                PolicyArg::Scenario => odbot::cli::simulate::Policy::Scenario,
+                PolicyArg::Hysteresis => odbot::cli::simulate::Policy::Hysteresis,
+            },
         }),
         Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
         Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),

@@ -28,6 +28,26 @@ pub struct SimulateArgs {
     pub csv: Option<PathBuf>,
     pub json: bool,
     pub model: Option<PathBuf>,
+    pub policy: Policy,
+}
+
+/// Avoidance policy for the run: the thesis' as the scenario says, or with hysteresis and a
+/// straight stretch after each episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    Scenario,
+    Hysteresis,
+}
+
+/// Release threshold and hold distance of [`Policy::Hysteresis`].
+pub const HYSTERESIS_RELEASE: f64 = 0.35;
+pub const HYSTERESIS_HOLD_M: f64 = 1.0;
+
+fn apply_policy(s: &mut Scenario, policy: Policy) {
+    if policy == Policy::Hysteresis {
+        s.control.avoid_release_threshold = Some(HYSTERESIS_RELEASE);
+        s.control.avoid_hold_m = HYSTERESIS_HOLD_M;
+    }
 }
 
 #[derive(Serialize)]
@@ -37,8 +57,8 @@ struct ScenarioReport<'a> {
     turning_point_discrepancy_m: Option<f64>,
 }
 
-fn load_world(path: Option<&Path>) -> Result<(World, String), CliError> {
-    let (scenario, name) = match path {
+fn load_world(path: Option<&Path>, policy: Policy) -> Result<(World, String), CliError> {
+    let (mut scenario, name) = match path {
         Some(p) => (
             Scenario::load(p).map_err(|e| CliError::Input(e.into()))?,
             p.file_stem()
@@ -54,6 +74,7 @@ fn load_world(path: Option<&Path>) -> Result<(World, String), CliError> {
             "table6".to_string(),
         ),
     };
+    apply_policy(&mut scenario, policy);
     let label = path.map_or("config/scenarios/table6.toml (built in)".into(), |p| {
         p.display().to_string()
     });
@@ -65,9 +86,9 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
     let model = load_model(args.model.as_deref())?;
     let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     if let Some(n) = args.random {
-        return run_random(n, args.seed, perception()?, args.json);
+        return run_random(n, args.seed, perception()?, args.json, args.policy);
     }
-    let (world, name) = load_world(args.scenario.as_deref())?;
+    let (world, name) = load_world(args.scenario.as_deref(), args.policy)?;
     let t0 = std::time::Instant::now();
     let mut vision = VisionEstimator::new(perception()?);
     let runs = vec![
@@ -350,14 +371,22 @@ impl Stats {
     }
 }
 
-fn run_random(n: usize, seed: u64, perception: Perception, json: bool) -> Result<(), CliError> {
+fn run_random(
+    n: usize,
+    seed: u64,
+    perception: Perception,
+    json: bool,
+    policy: Policy,
+) -> Result<(), CliError> {
     let t0 = std::time::Instant::now();
     let mut vision_est = VisionEstimator::new(perception);
     let (mut vision, mut ideal) = (Stats::default(), Stats::default());
     let mut failures = Vec::new();
     let mut steps = 0usize;
     for i in 0..n {
-        let world = World::new(random::scenario(seed, i), &format!("random scenario {i}"))
+        let mut scenario = random::scenario(seed, i);
+        apply_policy(&mut scenario, policy);
+        let world = World::new(scenario, &format!("random scenario {i}"))
             .map_err(|e| CliError::Runtime(e.into()))?;
         let v = closed_loop::run(&world, &mut vision_est);
         let id = closed_loop::run(

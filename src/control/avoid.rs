@@ -39,6 +39,12 @@ pub enum AvoidPolicy {
 pub struct AvoidParams {
     /// Presence above which the robot turns.
     pub threshold: f64,
+    /// Once turning, the robot keeps turning until the presence drops to or below this
+    /// (hysteresis). Equal to `threshold` in the thesis' policy.
+    pub release_threshold: f64,
+    /// After an episode ends, drive straight this far before navigation may steer again, so
+    /// the robot does not turn straight back into the obstacle it just avoided (0 = thesis).
+    pub hold_after_m: f64,
     pub side: Side,
     /// Steering angle while avoiding (the turn rate follows from speed and wheelbase).
     pub steer_deg: f64,
@@ -51,6 +57,8 @@ impl Default for AvoidParams {
     fn default() -> Self {
         Self {
             threshold: 0.55,
+            release_threshold: 0.55,
+            hold_after_m: 0.0,
             side: Side::Right,
             steer_deg: 30.0,
             speed_mps: 1.0,
@@ -102,7 +110,12 @@ impl Avoider {
     pub fn step(&mut self, params: &AvoidParams, presence: PresenceReading) -> AvoidStep {
         // A non-finite presence never starts an episode (and ends one): the perception stage
         // guarantees finite values, this is belt and braces.
-        let above = presence.centre.is_finite() && presence.centre > params.threshold;
+        let limit = if self.active.is_some() {
+            params.release_threshold.min(params.threshold)
+        } else {
+            params.threshold
+        };
+        let above = presence.centre.is_finite() && presence.centre > limit;
         match (self.active, above) {
             (None, false) => AvoidStep::Clear,
             (Some(_), false) => {
@@ -233,6 +246,29 @@ mod tests {
                 ..
             }
         ));
+    }
+
+    #[test]
+    fn hysteresis_keeps_turning_until_the_release_threshold() {
+        let p = AvoidParams {
+            release_threshold: 0.3,
+            ..Default::default()
+        };
+        let mut a = Avoider::default();
+        assert_eq!(
+            a.step(&p, reading(0.5)),
+            AvoidStep::Clear,
+            "0.5 does not start"
+        );
+        assert!(matches!(
+            a.step(&p, reading(0.6)),
+            AvoidStep::Avoid { started: true, .. }
+        ));
+        assert!(matches!(
+            a.step(&p, reading(0.4)),
+            AvoidStep::Avoid { started: false, .. }
+        ));
+        assert_eq!(a.step(&p, reading(0.3)), AvoidStep::Ended);
     }
 
     #[test]

@@ -226,6 +226,10 @@ pub struct Controller {
     avoider: Avoider,
     manual: Option<(MotorCommand, u64)>,
     stop_reason: Option<StopReason>,
+    /// Distance still to drive straight after an avoidance episode (`hold_after_m`).
+    hold_remaining_m: f64,
+    /// Time and speed of the previous auto tick, to integrate the distance driven.
+    last_auto: Option<(u64, f64)>,
 }
 
 impl Controller {
@@ -238,6 +242,8 @@ impl Controller {
             avoider: Avoider::default(),
             manual: None,
             stop_reason: None,
+            hold_remaining_m: 0.0,
+            last_auto: None,
         }
     }
 
@@ -413,6 +419,10 @@ impl Controller {
         let nav = self
             .navigator
             .step(&self.params.nav, loc.position, loc.heading_deg);
+        if let Some((t0, v)) = self.last_auto {
+            let driven_m = v.abs() * t_ms.saturating_sub(t0) as f64 / 1000.0;
+            self.hold_remaining_m = (self.hold_remaining_m - driven_m).max(0.0);
+        }
         let arrived = match nav {
             NavStep::Drive { arrived, .. } | NavStep::Complete { arrived } => arrived,
             NavStep::Idle => None,
@@ -440,7 +450,7 @@ impl Controller {
             }
             NavStep::Idle => return MotorCommand::STOP,
         };
-        match self.avoider.step(&self.params.avoid, per.presence) {
+        let command = match self.avoider.step(&self.params.avoid, per.presence) {
             AvoidStep::Avoid {
                 steer_deg,
                 speed_mps,
@@ -469,13 +479,20 @@ impl Controller {
                         kind: EventKind::AvoidanceEnd,
                         detail: format!("presence {:.2}: resuming navigation", per.presence.centre),
                     });
+                    self.hold_remaining_m = self.params.avoid.hold_after_m;
                 }
                 MotorCommand {
                     speed_mps: nav_command.speed_mps,
-                    steer_deg: nav_command.steer_deg,
+                    steer_deg: if self.hold_remaining_m > 0.0 {
+                        0.0
+                    } else {
+                        nav_command.steer_deg
+                    },
                 }
             }
-        }
+        };
+        self.last_auto = Some((t_ms, command.speed_mps));
+        command
     }
 }
 
@@ -541,6 +558,24 @@ mod tests {
         let o = tick(&mut c, 200, 0.2, &[]);
         assert_eq!(o.command.steer_deg, 0.0);
         assert_eq!(kinds(&o), vec![EventKind::AvoidanceEnd]);
+    }
+
+    #[test]
+    fn after_avoiding_the_robot_holds_its_heading_for_the_configured_distance() {
+        let mut params = ControlParams::default();
+        params.avoid.hold_after_m = 0.25;
+        let mut c = Controller::new(params, Mode::Auto, vec![Enu::new(-10.0, 10.0)]);
+        assert!(
+            tick(&mut c, 0, 0.1, &[]).command.steer_deg < 0.0,
+            "navigates left"
+        );
+        assert_eq!(tick(&mut c, 100, 0.9, &[]).command.steer_deg, 30.0);
+        // Ended: straight for 0.25 m at 1 m/s, i.e. this tick and the next two.
+        assert_eq!(tick(&mut c, 200, 0.1, &[]).command.steer_deg, 0.0);
+        assert_eq!(tick(&mut c, 300, 0.1, &[]).command.steer_deg, 0.0);
+        assert_eq!(tick(&mut c, 400, 0.1, &[]).command.steer_deg, 0.0);
+        let o = tick(&mut c, 500, 0.1, &[]);
+        assert!(o.command.steer_deg < 0.0, "navigation again: {o:?}");
     }
 
     #[test]

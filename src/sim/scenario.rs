@@ -142,6 +142,10 @@ pub struct ControlSpec {
     /// Heading errors below this are not corrected (see `control::navigate`).
     pub heading_deadband_deg: f64,
     pub avoid_threshold: f64,
+    /// Hysteresis: keep turning until presence <= this (default: the threshold, as the thesis).
+    pub avoid_release_threshold: Option<f64>,
+    /// Drive straight this far after an avoidance episode (default 0, as the thesis).
+    pub avoid_hold_m: f64,
     pub avoid_side: Side,
     pub avoid_steer_deg: f64,
     pub avoid_policy: AvoidPolicy,
@@ -154,6 +158,8 @@ impl Default for ControlSpec {
             arrival_radius_m: 0.30,
             heading_deadband_deg: 0.0,
             avoid_threshold: 0.55,
+            avoid_release_threshold: None,
+            avoid_hold_m: 0.0,
             avoid_side: Side::Right,
             avoid_steer_deg: 30.0,
             avoid_policy: AvoidPolicy::Fixed,

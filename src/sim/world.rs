@@ -123,6 +123,8 @@ impl World {
             },
             avoid: AvoidParams {
                 threshold: c.avoid_threshold,
+                release_threshold: c.avoid_release_threshold.unwrap_or(c.avoid_threshold),
+                hold_after_m: c.avoid_hold_m,
                 side: c.avoid_side,
                 steer_deg: c.avoid_steer_deg.min(scenario.vehicle.max_steer_deg),
                 speed_mps: c.cruise_speed_mps,
