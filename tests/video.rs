@@ -304,7 +304,7 @@ fn y4m_decode_speed() {
         println!("y4m {name} 320x240 conversion alone: {ms:.4} ms/frame (CPU)");
     }
     let one = jpeg(&scene(320, 240, 0));
-    let stream: Vec<u8> = std::iter::repeat(one).take(200).flatten().collect();
+    let stream: Vec<u8> = std::iter::repeat_n(one, 200).flatten().collect();
     let mut n = 0;
     let mut input = Some(stream);
     let ms = cpu_ms_per_run(1, || {
@@ -319,7 +319,10 @@ fn valid_y4m_stream() -> Vec<u8> {
     let mut s = b"YUV4MPEG2 W33 H32 F25:1 C420jpeg\n".to_vec();
     for k in 0..3u8 {
         s.extend_from_slice(b"FRAME\n");
-        s.extend(std::iter::repeat(k.wrapping_mul(40)).take(33 * 32 + 2 * 17 * 16));
+        s.extend(std::iter::repeat_n(
+            k.wrapping_mul(40),
+            33 * 32 + 2 * 17 * 16,
+        ));
     }
     s
 }

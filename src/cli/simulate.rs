@@ -398,7 +398,7 @@ fn run_random(
         steps += v.steps;
         vision.add(&v, id.path_length_m);
         ideal.add(&id, id.path_length_m);
-        if !(v.reached && !v.collided) {
+        if !v.reached || v.collided {
             failures.push(format!(
                 "scenario {i}: vision {} (min clearance {:.2} m); ideal {}",
                 if v.collided {

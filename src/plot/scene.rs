@@ -496,7 +496,7 @@ fn place_legend(panel: &Panel, lb: &LegendBox, area: &PlotArea, m: Metrics) -> O
                     .iter()
                     .filter(|&&p| rect.contains(p, margin))
                     .count();
-                if best.map_or(true, |(h, _)| hits < h) {
+                if best.is_none_or(|(h, _)| hits < h) {
                     best = Some((hits, rect));
                 }
             }

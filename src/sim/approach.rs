@@ -65,7 +65,6 @@ pub fn style(index: usize) -> Option<ApproachStyle> {
             obstacle_height_m: 0.75,
             lateral_m: 0.1,
             noise_sigma: 1.5,
-            ..base
         }),
         _ => None,
     }

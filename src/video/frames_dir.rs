@@ -253,7 +253,7 @@ mod tests {
         pgm.extend((0..32 * 32).map(|i| (i % 256) as u8));
         std::fs::write(dir.join("f_1.pgm"), pgm).unwrap();
         let mut ppm = b"P6\n32 32\n255\n".to_vec();
-        ppm.extend(std::iter::repeat([10u8, 20, 30]).take(32 * 32).flatten());
+        ppm.extend(std::iter::repeat_n([10u8, 20, 30], 32 * 32).flatten());
         std::fs::write(dir.join("f_2.PPM"), ppm).unwrap();
         let img = super::super::mjpeg::tests::test_image(32, 32);
         std::fs::write(

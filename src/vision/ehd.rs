@@ -161,7 +161,7 @@ impl SubBlockArea {
     fn new(block: usize) -> Self {
         let quarter = block * block;
         let area = quarter as f64 / 4.0;
-        let exact_inverse = quarter % 4 == 0 && (quarter / 4).is_power_of_two();
+        let exact_inverse = quarter.is_multiple_of(4) && (quarter / 4).is_power_of_two();
         Self {
             area,
             inverse: exact_inverse.then(|| 1.0 / area),
