@@ -100,6 +100,10 @@ enum Command {
         /// Descriptor groups whose network inputs are zeroed: color, texture, edge.
         #[arg(long)]
         zero: Option<String>,
+        /// Refresh the reference frame after FRAMES consecutive frames with presence below
+        /// BELOW (thesis future work; off by default), e.g. `0.1:30`.
+        #[arg(long, value_name = "BELOW:FRAMES")]
+        refresh_reference: Option<String>,
     },
     /// Trains and selects the presence network (thesis chapter 8) and writes the model file.
     Train {
@@ -180,7 +184,11 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             plot,
             truth,
             zero,
+            refresh_reference,
         } => {
+            let refresh = refresh_reference
+                .map(|r| odbot::cli::presence::parse_refresh(&r))
+                .transpose()?;
             let zero = zero
                 .map(|z| InputMask::parse_groups(&z))
                 .transpose()
@@ -192,6 +200,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 plot: plot.as_deref(),
                 truth: truth.as_deref(),
                 zero,
+                refresh,
             })
         }
         Command::Train {

@@ -144,3 +144,54 @@ fn unreadable_input_and_bad_options_are_usage_errors() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("shape"));
 }
+
+#[test]
+fn refreshing_the_reference_compares_with_recent_obstacle_free_frames() {
+    let frames = tmp("refresh-video");
+    let truth = tmp("refresh-truth.csv");
+    let out = odbot(&[
+        "synth",
+        "d",
+        "--out",
+        frames.to_str().unwrap(),
+        "--truth",
+        truth.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let run = |extra: &[&str], name: &str| {
+        let csv = tmp(name);
+        let mut args = vec![
+            "presence",
+            frames.to_str().unwrap(),
+            "--csv",
+            csv.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = odbot(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        rows(&csv)
+    };
+    let fixed = run(&[], "fixed.csv");
+    // Every frame counts as obstacle-free and becomes the next frame's reference: the
+    // reference distances then measure frame-to-frame change only, far below the growth
+    // against the first frame.
+    let refreshed = run(&["--refresh-reference", "1.0:1"], "refreshed.csv");
+    let last = |r: &[Vec<f64>]| r[r.len() - 1][5];
+    assert!(
+        last(&refreshed) < 0.5 * last(&fixed),
+        "{} vs {}",
+        last(&refreshed),
+        last(&fixed)
+    );
+    let out = odbot(&[
+        "presence",
+        frames.to_str().unwrap(),
+        "--refresh-reference",
+        "2:0",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+}

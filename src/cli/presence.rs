@@ -10,7 +10,7 @@ use super::CliError;
 use crate::perception::features::{smooth, Features, FEATURE_NAMES};
 use crate::perception::mlp::InputMask;
 use crate::perception::model::Model;
-use crate::perception::pipeline::Perception;
+use crate::perception::pipeline::{Perception, RefreshPolicy};
 use crate::perception::train::slope_similarity;
 use crate::plot::{Dash, Figure, Panel, Series};
 use anyhow::Context;
@@ -115,12 +115,34 @@ pub struct PresenceArgs<'a> {
     pub plot: Option<&'a Path>,
     pub truth: Option<&'a Path>,
     pub zero: Option<InputMask>,
+    /// Refresh the reference from frames believed obstacle-free (off by default).
+    pub refresh: Option<RefreshPolicy>,
+}
+
+/// Parses `--refresh-reference BELOW:FRAMES`, e.g. `0.1:30`.
+pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
+    let (below, frames) = s.split_once(':').with_context(|| {
+        format!("--refresh-reference {s:?}: expected BELOW:FRAMES, e.g. 0.1:30")
+    })?;
+    let below: f64 = below
+        .trim()
+        .parse()
+        .with_context(|| format!("--refresh-reference: bad presence {below:?}"))?;
+    let frames: u32 = frames
+        .trim()
+        .parse()
+        .with_context(|| format!("--refresh-reference: bad frame count {frames:?}"))?;
+    if !(0.0..=1.0).contains(&below) || frames == 0 {
+        anyhow::bail!("--refresh-reference: presence must be in [0, 1] and frames at least 1");
+    }
+    Ok(RefreshPolicy { below, frames })
 }
 
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let model = load_model(args.model)?;
     let truth = args.truth.map(read_truth).transpose()?;
-    let mut perception = Perception::new(&model, args.zero, None).map_err(anyhow::Error::from)?;
+    let mut perception =
+        Perception::new(&model, args.zero, args.refresh).map_err(anyhow::Error::from)?;
     let source = crate::video::open(args.input).map_err(anyhow::Error::from)?;
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(
