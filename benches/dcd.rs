@@ -7,6 +7,10 @@
 //! Run: `cargo bench --bench dcd`
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use odbot::sim::render::{
+    obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
+};
+use odbot::sim::texture::{default_barrel, GroundColors};
 use odbot::vision::dcd::{DcdExtractor, DcdParams};
 use odbot::vision::{Region, RgbImage};
 use std::hint::black_box;
@@ -28,6 +32,68 @@ fn noisy(base: &RgbImage, seed: u64, amp: i32) -> RgbImage {
         *v = (*v as i32 + n).clamp(0, 255) as u8;
     }
     RgbImage::new(base.width(), base.height(), data).expect("same size")
+}
+
+/// The rendered camera-like frame of `benches/descriptors.rs` (the robot's reference case).
+fn scene() -> RgbImage {
+    let backdrop = Backdrop::default_with_seed(11, GroundColors::default());
+    let barrel = ObstacleLook {
+        x_m: 0.3,
+        y_m: 3.5,
+        diameter_m: 0.60,
+        height_m: 0.60,
+        image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
+    };
+    let mut rng = odbot::rng::Rng::new(1);
+    let mut buf = Vec::new();
+    Renderer::new(Camera::default(), backdrop).render_into(
+        Pose::default(),
+        &[barrel],
+        SensorEffects {
+            gain: 1.0,
+            noise_sigma: 3.0,
+        },
+        &mut rng,
+        &mut buf,
+    );
+    RgbImage::new(320, 240, buf).expect("320x240 frame")
+}
+
+/// The robot's per-frame DCD work on the rendered scene and on pinknoise: whole, centre, both
+/// as two calls, and both through the shared `extract_frame`, with spatial coherency on (the
+/// XM default) and off (what perception uses).
+fn robot(c: &mut Criterion) {
+    let mut g = c.benchmark_group("robot");
+    for (name, img) in [("scene", scene()), ("pinknoise", load("pinknoise_320x240"))] {
+        let whole = img.view();
+        let centre = img.crop(Region::Center.rect(img.width(), img.height()));
+        for sc in [true, false] {
+            let tag = if sc { "sc" } else { "nosc" };
+            let mut ex = DcdExtractor::new(DcdParams {
+                spatial_coherency: sc,
+                ..DcdParams::default()
+            });
+            g.bench_function(format!("{name}/{tag}/whole"), |b| {
+                b.iter(|| black_box(ex.extract(black_box(&whole))))
+            });
+            g.bench_function(format!("{name}/{tag}/centre"), |b| {
+                b.iter(|| black_box(ex.extract(black_box(&centre))))
+            });
+            g.bench_function(format!("{name}/{tag}/whole+centre"), |b| {
+                b.iter(|| {
+                    black_box((
+                        ex.extract(black_box(&whole)),
+                        ex.extract(black_box(&centre)),
+                    ))
+                })
+            });
+            let rect = Region::Center.rect(img.width(), img.height());
+            g.bench_function(format!("{name}/{tag}/frame"), |b| {
+                b.iter(|| black_box(ex.extract_frame(black_box(&whole), rect)))
+            });
+        }
+    }
+    g.finish();
 }
 
 fn bench(c: &mut Criterion) {
@@ -71,6 +137,6 @@ fn bench(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(30).warm_up_time(std::time::Duration::from_millis(500)).measurement_time(std::time::Duration::from_secs(2));
-    targets = bench
+    targets = robot, bench
 }
 criterion_main!(benches);

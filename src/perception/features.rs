@@ -142,7 +142,11 @@ impl FeatureExtractor {
     pub fn new(settings: FeatureSettings) -> Self {
         Self {
             settings,
-            dcd_x: dcd::DcdExtractor::new(dcd::DcdParams::default()),
+            // The features match DCDs without spatial coherency, so none is computed.
+            dcd_x: dcd::DcdExtractor::new(dcd::DcdParams {
+                spatial_coherency: false,
+                ..dcd::DcdParams::default()
+            }),
             htd_x: htd::HtdExtractor::new(settings.htd_mode.into()),
             ehd_x: ehd::EhdExtractor::new(),
             reference: None,
@@ -157,14 +161,17 @@ impl FeatureExtractor {
     /// centre).
     pub fn describe(&mut self, img: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
         let (w, h) = (img.width(), img.height());
-        let centre = img.crop(Region::Center.rect(w, h));
-        let whole = img.view();
+        let centre_rect = Region::Center.rect(w, h);
+        let centre = img.crop(centre_rect);
+        let centre_htd = self.htd_x.extract(&centre)?;
+        // Both DCDs from one grouping of the frame's colours.
+        let (whole_dcd, centre_dcd) = self.dcd_x.extract_frame(&img.view(), centre_rect);
         Ok(FrameDescriptors {
             width: w,
             height: h,
-            centre_htd: self.htd_x.extract(&centre)?,
-            centre_dcd: self.dcd_x.extract(&centre),
-            whole_dcd: self.dcd_x.extract(&whole),
+            centre_htd,
+            centre_dcd,
+            whole_dcd,
             centre_ehd: self.ehd_x.extract(&centre),
         })
     }

@@ -52,7 +52,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::color::{luv_to_rgb, rgb_to_luv};
-use super::RgbView;
+use super::{Rect, RgbView};
 
 /// Extraction settings.
 #[derive(Clone, Copy, Debug)]
@@ -153,12 +153,6 @@ const VAR_RECH: f32 = 90.0;
 const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
-/// Colours per block of the fast path.
-const BLOCK: usize = 32;
-/// Relative and absolute (grid units) safety margins of the distance bounds; the f64
-/// distances carry a relative error below 1e-15.
-const REL_MARGIN: f64 = 1e-12;
-const ABS_MARGIN: f64 = 1.0;
 /// Direct-mapped L*u*v* cache size (entries).
 const CACHE_BITS: u32 = 16;
 
@@ -236,12 +230,11 @@ impl Moments {
         }
     }
     #[inline]
-    fn sub(&mut self, m: u64, x: [i64; 3]) {
-        self.n -= m;
+    fn merge(&mut self, o: &Moments) {
+        self.n += o.n;
         for k in 0..3 {
-            let mx = m as i64 * x[k];
-            self.s1[k] -= mx as i128;
-            self.s2[k] -= mx as i128 * x[k] as i128;
+            self.s1[k] += o.s1[k];
+            self.s2[k] += o.s2[k];
         }
     }
     /// Exact Σ (x_k - c_k)² per component, grid² units.
@@ -560,325 +553,261 @@ fn unmorton(m: u32) -> [u8; 3] {
     ]
 }
 
-/// Lanes of the per-colour key vector: one per possible cluster.
-type Keys = [f32; DCNMAX];
-
-/// Extra amount (L*u*v* units) subtracted at every key update: it covers the f32 rounding of
-/// the update (keys and drifts stay below 512, so half an ulp is below 3.1e-5).
-const KEY_SAFETY: f32 = 1e-4;
-
-/// `x` as an f32 that is not above it: rounding to nearest moves by at most |x|·2^-24 (or
-/// 2^-150 near zero), less than what is subtracted first. Branch-free so that loops over the
-/// eight lanes vectorise.
-#[inline]
-fn f32_down(x: f64) -> f32 {
-    (x - x.abs() * (1.0 / 4_194_304.0) - 1e-30) as f32
-}
-
-/// `x` as an f32 that is not below it.
-#[inline]
-fn f32_up(x: f64) -> f32 {
-    (x + x.abs() * (1.0 / 4_194_304.0) + 1e-30) as f32
-}
-
-#[inline]
-fn min_f32(a: f32, b: f32) -> f32 {
-    if b < a {
-        b
-    } else {
-        a
-    }
-}
-
-/// Distinct colours of the region (Morton order), their blocks and the bound state.
-///
-/// Bounds (Elkan-style, one per centroid): after an exact evaluation a colour stores, for
-/// every other centroid j, `key_j = lb_j - ub` in L*u*v* units (rounded down to f32), where
-/// `ub` bounds its distance to its own centroid from above and `lb_j` its distance to j from
-/// below. Centroid j drifting by δ_j lowers `key_j` by at most δ_a + δ_j (triangle
-/// inequality), so the colour's nearest centroid provably stays `a`, strictly and by more than
-/// the f64 rounding of the distances, while every `key_j > 0`. Keys are rebased lazily: each
-/// block of colours remembers the pass it was last updated and the per-lane minimum of its
-/// keys, and the cumulative drift of every centroid is kept per pass.
+/// Distinct colours of a region in Morton order of their RGB, with their pixel counts.
 #[derive(Default)]
 struct Points {
-    /// Grid coordinates as f64 (exact integers) and as integers.
+    code: Vec<u32>,
+    /// Grid coordinates as f64 (exact integers below 2^41).
     x: Vec<[f64; 3]>,
-    xi: Vec<[i64; 3]>,
-    /// Pixels of each colour.
     n: Vec<u32>,
-    /// Current cluster.
-    asg: Vec<u8>,
-    /// Upper bound of the distance to the own centroid (L*u*v*, f32 rounded up).
-    ub: Vec<f32>,
-    /// Lower bounds of the distances to the other centroids (L*u*v*, f32 rounded down;
-    /// +inf in the own lane and in unused lanes).
-    keys: Vec<Keys>,
-    /// Spatial-coherency colour mask.
-    mask: Vec<u8>,
-    // blocks of BLOCK consecutive colours
-    b_margin: Vec<Keys>,
-    b_time: Vec<u32>,
-    b_clusters: Vec<u8>,
-    b_lo: Vec<[f64; 3]>,
-    b_hi: Vec<[f64; 3]>,
-    /// Cumulative drift (L*u*v*, rounded up) of each centroid, per assignment pass.
-    d_hist: Vec<[f64; DCNMAX]>,
-    prev: [[i64; 3]; DCNMAX],
-    prev_k: usize,
-    /// Work counter: point-centroid distance evaluations.
-    evals: usize,
 }
 
 impl Points {
     fn clear(&mut self) {
+        self.code.clear();
         self.x.clear();
-        self.xi.clear();
         self.n.clear();
     }
 
-    fn push(&mut self, xi: [i64; 3]) {
-        self.xi.push(xi);
-        self.x.push(as_f64(xi));
-        self.n.push(0);
+    #[inline]
+    fn push(&mut self, code: u32, x: [f64; 3], n: u32) {
+        self.code.push(code);
+        self.x.push(x);
+        self.n.push(n);
     }
 
-    /// Allocates the per-colour state and computes the block boxes.
-    fn finish(&mut self) {
-        let g = self.n.len();
-        self.asg.clear();
-        self.asg.resize(g, 0);
-        self.keys.clear();
-        self.keys.resize(g, [f32::INFINITY; DCNMAX]);
-        self.ub.clear();
-        self.ub.resize(g, 0.0);
-        let nb = g.div_ceil(BLOCK);
-        self.b_margin.clear();
-        self.b_margin.resize(nb, [f32::INFINITY; DCNMAX]);
-        self.b_time.clear();
-        self.b_time.resize(nb, 0);
-        self.b_clusters.clear();
-        self.b_clusters.resize(nb, 0);
-        self.b_lo.clear();
-        self.b_hi.clear();
-        for b in 0..nb {
-            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(g));
+    #[inline]
+    fn xi(&self, g: usize) -> [i64; 3] {
+        self.x[g].map(|v| v as i64)
+    }
+
+    fn len(&self) -> usize {
+        self.n.len()
+    }
+}
+
+/// Colours per leaf of the filtering tree.
+const LEAF: usize = 8;
+/// Absolute margin (grid² units, 2^40 = 6e-8 L*u*v*²) of the box dominance test. Every
+/// coordinate, centroid or colour, lies below 2^41 grid units, so a squared distance is below
+/// 3·2^84 and its f64 evaluation (and so the comparison the reference makes) is off by less
+/// than 2^33, and the dominance value `f` below by less than 2^38.
+const BOX_MARGIN: f64 = 1_099_511_627_776.0;
+
+/// Box, point range and children of a tree node.
+#[derive(Clone, Copy, Default)]
+struct Geo {
+    lo: [f64; 3],
+    hi: [f64; 3],
+    start: u32,
+    end: u32,
+    /// Children (0 for a leaf; the root is never a child).
+    kids: [u32; 2],
+}
+
+/// The filtering tree (Kanungo et al. 2002) over the Morton-sorted colours of a region.
+///
+/// Each node is a binary split of the Morton code (so of one RGB bit plane) and keeps the
+/// L*u*v* bounding box and the exact moments of its colours. A pass pushes the candidate
+/// centroids down the tree, pruning at every node the candidates that are farther than
+/// another from every point of the box (the dominance test, with a margin above the f64
+/// rounding); a node left with one candidate gives it its moments whole, a leaf left with
+/// several evaluates its colours exactly over those. As the moments are exact integers, the
+/// sums are those of the per-pixel assignment, bit for bit.
+#[derive(Default)]
+struct Tree {
+    geo: Vec<Geo>,
+    mom: Vec<Moments>,
+    /// Work counter: node tests and colour-centroid distance evaluations.
+    evals: usize,
+}
+
+impl Tree {
+    fn build(&mut self, p: &Points) {
+        self.geo.clear();
+        self.mom.clear();
+        self.evals = 0;
+        if !p.n.is_empty() {
+            self.geo.push(Geo::default());
+            self.mom.push(Moments::default());
+            self.build_node(p, 0, 0, p.len(), 23);
+        }
+    }
+
+    /// Node `at` over colours `s..e`, whose codes agree above `bit`.
+    fn build_node(&mut self, p: &Points, at: usize, s: usize, e: usize, mut bit: i32) {
+        let mut split = None;
+        if e - s > LEAF {
+            let codes = &p.code[s..e];
+            while bit >= 0 {
+                let mask = 1u32 << bit;
+                if codes[0] & mask != codes[codes.len() - 1] & mask {
+                    // The codes share the bits above `bit` and are sorted: the ones with
+                    // `bit` set are a suffix.
+                    split = Some(s + codes.partition_point(|c| c & mask == 0));
+                    break;
+                }
+                bit -= 1;
+            }
+        }
+        let Some(mid) = split else {
             let mut lo = [f64::MAX; 3];
             let mut hi = [f64::MIN; 3];
-            for p in &self.x[s..e] {
+            let mut m = Moments::default();
+            for g in s..e {
+                let x = p.x[g];
                 for k in 0..3 {
-                    lo[k] = lo[k].min(p[k]);
-                    hi[k] = hi[k].max(p[k]);
+                    lo[k] = lo[k].min(x[k]);
+                    hi[k] = hi[k].max(x[k]);
                 }
+                m.add(p.n[g] as u64, p.xi(g));
             }
-            self.b_lo.push(lo);
-            self.b_hi.push(hi);
+            self.geo[at] = Geo {
+                lo,
+                hi,
+                start: s as u32,
+                end: e as u32,
+                kids: [0, 0],
+            };
+            self.mom[at] = m;
+            return;
+        };
+        let a = self.geo.len();
+        self.geo.push(Geo::default());
+        self.geo.push(Geo::default());
+        self.mom.push(Moments::default());
+        self.mom.push(Moments::default());
+        self.build_node(p, a, s, mid, bit - 1);
+        self.build_node(p, a + 1, mid, e, bit - 1);
+        let (ga, gb) = (self.geo[a], self.geo[a + 1]);
+        let mut geo = Geo {
+            start: s as u32,
+            end: e as u32,
+            kids: [a as u32, a as u32 + 1],
+            ..Geo::default()
+        };
+        for k in 0..3 {
+            geo.lo[k] = ga.lo[k].min(gb.lo[k]);
+            geo.hi[k] = ga.hi[k].max(gb.hi[k]);
         }
-    }
-
-    #[inline]
-    fn block_range(&self, b: usize) -> std::ops::Range<usize> {
-        b * BLOCK..((b + 1) * BLOCK).min(self.n.len())
-    }
-
-    /// Exact nearest centroid (strict `<`, lowest index on ties) and fresh bounds.
-    #[inline]
-    fn full_eval(&mut self, g: usize, cf: &[[f64; 3]; DCNMAX], k: usize) -> usize {
-        let p = self.x[g];
-        // Unused lanes sit at distance 2^100 (cf is padded), so they never win.
-        let mut d = [0.0f64; DCNMAX];
-        for j in 0..DCNMAX {
-            d[j] = dist2(p, cf[j]);
-        }
-        let mut a = 0;
-        for j in 1..k {
-            if d[j] < d[a] {
-                a = j;
-            }
-        }
-        self.evals += k;
-        let mut keys = [0.0f32; DCNMAX];
-        for j in 0..DCNMAX {
-            let lb = f32_down((d[j].sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN) * (1.0 / GRID));
-            keys[j] = if j == a { f32::INFINITY } else { lb };
-        }
-        self.keys[g] = keys;
-        self.ub[g] = upper_bound(d[a]);
-        a
-    }
-
-    /// Elkan step for a colour whose bounds failed: tighten the own distance, then evaluate
-    /// exactly only the centroids whose lower bound no longer clears it. Centroids left out
-    /// are provably farther (by more than the f64 rounding), so the argmin over the evaluated
-    /// ones, lowest index on ties, is the exact nearest centroid.
-    #[inline]
-    fn partial_eval(&mut self, g: usize, a: usize, cf: &[[f64; 3]; DCNMAX], k: usize) -> usize {
-        let p = self.x[g];
-        let da = dist2(p, cf[a]);
-        let ub = upper_bound(da);
-        let (mut best, mut bestd) = (a, da);
-        let mut n = 1;
-        for j in 0..k {
-            if j == a || self.keys[g][j] > ub {
-                continue;
-            }
-            let dj = dist2(p, cf[j]);
-            n += 1;
-            self.keys[g][j] = lower_bound(dj);
-            if dj < bestd || (dj == bestd && j < best) {
-                best = j;
-                bestd = dj;
-            }
-        }
-        self.evals += n;
-        if best != a {
-            self.keys[g][a] = lower_bound(da);
-            self.keys[g][best] = f32::INFINITY;
-            self.ub[g] = upper_bound(bestd);
-        } else {
-            self.ub[g] = ub;
-        }
-        best
+        self.geo[at] = geo;
+        let mut m = self.mom[a];
+        m.merge(&self.mom[a + 1]);
+        self.mom[at] = m;
     }
 }
 
-/// Upper bound (L*u*v*, f32) of the distance whose computed square is `d2` (grid units).
+/// `min over the box of |x - z|² - |x - a|²` (grid², computed; error below 2^38): the
+/// function is linear in x, so the minimum is at the corner towards z.
 #[inline]
-fn upper_bound(d2: f64) -> f32 {
-    f32_up((d2.sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN) * (1.0 / GRID))
+fn box_gap2(g: &Geo, z: [f64; 3], a: [f64; 3]) -> f64 {
+    let mut f = 0.0;
+    for q in 0..3 {
+        let u = z[q] - a[q];
+        let v = if u > 0.0 { g.hi[q] } else { g.lo[q] };
+        f += u * (z[q] + a[q] - 2.0 * v);
+    }
+    f
 }
 
-/// Lower bound (L*u*v*, f32) of the distance whose computed square is `d2` (grid units).
-#[inline]
-fn lower_bound(d2: f64) -> f32 {
-    f32_down((d2.sqrt() * (1.0 - REL_MARGIN) - ABS_MARGIN) * (1.0 / GRID))
+/// The filtering tree at work on one region's colours.
+struct Run<'a> {
+    t: &'a mut Tree,
+    p: &'a Points,
 }
 
-impl Assigner for Points {
-    fn fresh(&mut self, cl: &mut Clusters) {
-        let cf = padded_centroids(cl);
+impl Run<'_> {
+    fn pass(&mut self, cl: &mut Clusters) {
         for m in cl.m.iter_mut() {
             *m = Moments::default();
         }
-        self.d_hist.clear();
-        self.d_hist.push([0.0; DCNMAX]);
-        for b in 0..self.b_margin.len() {
-            let mut margin = [f32::INFINITY; DCNMAX];
-            let mut present = 0u8;
-            for g in self.block_range(b) {
-                let a = self.full_eval(g, &cf, cl.k);
-                self.asg[g] = a as u8;
-                cl.m[a].add(self.n[g] as u64, self.xi[g]);
-                let ub = self.ub[g];
-                for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
-                    *m = min_f32(*m, *key - ub);
-                }
-                present |= 1 << a;
-            }
-            self.b_margin[b] = margin;
-            self.b_time[b] = 0;
-            self.b_clusters[b] = present;
+        if self.t.geo.is_empty() {
+            return;
         }
-        self.prev = cl.c;
-        self.prev_k = cl.k;
-    }
-
-    fn assign(&mut self, cl: &mut Clusters, split_parent: Option<usize>) {
-        let k = cl.k;
         let cf = padded_centroids(cl);
-        // Drift of each centroid since the last assignment, rounded up, L*u*v* units.
-        let drift = |a: [i64; 3], b: [i64; 3]| {
-            (dist2(as_f64(a), as_f64(b)).sqrt() * (1.0 + REL_MARGIN) + ABS_MARGIN) / GRID
-        };
-        let last = *self.d_hist.last().unwrap_or(&[0.0; DCNMAX]);
-        let mut now_d = last;
-        for j in 0..self.prev_k.min(k) {
-            now_d[j] += drift(cl.c[j], self.prev[j]);
-        }
-        let mut force = 0u8;
-        if let Some(p) = split_parent {
-            // A new centroid inherits its parent's drift history and is measured from the
-            // parent's previous position: that bounds its distance from below for every
-            // colour outside the parent. Colours of the parent are re-evaluated.
-            for n in self.prev_k..k {
-                for h in self.d_hist.iter_mut() {
-                    h[n] = h[p];
-                }
-                now_d[n] = last[p] + drift(cl.c[n], self.prev[p]);
-                for keys in self.keys.iter_mut() {
-                    keys[n] = keys[p];
-                }
-                for m in self.b_margin.iter_mut() {
-                    m[n] = m[p];
-                }
-            }
-            force = 1 << p;
-        }
-        let now = self.d_hist.len();
-        self.d_hist.push(now_d);
-        for b in 0..self.b_margin.len() {
-            let then = self.d_hist[self.b_time[b] as usize];
-            let mut dd = [0.0f64; DCNMAX];
-            for j in 0..k {
-                dd[j] = now_d[j] - then[j];
-            }
-            let present = self.b_clusters[b];
-            if present & force == 0 {
-                let mut own = 0.0f64;
-                for (j, d) in dd.iter().enumerate().take(k) {
-                    if (present >> j) & 1 != 0 {
-                        own = own.max(*d);
+        let (geo, mom, pts) = (&self.t.geo, &self.t.mom, self.p);
+        let mut evals = 0;
+        // Depth-first, at most one pending sibling per level (the tree is at most 25 deep).
+        let mut stack = [(0u32, 0u8); 64];
+        let mut sp = 1;
+        stack[0] = (0, ((1u32 << cl.k) - 1) as u8);
+        while sp > 0 {
+            sp -= 1;
+            let (ni, mut mask) = stack[sp];
+            let ni = ni as usize;
+            let g = &geo[ni];
+            if mask & (mask - 1) != 0 {
+                // z*: the candidate nearest the box centre.
+                let mid = [
+                    0.5 * (g.lo[0] + g.hi[0]),
+                    0.5 * (g.lo[1] + g.hi[1]),
+                    0.5 * (g.lo[2] + g.hi[2]),
+                ];
+                let mut best = mask.trailing_zeros() as usize;
+                let mut bestd = dist2(mid, cf[best]);
+                let mut mm = mask & (mask - 1);
+                while mm != 0 {
+                    let j = mm.trailing_zeros() as usize;
+                    mm &= mm - 1;
+                    let d = dist2(mid, cf[j]);
+                    if d < bestd {
+                        bestd = d;
+                        best = j;
                     }
                 }
-                let margin = &self.b_margin[b];
-                let safe =
-                    (0..k).all(|j| margin[j] as f64 - (own + dd[j]) > 2.0 * KEY_SAFETY as f64);
-                if safe {
-                    continue;
+                let mut mm = mask & !(1 << best);
+                while mm != 0 {
+                    let j = mm.trailing_zeros() as usize;
+                    mm &= mm - 1;
+                    evals += 1;
+                    if box_gap2(g, cf[j], cf[best]) > BOX_MARGIN {
+                        mask &= !(1 << j);
+                    }
                 }
             }
-            // Bound updates of this block: drifts rounded up, plus the f32 rounding margin.
-            let mut sub = [0.0f32; DCNMAX];
-            for j in 0..DCNMAX {
-                sub[j] = f32_up(dd[j]) + KEY_SAFETY;
+            if mask & (mask - 1) == 0 {
+                cl.m[mask.trailing_zeros() as usize].merge(&mom[ni]);
+                continue;
             }
-            let mut margin = [f32::INFINITY; DCNMAX];
-            let mut present = 0u8;
-            for g in self.block_range(b) {
-                let old = self.asg[g] as usize;
-                let ub = self.ub[g] + sub[old];
-                self.ub[g] = ub;
-                let keys = &mut self.keys[g];
-                let mut low = f32::INFINITY;
-                for j in 0..DCNMAX {
-                    keys[j] -= sub[j];
-                    low = min_f32(low, keys[j] - ub);
-                }
-                // Colours of a split cluster have no bound for the new centroid.
-                let a = if (force >> old) & 1 != 0 {
-                    self.full_eval(g, &cf, k)
-                } else if low > 0.0 {
-                    old
-                } else {
-                    self.partial_eval(g, old, &cf, k)
-                };
-                if a != old {
-                    self.asg[g] = a as u8;
-                    cl.m[old].sub(self.n[g] as u64, self.xi[g]);
-                    cl.m[a].add(self.n[g] as u64, self.xi[g]);
-                }
-                let ub = self.ub[g];
-                for (m, key) in margin.iter_mut().zip(&self.keys[g]) {
-                    *m = min_f32(*m, *key - ub);
-                }
-                present |= 1 << a;
+            if g.kids[0] != 0 {
+                stack[sp] = (g.kids[1], mask);
+                stack[sp + 1] = (g.kids[0], mask);
+                sp += 2;
+                continue;
             }
-            self.b_margin[b] = margin;
-            self.b_time[b] = now as u32;
-            self.b_clusters[b] = present;
+            // Leaf: each colour exactly, over the remaining candidates in index order
+            // (strict `<`, so the lowest index wins ties, as in the reference; the pruned
+            // candidates are strictly farther).
+            for p in g.start as usize..g.end as usize {
+                let x = pts.x[p];
+                let mut mm = mask;
+                let mut a = mm.trailing_zeros() as usize;
+                mm &= mm - 1;
+                let mut da = dist2(x, cf[a]);
+                while mm != 0 {
+                    let j = mm.trailing_zeros() as usize;
+                    mm &= mm - 1;
+                    let d = dist2(x, cf[j]);
+                    if d < da {
+                        da = d;
+                        a = j;
+                    }
+                }
+                evals += mask.count_ones() as usize;
+                cl.m[a].add(pts.n[p] as u64, pts.xi(p));
+            }
         }
-        self.prev = cl.c;
-        self.prev_k = k;
+        self.t.evals += evals;
+    }
+}
+
+impl Assigner for Run<'_> {
+    fn fresh(&mut self, cl: &mut Clusters) {
+        self.pass(cl);
+    }
+
+    fn assign(&mut self, cl: &mut Clusters, _split_parent: Option<usize>) {
+        self.pass(cl);
     }
 }
 
@@ -896,13 +825,18 @@ pub struct DcdExtractor {
     pub params: DcdParams,
     morton: [u32; 256],
     keys: Vec<u32>,
+    keys_b: Vec<u32>,
     order_a: Vec<u32>,
     order_b: Vec<u32>,
     hist: Vec<u32>,
-    /// Point (distinct colour) index of each pixel, raster order.
+    /// Point (distinct colour) index of each pixel, raster order (spatial coherency only).
     gid: Vec<u32>,
     px_mask: Vec<u8>,
+    pt_mask: Vec<u8>,
+    /// Colours of the view (or of the whole frame) and of the frame's centre.
     pts: Points,
+    pts_c: Points,
+    tree: Tree,
     cache_tag: Vec<u32>,
     cache_luv: Vec<[f32; 3]>,
 }
@@ -918,9 +852,12 @@ impl Default for DcdExtractor {
 pub struct DcdWork {
     /// Distinct colours.
     pub colors: usize,
-    /// Point-centroid distance evaluations of the clustering.
+    /// Node tests and colour-centroid distance evaluations of the clustering.
     pub evals: usize,
 }
+
+/// Bits of the second radix pass (the first takes the low 13 of the 25-bit keys).
+const RADIX_LO: u32 = 13;
 
 impl DcdExtractor {
     pub fn new(params: DcdParams) -> Self {
@@ -928,12 +865,16 @@ impl DcdExtractor {
             params,
             morton: std::array::from_fn(|v| spread3(v as u32)),
             keys: Vec::new(),
+            keys_b: Vec::new(),
             order_a: Vec::new(),
             order_b: Vec::new(),
-            hist: vec![0; 4096],
+            hist: vec![0; 1 << RADIX_LO],
             gid: Vec::new(),
             px_mask: Vec::new(),
+            pt_mask: Vec::new(),
             pts: Points::default(),
+            pts_c: Points::default(),
+            tree: Tree::default(),
             cache_tag: vec![u32::MAX; 1 << CACHE_BITS],
             cache_luv: vec![[0.0; 3]; 1 << CACHE_BITS],
         }
@@ -950,22 +891,47 @@ impl DcdExtractor {
         if npx == 0 {
             return DcdRaw::empty();
         }
-        self.group(view);
-        self.pts.evals = 0;
-        let cl = cluster(&mut self.pts, npx, self.params.max_colors);
-        let sc = if self.params.spatial_coherency {
-            self.spatial_coherency(view, &cl)
+        if self.params.spatial_coherency {
+            self.group_indexed(view);
+            let cl = self.cluster_points(false, npx);
+            let sc = self.spatial_coherency(view, &cl);
+            cl.raw(npx, sc)
         } else {
-            0
+            self.group_counts(view, None);
+            self.cluster_points(false, npx).raw(npx, 0)
+        }
+    }
+
+    /// The DCDs of a frame and of a rectangle of it (the perception's whole frame and
+    /// centre): equal to `(extract(whole), extract(&whole.crop(rect)))`, but the colours are
+    /// grouped and converted once for both.
+    pub fn extract_frame(&mut self, whole: &RgbView, rect: Rect) -> (DominantColor, DominantColor) {
+        let (a, b) = self.extract_frame_raw(whole, rect);
+        (quantise(&a), quantise(&b))
+    }
+
+    /// The unquantised results of [`Self::extract_frame`].
+    pub fn extract_frame_raw(&mut self, whole: &RgbView, rect: Rect) -> (DcdRaw, DcdRaw) {
+        let centre = whole.crop(rect);
+        if self.params.spatial_coherency || whole.is_empty() {
+            // The coherency needs each view's own pixel-to-colour map.
+            return (self.extract_raw(whole), self.extract_raw(&centre));
+        }
+        self.group_counts(whole, Some(rect));
+        let a = self.cluster_points(false, whole.len()).raw(whole.len(), 0);
+        let b = if centre.is_empty() {
+            DcdRaw::empty()
+        } else {
+            self.cluster_points(true, centre.len()).raw(centre.len(), 0)
         };
-        cl.raw(npx, sc)
+        (a, b)
     }
 
     /// Work counters of the last extraction.
     pub fn work(&self) -> DcdWork {
         DcdWork {
-            colors: self.pts.n.len(),
-            evals: self.pts.evals,
+            colors: self.pts.len(),
+            evals: self.tree.evals,
         }
     }
 
@@ -974,21 +940,103 @@ impl DcdExtractor {
         self.cache_tag.fill(u32::MAX);
     }
 
-    #[inline]
-    fn luv_cached(&mut self, rgb: [u8; 3]) -> [f32; 3] {
-        let c = ((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32;
-        let slot = (c.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize;
-        if self.cache_tag[slot] == c {
-            return self.cache_luv[slot];
-        }
-        let luv = rgb_to_luv(rgb);
-        self.cache_tag[slot] = c;
-        self.cache_luv[slot] = luv;
-        luv
+    fn cluster_points(&mut self, centre: bool, npx: usize) -> Clusters {
+        let pts = if centre { &self.pts_c } else { &self.pts };
+        self.tree.build(pts);
+        let mut run = Run {
+            t: &mut self.tree,
+            p: pts,
+        };
+        cluster(&mut run, npx, self.params.max_colors)
     }
 
-    /// Groups identical colours: an LSD radix sort (2 x 12 bits) of the Morton codes.
-    fn group(&mut self, view: &RgbView) {
+    #[inline]
+    fn luv_grid(&mut self, rgb: [u8; 3]) -> [f64; 3] {
+        let c = ((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32;
+        let slot = (c.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize;
+        let luv = if self.cache_tag[slot] == c {
+            self.cache_luv[slot]
+        } else {
+            let luv = rgb_to_luv(rgb);
+            self.cache_tag[slot] = c;
+            self.cache_luv[slot] = luv;
+            luv
+        };
+        luv.map(|v| to_grid(v) as f64)
+    }
+
+    /// Groups identical colours of `view` (and counts those inside `rect`, into `pts_c`):
+    /// an LSD radix sort (13 + 12 bits) of the keys `morton << 1 | inside`.
+    fn group_counts(&mut self, view: &RgbView, rect: Option<Rect>) {
+        let n = view.len();
+        // The rectangle clipped as `RgbView::crop` clips it.
+        let (x0, x1, y0, y1) = match rect {
+            Some(r) => {
+                let x0 = r.x.min(view.width());
+                let y0 = r.y.min(view.height());
+                (
+                    x0,
+                    x0 + r.w.min(view.width() - x0),
+                    y0,
+                    y0 + r.h.min(view.height() - y0),
+                )
+            }
+            None => (0, 0, 0, 0),
+        };
+        self.keys.resize(n, 0);
+        self.keys_b.resize(n, 0);
+        let mut h_lo = [0u32; 1 << RADIX_LO];
+        let mut h_hi = [0u32; 1 << (25 - RADIX_LO)];
+        let t = &self.morton;
+        let mut i = 0;
+        for y in 0..view.height() {
+            let row = view.row(y);
+            let inside_row = y >= y0 && y < y1;
+            for (x, p) in row.chunks_exact(3).enumerate() {
+                let inside = inside_row && x >= x0 && x < x1;
+                let k = (morton(p[0], p[1], p[2], t) << 1) | inside as u32;
+                self.keys[i] = k;
+                h_lo[(k & ((1 << RADIX_LO) - 1)) as usize] += 1;
+                h_hi[(k >> RADIX_LO) as usize] += 1;
+                i += 1;
+            }
+        }
+        prefix_sums(&mut h_lo);
+        prefix_sums(&mut h_hi);
+        for &k in &self.keys {
+            let b = (k & ((1 << RADIX_LO) - 1)) as usize;
+            self.keys_b[h_lo[b] as usize] = k;
+            h_lo[b] += 1;
+        }
+        for &k in &self.keys_b {
+            let b = (k >> RADIX_LO) as usize;
+            self.keys[h_hi[b] as usize] = k;
+            h_hi[b] += 1;
+        }
+        self.pts.clear();
+        self.pts_c.clear();
+        let keys = std::mem::take(&mut self.keys);
+        let mut i = 0;
+        while i < n {
+            let code = keys[i] >> 1;
+            let s = i;
+            let mut inside = 0;
+            while i < n && keys[i] >> 1 == code {
+                inside += keys[i] & 1;
+                i += 1;
+            }
+            let x = self.luv_grid(unmorton(code));
+            self.pts.push(code, x, (i - s) as u32);
+            if inside > 0 {
+                self.pts_c.push(code, x, inside);
+            }
+        }
+        self.keys = keys;
+    }
+
+    /// Groups identical colours and records each pixel's colour (for the spatial coherency):
+    /// an LSD radix sort (2 x 12 bits) of the pixel indices by Morton code.
+    fn group_indexed(&mut self, view: &RgbView) {
         let n = view.len();
         self.keys.clear();
         for y in 0..view.height() {
@@ -1017,37 +1065,38 @@ impl DcdExtractor {
             let k = self.keys[i as usize];
             if k != last {
                 last = k;
-                let luv = self.luv_cached(unmorton(k));
-                self.pts.push(luv.map(to_grid));
+                let x = self.luv_grid(unmorton(k));
+                self.pts.push(k, x, 0);
             }
-            let g = self.pts.n.len() - 1;
+            let g = self.pts.len() - 1;
             self.pts.n[g] += 1;
             self.gid[i as usize] = g as u32;
         }
         self.order_b = order;
-        self.pts.finish();
     }
 
     /// LG spatial coherency. A pixel counts for the first centroid (in order) it lies within
     /// √255 of, exactly as the XM's per-centroid raster scans with the visited mask; its
-    /// neighbours count when they lie within √255 of that centroid.
+    /// neighbours count when they lie within √255 of that centroid. Colours are tested leaf
+    /// by leaf of the tree: a leaf box entirely inside (outside) the radius needs no test.
     fn spatial_coherency(&mut self, view: &RgbView, cl: &Clusters) -> u8 {
         let allow = sc_allow();
         let k = cl.k;
         let cf: Vec<[f64; 3]> = (0..k).map(|j| as_f64(cl.c[j])).collect();
-        let pts = &mut self.pts;
-        let g_total = pts.n.len();
-        pts.mask.clear();
-        pts.mask.resize(g_total, 0);
-        for b in 0..pts.b_lo.len() {
-            let (s, e) = (b * BLOCK, ((b + 1) * BLOCK).min(g_total));
-            let (lo, hi) = (pts.b_lo[b], pts.b_hi[b]);
+        let pts = &self.pts;
+        self.pt_mask.clear();
+        self.pt_mask.resize(pts.len(), 0);
+        for g in &self.tree.geo {
+            if g.kids[0] != 0 {
+                continue;
+            }
+            let (s, e) = (g.start as usize, g.end as usize);
             for (j, c) in cf.iter().enumerate() {
                 let bit = 1u8 << j;
                 let (mut near2, mut far2) = (0.0f64, 0.0f64);
                 for q in 0..3 {
-                    let dn = (lo[q] - c[q]).max(c[q] - hi[q]).max(0.0);
-                    let df = (c[q] - lo[q]).abs().max((hi[q] - c[q]).abs());
+                    let dn = (g.lo[q] - c[q]).max(c[q] - g.hi[q]).max(0.0);
+                    let df = (c[q] - g.lo[q]).abs().max((g.hi[q] - c[q]).abs());
                     near2 += dn * dn;
                     far2 += df * df;
                 }
@@ -1057,27 +1106,37 @@ impl DcdExtractor {
                     continue;
                 }
                 if far * (1.0 + 1e-9) < allow {
-                    for m in &mut pts.mask[s..e] {
+                    for m in &mut self.pt_mask[s..e] {
                         *m |= bit;
                     }
                     continue;
                 }
-                for g in s..e {
-                    if within_allow(dist2(pts.x[g], *c)) {
-                        pts.mask[g] |= bit;
+                for p in s..e {
+                    if within_allow(dist2(pts.x[p], *c)) {
+                        self.pt_mask[p] |= bit;
                     }
                 }
             }
         }
         let n = view.len();
         self.px_mask.clear();
+        let pt_mask = &self.pt_mask;
         self.px_mask
-            .extend(self.gid[..n].iter().map(|&g| pts.mask[g as usize]));
+            .extend(self.gid[..n].iter().map(|&g| pt_mask[g as usize]));
         let (pix, nbr) = neighbour_counts(&self.px_mask, view.width());
         coherency_from_counts(&pix[..k], &nbr[..k], n)
     }
 }
 
+/// Exclusive prefix sums in place.
+fn prefix_sums(h: &mut [u32]) {
+    let mut acc = 0;
+    for v in h.iter_mut() {
+        let c = *v;
+        *v = acc;
+        acc += c;
+    }
+}
 /// One stable counting pass on 12 bits of the keys.
 fn counting_pass(
     keys: &[u32],
@@ -1605,6 +1664,57 @@ mod tests {
         }
     }
 
+    /// The rendered camera-like frame of the benches (the robot's reference workload).
+    fn rendered_scene() -> RgbImage {
+        use crate::sim::render::{
+            obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
+        };
+        use crate::sim::texture::{default_barrel, GroundColors};
+        let barrel = ObstacleLook {
+            x_m: 0.3,
+            y_m: 3.5,
+            diameter_m: 0.60,
+            height_m: 0.60,
+            image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
+        };
+        let mut rng = crate::rng::Rng::new(1);
+        let mut buf = Vec::new();
+        Renderer::new(
+            Camera::default(),
+            Backdrop::default_with_seed(11, GroundColors::default()),
+        )
+        .render_into(
+            Pose::default(),
+            &[barrel],
+            SensorEffects {
+                gain: 1.0,
+                noise_sigma: 3.0,
+            },
+            &mut rng,
+            &mut buf,
+        );
+        RgbImage::new(320, 240, buf).expect("320x240 frame")
+    }
+
+    #[test]
+    fn frame_api_equals_naive_on_rendered_scene_and_pinknoise() {
+        for img in [rendered_scene(), golden("pinknoise_320x240").0] {
+            let whole = img.view();
+            let rect = Region::Center.rect(img.width(), img.height());
+            let centre = img.crop(rect);
+            for sc in [false, true] {
+                let params = DcdParams {
+                    spatial_coherency: sc,
+                    ..DcdParams::default()
+                };
+                let mut ex = DcdExtractor::new(params);
+                let (a, b) = ex.extract_frame_raw(&whole, rect);
+                assert_eq!(a, naive_raw(&whole, &params));
+                assert_eq!(b, naive_raw(&centre, &params));
+            }
+        }
+    }
+
     #[test]
     fn variance_with_sc_uses_the_xm2015_form() {
         let (img, _) = golden("corridor_320x240");
@@ -1711,6 +1821,37 @@ mod tests {
             prop_assert_eq!(&fast, &naive_raw(&v, &ex.params));
             // A second call (warm cache, reused buffers) gives the same bits.
             prop_assert_eq!(&ex.extract_raw(&v), &fast);
+        }
+
+        #[test]
+        fn frame_api_and_sc_off_equal_naive(
+            (img, w, h) in image_strategy(120),
+            rx in 0usize..130, ry in 0usize..130, rw in 0usize..130, rh in 0usize..130,
+            maxc in 1usize..=8,
+        ) {
+            let whole = img.crop(crate::vision::Rect::new(0, 0, w, h));
+            let rect = crate::vision::Rect::new(rx, ry, rw, rh);
+            let centre = whole.crop(rect);
+            let off = DcdParams { max_colors: maxc, spatial_coherency: false };
+            let on = DcdParams { max_colors: maxc, spatial_coherency: true };
+            let mut ex = DcdExtractor::new(off);
+            let (a, b) = ex.extract_frame_raw(&whole, rect);
+            let (na, nb) = (naive_raw(&whole, &off), naive_raw(&centre, &off));
+            prop_assert_eq!(&a, &na);
+            prop_assert_eq!(&b, &nb);
+            prop_assert_eq!(&ex.extract_raw(&whole), &na);
+            prop_assert_eq!(&ex.extract_raw(&centre), &nb);
+            prop_assert_eq!(ex.extract_frame(&whole, rect), (quantise(&na), quantise(&nb)));
+            // Spatial coherency off changes nothing but the coherency itself.
+            let mut ex_on = DcdExtractor::new(on);
+            let (mut a_on, b_on) = ex_on.extract_frame_raw(&whole, rect);
+            prop_assert!(a_on.spatial_coherency != 0);
+            a_on.spatial_coherency = 0;
+            prop_assert_eq!(&a_on, &na);
+            prop_assert_eq!(b_on.spatial_coherency == 0, centre.is_empty());
+            let mut b_on = b_on;
+            b_on.spatial_coherency = 0;
+            prop_assert_eq!(&b_on, &nb);
         }
     }
 
