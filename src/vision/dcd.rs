@@ -1,8 +1,9 @@
 //! Dominant Color Descriptor (DCD): extraction (XM `DominantColorExtraction`) and matching
 //! (XM `DominantColorSearch`), value for value as `docs/mpeg7.md` sections 2 and 7 specify.
 //!
-//! The perception stage calls [`DcdExtractor::extract`] every frame on the 320x240 whole frame
-//! and its 160x120 centre, and the `descriptors` command calls it on the six regions; the
+//! The perception stage calls [`DcdExtractor::extract_frame`] every frame for the 320x240
+//! whole frame and its 160x120 centre (without spatial coherency), and the `descriptors`
+//! command calls [`DcdExtractor::extract`] on the six regions; the
 //! network compares descriptors with [`distance`]. The module owns the generalised Lloyd
 //! clustering with splitting, the agglomerative merge, the quantisation to the MPEG-7 binary
 //! ranges, the spatial coherency and the XM matching functions.
@@ -33,20 +34,25 @@
 //!
 //! Fast path (same bits as the per-pixel reference in the tests, proven by proptest):
 //! - identical colours are grouped by an LSD radix sort of the Morton code of RGB, so the
-//!   clustering runs on weighted distinct colours and runs of the sorted list are compact in
-//!   colour space; their L*u*v* is cached across calls (direct-mapped, exact values);
-//! - cluster sums are exact integers (first and second moments per component), updated only
-//!   for colours that change cluster, so distortion, split variances and final variances
-//!   are O(K) and independent of the pixel order;
-//! - Elkan-style bounds: each colour keeps an upper bound of its own distance and a lower
-//!   bound per other centroid (f32, rounded conservatively, inflated by relative and
-//!   absolute margins that dominate the f64 rounding of the distances); a centroid drift
-//!   loosens them by the drift (triangle inequality); when one fails, the own distance is
-//!   recomputed and only the centroids whose bound no longer clears it are evaluated
-//!   exactly. A split forces the colours of the split cluster to a full evaluation.
-//! - blocks of 32 sorted colours keep their per-centroid minimum margin and the pass of their
-//!   last update; a block is skipped, without touching its colours, while no margin can
-//!   have been used up by the cumulative drifts since.
+//!   clustering runs on weighted distinct colours in Morton order; their L*u*v* is cached
+//!   across calls (2-way set-associative, exact `rgb_to_luv` values). [`DcdExtractor::
+//!   extract_frame`] sorts the whole frame once with an "inside the centre" bit in the key and
+//!   so gets the colours of the frame and of its centre from one sort and one conversion;
+//! - cluster sums are exact integers (first and second moments per component), so
+//!   distortion, split variances and final variances are O(K) and independent of the order
+//!   in which pixels are added: sums over tree nodes equal the per-pixel sums bit for bit;
+//! - every assignment pass is the "filtering" k-means of Kanungo et al. (2002): a binary tree
+//!   over the Morton order (one RGB bit plane per split, leaves of up to 32 colours) keeps
+//!   each node's L*u*v* box and exact moments; the candidate centroids are pushed down and a
+//!   candidate is pruned where another is nearer for the whole box (linear corner test with a
+//!   margin above the f64 rounding), a node left with one candidate contributes its moments
+//!   in O(1), and leaf colours are evaluated exactly (same `dist2`, strict `<`, lowest index
+//!   on ties) over the remaining candidates, which are the only ones that can win. No
+//!   per-pixel assignment is kept: nothing downstream needs it.
+//! - spatial coherency is computed only when asked for ([`DcdParams::spatial_coherency`]);
+//!   its colour tests reuse the tree's leaf boxes (a leaf entirely inside or outside the
+//!   √255 ball needs no per-colour test). Without it the result is the same except for the
+//!   coherency value 0.
 // Index loops over the 3 components and the 8 cluster lanes mirror the XM code and keep
 // several parallel arrays in step; iterator chains would hide that.
 #![allow(clippy::needless_range_loop)]
@@ -153,8 +159,8 @@ const VAR_RECH: f32 = 90.0;
 const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
-/// Direct-mapped L*u*v* cache size (entries).
-const CACHE_BITS: u32 = 16;
+/// Sets of the 2-way L*u*v* cache (2^15 sets, 64K colours, 1 MiB).
+const CACHE_BITS: u32 = 15;
 
 /// f32 L*u*v* component to the grid, rounding half away from zero (exact for |v| >= 2^-9).
 #[inline]
@@ -586,8 +592,9 @@ impl Points {
     }
 }
 
-/// Colours per leaf of the filtering tree.
-const LEAF: usize = 8;
+/// Colours per leaf of the filtering tree: exact colour tests at a leaf are cheaper than
+/// box tests further down (measured: 32 beats 4, 8 and 16 on the rendered scene and pinknoise).
+const LEAF: usize = 32;
 /// Absolute margin (grid² units, 2^40 = 6e-8 L*u*v*²) of the box dominance test. Every
 /// coordinate, centroid or colour, lies below 2^41 grid units, so a squared distance is below
 /// 3·2^84 and its f64 evaluation (and so the comparison the reference makes) is off by less
@@ -837,8 +844,30 @@ pub struct DcdExtractor {
     pts: Points,
     pts_c: Points,
     tree: Tree,
-    cache_tag: Vec<u32>,
-    cache_luv: Vec<[f32; 3]>,
+    /// Pixels inside the rectangle, per colour of `pts` (scratch of `group_counts`).
+    inside: Vec<u32>,
+    cache: Vec<CacheSet>,
+    /// Sink of the cache pre-reads, so that they are not optimised away.
+    cache_touch: u32,
+}
+
+/// One set of the L*u*v* cache: two colours (Morton codes, most recent first) and their
+/// exact `rgb_to_luv` values; 32 bytes, two sets per cache line.
+#[derive(Clone, Copy)]
+#[repr(align(32))]
+struct CacheSet {
+    tag: [u32; 2],
+    luv: [[f32; 3]; 2],
+}
+
+const CACHE_EMPTY: CacheSet = CacheSet {
+    tag: [u32::MAX; 2],
+    luv: [[0.0; 3]; 2],
+};
+
+#[inline]
+fn cache_set(code: u32) -> usize {
+    (code.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize
 }
 
 impl Default for DcdExtractor {
@@ -875,8 +904,9 @@ impl DcdExtractor {
             pts: Points::default(),
             pts_c: Points::default(),
             tree: Tree::default(),
-            cache_tag: vec![u32::MAX; 1 << CACHE_BITS],
-            cache_luv: vec![[0.0; 3]; 1 << CACHE_BITS],
+            inside: Vec::new(),
+            cache: vec![CACHE_EMPTY; 1 << CACHE_BITS],
+            cache_touch: 0,
         }
     }
 
@@ -937,7 +967,7 @@ impl DcdExtractor {
 
     /// Drops the cached L*u*v* values (benches measure the cold cost with it).
     pub fn clear_cache(&mut self) {
-        self.cache_tag.fill(u32::MAX);
+        self.cache.fill(CACHE_EMPTY);
     }
 
     fn cluster_points(&mut self, centre: bool, npx: usize) -> Clusters {
@@ -950,19 +980,35 @@ impl DcdExtractor {
         cluster(&mut run, npx, self.params.max_colors)
     }
 
-    #[inline]
-    fn luv_grid(&mut self, rgb: [u8; 3]) -> [f64; 3] {
-        let c = ((rgb[0] as u32) << 16) | ((rgb[1] as u32) << 8) | rgb[2] as u32;
-        let slot = (c.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize;
-        let luv = if self.cache_tag[slot] == c {
-            self.cache_luv[slot]
-        } else {
-            let luv = rgb_to_luv(rgb);
-            self.cache_tag[slot] = c;
-            self.cache_luv[slot] = luv;
-            luv
-        };
-        luv.map(|v| to_grid(v) as f64)
+    /// Fills `pts.x` from `pts.code` through the cache. The cache sets of a batch of colours
+    /// are read first, in a loop without branches, so that their (mostly L2) misses overlap;
+    /// the lookups then read the sets again (now in L1), as a miss may have changed a set
+    /// shared by two colours of the batch.
+    fn convert_colours(&mut self) {
+        const BATCH: usize = 32;
+        let pts = &mut self.pts;
+        pts.x.clear();
+        for chunk in pts.code.chunks(BATCH) {
+            let mut touch = 0u32;
+            for &c in chunk {
+                touch = touch.wrapping_add(self.cache[cache_set(c)].tag[0]);
+            }
+            self.cache_touch = self.cache_touch.wrapping_add(touch);
+            for &c in chunk {
+                let set = &mut self.cache[cache_set(c)];
+                let luv = if set.tag[0] == c {
+                    set.luv[0]
+                } else if set.tag[1] == c {
+                    set.luv[1]
+                } else {
+                    let luv = rgb_to_luv(unmorton(c));
+                    set.tag = [c, set.tag[0]];
+                    set.luv = [luv, set.luv[0]];
+                    luv
+                };
+                pts.x.push(luv.map(|v| to_grid(v) as f64));
+            }
+        }
     }
 
     /// Groups identical colours of `view` (and counts those inside `rect`, into `pts_c`):
@@ -1013,9 +1059,10 @@ impl DcdExtractor {
             self.keys[h_hi[b] as usize] = k;
             h_hi[b] += 1;
         }
+        // Runs of equal colours; the centre's pixels sort last in each run.
         self.pts.clear();
-        self.pts_c.clear();
-        let keys = std::mem::take(&mut self.keys);
+        self.inside.clear();
+        let keys = &self.keys;
         let mut i = 0;
         while i < n {
             let code = keys[i] >> 1;
@@ -1025,13 +1072,20 @@ impl DcdExtractor {
                 inside += keys[i] & 1;
                 i += 1;
             }
-            let x = self.luv_grid(unmorton(code));
-            self.pts.push(code, x, (i - s) as u32);
-            if inside > 0 {
-                self.pts_c.push(code, x, inside);
+            self.pts.code.push(code);
+            self.pts.n.push((i - s) as u32);
+            self.inside.push(inside);
+        }
+        self.convert_colours();
+        self.pts_c.clear();
+        if rect.is_some() {
+            for g in 0..self.pts.len() {
+                if self.inside[g] > 0 {
+                    self.pts_c
+                        .push(self.pts.code[g], self.pts.x[g], self.inside[g]);
+                }
             }
         }
-        self.keys = keys;
     }
 
     /// Groups identical colours and records each pixel's colour (for the spatial coherency):
@@ -1060,19 +1114,18 @@ impl DcdExtractor {
         );
         self.pts.clear();
         let mut last = u32::MAX;
-        let order = std::mem::take(&mut self.order_b);
-        for &i in &order {
+        for &i in &self.order_b {
             let k = self.keys[i as usize];
             if k != last {
                 last = k;
-                let x = self.luv_grid(unmorton(k));
-                self.pts.push(k, x, 0);
+                self.pts.code.push(k);
+                self.pts.n.push(0);
             }
             let g = self.pts.len() - 1;
             self.pts.n[g] += 1;
             self.gid[i as usize] = g as u32;
         }
-        self.order_b = order;
+        self.convert_colours();
     }
 
     /// LG spatial coherency. A pixel counts for the first centroid (in order) it lies within
