@@ -525,14 +525,7 @@ mod tests {
     use crate::vision::{color, Rect, Region, RgbImage};
     use proptest::prelude::*;
 
-    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpeg7-golden/");
-    const IMAGES: [&str; 5] = [
-        "corridor_320x240",
-        "flat_green_320x240",
-        "two_colors_320x240",
-        "texture_320x240",
-        "pinknoise_320x240",
-    ];
+    use crate::vision::golden::{self, IMAGES};
 
     // ---- naive reference: the XM C code transcribed pixel by pixel ----
 
@@ -638,14 +631,8 @@ mod tests {
 
     // ---- helpers ----
 
-    fn golden(image: &str) -> (RgbImage, serde_json::Value) {
-        let img = RgbImage::open(std::path::Path::new(&format!("{GOLDEN}{image}.png"))).unwrap();
-        let json = std::fs::read_to_string(format!("{GOLDEN}{image}.json")).unwrap();
-        (img, serde_json::from_str(&json).unwrap())
-    }
-
     fn region_named(name: &str) -> Region {
-        Region::ALL.into_iter().find(|r| r.name() == name).unwrap()
+        Region::from_name(name).expect("golden region name")
     }
 
     // ---- unit checks ----
@@ -699,7 +686,7 @@ mod tests {
         let mut ex = EhdExtractor::new();
         let mut failures = Vec::new();
         for image in IMAGES {
-            let (img, json) = golden(image);
+            let (img, json) = golden::load(image);
             let regions = json["regions"].as_array().unwrap();
             assert_eq!(regions.len(), 6);
             for (reg, rj) in Region::ALL.into_iter().zip(regions) {
@@ -726,13 +713,13 @@ mod tests {
 
     #[test]
     fn golden_distances_match() {
-        let text = std::fs::read_to_string(format!("{GOLDEN}distances.csv")).unwrap();
+        let text = golden::read("distances.csv");
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
         let col = header.iter().position(|h| *h == "ehd").unwrap();
         let mut ex = EhdExtractor::new();
         let mut describe = |image: &str, region: &str| {
-            let (img, _) = golden(image);
+            let (img, _) = golden::load(image);
             ex.extract(&img.crop(region_named(region).rect(img.width(), img.height())))
         };
         let mut rows = 0;

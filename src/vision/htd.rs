@@ -943,14 +943,7 @@ mod tests {
     use proptest::prelude::*;
     use rustfft::FftPlanner;
 
-    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpeg7-golden/");
-    const IMAGES: [&str; 5] = [
-        "corridor_320x240",
-        "flat_green_320x240",
-        "pinknoise_320x240",
-        "texture_320x240",
-        "two_colors_320x240",
-    ];
+    use crate::vision::golden::{self, IMAGES};
 
     // ---------------------------------------------------------------- naive reference
 
@@ -1080,12 +1073,11 @@ mod tests {
     // ---------------------------------------------------------------- helpers
 
     fn golden_image(name: &str) -> RgbImage {
-        RgbImage::open(std::path::Path::new(&format!("{GOLDEN}{name}.png"))).unwrap()
+        golden::load(name).0
     }
 
     fn golden_json(name: &str) -> serde_json::Value {
-        let text = std::fs::read_to_string(format!("{GOLDEN}{name}.json")).unwrap();
-        serde_json::from_str(&text).unwrap()
+        golden::load(name).1
     }
 
     fn golden_htd(json: &serde_json::Value, region: &str) -> Option<HomogeneousTexture> {
@@ -1224,7 +1216,7 @@ mod tests {
 
     #[test]
     fn distance_matches_the_golden_csv() {
-        let text = std::fs::read_to_string(format!("{GOLDEN}distances.csv")).unwrap();
+        let text = golden::read("distances.csv");
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
         let col = header.iter().position(|&h| h == "htd").unwrap();

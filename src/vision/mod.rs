@@ -8,6 +8,8 @@
 pub mod color;
 pub mod dcd;
 pub mod ehd;
+#[cfg(test)]
+pub(crate) mod golden;
 pub mod htd;
 pub mod image;
 pub mod regions;

@@ -40,6 +40,11 @@ impl Region {
         Region::Bottom,
     ];
 
+    /// The region with this name (`whole`, `center`, ...).
+    pub fn from_name(name: &str) -> Option<Region> {
+        Region::ALL.into_iter().find(|r| r.name() == name)
+    }
+
     /// The name used in JSON and CSV output.
     pub fn name(self) -> &'static str {
         match self {

@@ -467,17 +467,10 @@ mod tests {
     use crate::vision::{color, Region, RgbImage};
     use proptest::prelude::*;
 
-    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpeg7-golden/");
-    const IMAGES: [&str; 5] = [
-        "corridor_320x240",
-        "flat_green_320x240",
-        "two_colors_320x240",
-        "texture_320x240",
-        "pinknoise_320x240",
-    ];
+    use crate::vision::golden::{self, IMAGES};
 
     fn read_csv(name: &str) -> Vec<Vec<String>> {
-        let text = std::fs::read_to_string(format!("{GOLDEN}tables/{name}")).unwrap();
+        let text = golden::read(&format!("tables/{name}"));
         text.lines()
             .skip(1)
             .filter(|l| !l.trim().is_empty())
@@ -614,14 +607,8 @@ mod tests {
 
     // ---- conformance ----
 
-    fn golden(image: &str) -> (RgbImage, serde_json::Value) {
-        let img = RgbImage::open(std::path::Path::new(&format!("{GOLDEN}{image}.png"))).unwrap();
-        let json = std::fs::read_to_string(format!("{GOLDEN}{image}.json")).unwrap();
-        (img, serde_json::from_str(&json).unwrap())
-    }
-
     fn region_named(name: &str) -> Region {
-        Region::ALL.into_iter().find(|r| r.name() == name).unwrap()
+        Region::from_name(name).expect("golden region name")
     }
 
     #[test]
@@ -629,7 +616,7 @@ mod tests {
         let mut ex = ScdExtractor::new();
         let mut failures = Vec::new();
         for image in IMAGES {
-            let (img, json) = golden(image);
+            let (img, json) = golden::load(image);
             let regions = json["regions"].as_array().unwrap();
             assert_eq!(regions.len(), 6);
             for (reg, rj) in Region::ALL.into_iter().zip(regions) {
@@ -653,7 +640,7 @@ mod tests {
 
     #[test]
     fn golden_distances_match() {
-        let text = std::fs::read_to_string(format!("{GOLDEN}distances.csv")).unwrap();
+        let text = golden::read("distances.csv");
         let mut lines = text.lines();
         let header: Vec<&str> = lines.next().unwrap().split(',').collect();
         let col = header.iter().position(|h| *h == "scd256").unwrap();
@@ -663,7 +650,7 @@ mod tests {
             cache
                 .entry((image.to_string(), region.to_string()))
                 .or_insert_with(|| {
-                    let (img, _) = golden(image);
+                    let (img, _) = golden::load(image);
                     let view = img.crop(region_named(region).rect(img.width(), img.height()));
                     ex.extract(&view)
                 })
