@@ -7,7 +7,7 @@
 use super::regions::Rect;
 use thiserror::Error;
 
-/// Smallest frame side the descriptors accept (the region rule of `docs/mpeg7.md` section 0
+/// Smallest frame side the descriptors accept (the region rule of mpeg7.md section 0, see `docs/mpeg7.md`
 /// needs a quarter of each side to be at least 8 pixels).
 pub const MIN_SIDE_PX: usize = 32;
 
