@@ -247,6 +247,15 @@ impl Moments {
             self.s2[k] += o.s2[k];
         }
     }
+    #[inline]
+    fn sub(&mut self, m: u64, x: [i64; 3]) {
+        self.n -= m;
+        for k in 0..3 {
+            let mx = m as i64 * x[k];
+            self.s1[k] -= mx as i128;
+            self.s2[k] -= mx as i128 * x[k] as i128;
+        }
+    }
     /// Exact Σ (x_k - c_k)² per component, grid² units.
     #[inline]
     fn err(&self, c: [i64; 3]) -> [i128; 3] {
@@ -569,6 +578,8 @@ struct Points {
     code: Vec<u32>,
     /// Grid coordinates as f64 (exact integers below 2^41).
     x: Vec<[f64; 3]>,
+    /// The same coordinates as integers (for the moments; saves the float conversions).
+    xi: Vec<[i64; 3]>,
     n: Vec<u32>,
 }
 
@@ -576,19 +587,21 @@ impl Points {
     fn clear(&mut self) {
         self.code.clear();
         self.x.clear();
+        self.xi.clear();
         self.n.clear();
     }
 
     #[inline]
-    fn push(&mut self, code: u32, x: [f64; 3], n: u32) {
+    fn push(&mut self, code: u32, x: [f64; 3], xi: [i64; 3], n: u32) {
         self.code.push(code);
         self.x.push(x);
+        self.xi.push(xi);
         self.n.push(n);
     }
 
     #[inline]
     fn xi(&self, g: usize) -> [i64; 3] {
-        self.x[g].map(|v| v as i64)
+        self.xi[g]
     }
 
     fn len(&self) -> usize {
@@ -789,7 +802,12 @@ impl Run<'_> {
             // Leaf: each colour exactly, over the remaining candidates in index order
             // (strict `<`, so the lowest index wins ties, as in the reference; the pruned
             // candidates are strictly farther).
-            for p in g.start as usize..g.end as usize {
+            // The colours' moments are exact integers, so the leaf's total can go to the
+            // candidate that wins most colours and the others be moved out one by one.
+            let (s, e) = (g.start as usize, g.end as usize);
+            let mut win = [0u8; LEAF];
+            let mut hits = [0u32; DCNMAX];
+            for p in s..e {
                 let x = pts.x[p];
                 let mut mm = mask;
                 let mut a = mm.trailing_zeros() as usize;
@@ -805,7 +823,28 @@ impl Run<'_> {
                     }
                 }
                 evals += mask.count_ones() as usize;
-                cl.m[a].add(pts.n[p] as u64, pts.xi(p));
+                win[p - s] = a as u8;
+                hits[a] += 1;
+            }
+            let mut major = 0;
+            for j in 1..DCNMAX {
+                if hits[j] > hits[major] {
+                    major = j;
+                }
+            }
+            if (hits[major] as usize) * 2 <= e - s {
+                for p in s..e {
+                    cl.m[win[p - s] as usize].add(pts.n[p] as u64, pts.xi(p));
+                }
+            } else {
+                cl.m[major].merge(&mom[ni]);
+                for p in s..e {
+                    let a = win[p - s] as usize;
+                    if a != major {
+                        cl.m[a].add(pts.n[p] as u64, pts.xi(p));
+                        cl.m[major].sub(pts.n[p] as u64, pts.xi(p));
+                    }
+                }
             }
         }
         self.t.evals += evals;
@@ -992,6 +1031,7 @@ impl DcdExtractor {
         const BATCH: usize = 32;
         let pts = &mut self.pts;
         pts.x.clear();
+        pts.xi.clear();
         for chunk in pts.code.chunks(BATCH) {
             let mut touch = 0u32;
             for &c in chunk {
@@ -1010,7 +1050,9 @@ impl DcdExtractor {
                     set.luv = [luv, set.luv[0]];
                     luv
                 };
-                pts.x.push(luv.map(|v| to_grid(v) as f64));
+                let xi = luv.map(to_grid);
+                pts.x.push(xi.map(|v| v as f64));
+                pts.xi.push(xi);
             }
         }
     }
@@ -1085,8 +1127,12 @@ impl DcdExtractor {
         if rect.is_some() {
             for g in 0..self.pts.len() {
                 if self.inside[g] > 0 {
-                    self.pts_c
-                        .push(self.pts.code[g], self.pts.x[g], self.inside[g]);
+                    self.pts_c.push(
+                        self.pts.code[g],
+                        self.pts.x[g],
+                        self.pts.xi[g],
+                        self.inside[g],
+                    );
                 }
             }
         }
