@@ -128,7 +128,13 @@ mod tests {
         let f = frames(s);
         assert_eq!(f.len(), 131);
         assert!(f[0].1 > 0.1 && f[0].1 < 0.25, "{}", f[0].1);
-        assert!(f[130].1 > 0.9);
+        // At 1.5 m the 0.60 m barrel, 0.25 m off the line, covers 94 of the centre's 160 px.
+        let expected_last = (80.0 + 20.0 / 1.5) / 160.0;
+        assert!((f[130].1 - expected_last).abs() < 0.01, "{}", f[130].1);
+        assert!(
+            f.windows(2).all(|w| w[1].1 >= w[0].1 - 1e-12),
+            "grows as it approaches"
+        );
         assert!(style(4).is_none());
     }
 }
