@@ -91,5 +91,19 @@ fn per_frame_set(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, per_descriptor, per_frame_set);
+/// The per-frame set exactly as the robot computes it: `FeatureExtractor::describe`, i.e. DCD
+/// of centre and whole through the shared `extract_frame` path without spatial coherency,
+/// HTD (resample) and EHD of the centre.
+fn robot_describe(c: &mut Criterion) {
+    let mut fx = odbot::perception::features::FeatureExtractor::new(Default::default());
+    let mut g = c.benchmark_group("robot_describe");
+    for (name, img) in frames() {
+        g.bench_function(name, |b| {
+            b.iter(|| black_box(fx.describe(black_box(&img)).is_ok()))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, per_descriptor, per_frame_set, robot_describe);
 criterion_main!(benches);
