@@ -7,10 +7,6 @@
 //! Run: `cargo bench --bench dcd`
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use odbot::sim::render::{
-    obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
-};
-use odbot::sim::texture::{default_barrel, GroundColors};
 use odbot::vision::dcd::{DcdExtractor, DcdParams};
 use odbot::vision::{Region, RgbImage};
 use std::hint::black_box;
@@ -34,29 +30,9 @@ fn noisy(base: &RgbImage, seed: u64, amp: i32) -> RgbImage {
     RgbImage::new(base.width(), base.height(), data).expect("same size")
 }
 
-/// The rendered camera-like frame of `benches/descriptors.rs` (the robot's reference case).
+/// The robot's reference case: the simulator's reference camera frame.
 fn scene() -> RgbImage {
-    let backdrop = Backdrop::default_with_seed(11, GroundColors::default());
-    let barrel = ObstacleLook {
-        x_m: 0.3,
-        y_m: 3.5,
-        diameter_m: 0.60,
-        height_m: 0.60,
-        image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
-    };
-    let mut rng = odbot::rng::Rng::new(1);
-    let mut buf = Vec::new();
-    Renderer::new(Camera::default(), backdrop).render_into(
-        Pose::default(),
-        &[barrel],
-        SensorEffects {
-            gain: 1.0,
-            noise_sigma: 3.0,
-        },
-        &mut rng,
-        &mut buf,
-    );
-    RgbImage::new(320, 240, buf).expect("320x240 frame")
+    odbot::sim::render::reference_camera_frame()
 }
 
 /// The robot's per-frame DCD work on the rendered scene and on pinknoise: whole, centre, both

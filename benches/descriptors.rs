@@ -6,35 +6,11 @@
 //! and the golden pink-noise image (the worst case for the colour clustering).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
-use odbot::sim::render::{
-    obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
-};
-use odbot::sim::texture::{default_barrel, GroundColors};
 use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
 use std::hint::black_box;
 
 fn frames() -> Vec<(&'static str, RgbImage)> {
-    let backdrop = Backdrop::default_with_seed(11, GroundColors::default());
-    let barrel = ObstacleLook {
-        x_m: 0.3,
-        y_m: 3.5,
-        diameter_m: 0.60,
-        height_m: 0.60,
-        image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
-    };
-    let mut rng = odbot::rng::Rng::new(1);
-    let mut buf = Vec::new();
-    Renderer::new(Camera::default(), backdrop).render_into(
-        Pose::default(),
-        &[barrel],
-        SensorEffects {
-            gain: 1.0,
-            noise_sigma: 3.0,
-        },
-        &mut rng,
-        &mut buf,
-    );
-    let scene = RgbImage::new(320, 240, buf).expect("320x240 frame");
+    let scene = odbot::sim::render::reference_camera_frame();
     let pink = RgbImage::open(std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/tests/fixtures/mpeg7-golden/pinknoise_320x240.png"

@@ -316,6 +316,39 @@ fn billboards(pose: Pose, obstacles: &[ObstacleLook]) -> Vec<Billboard<'_>> {
         .collect()
 }
 
+/// The reference camera frame of the benchmarks and speed tests: the default meadow (seed 11)
+/// with the default blue barrel 3.5 m ahead and 0.3 m to the right, sensor noise sigma 3,
+/// rendered from the origin facing north. One definition, so every measurement of "what the
+/// robot sees" uses the same frame.
+pub fn reference_camera_frame() -> RgbImage {
+    let barrel = ObstacleLook {
+        x_m: 0.3,
+        y_m: 3.5,
+        diameter_m: 0.60,
+        height_m: 0.60,
+        image: obstacle_texture(&texture::default_barrel(5, [40.0, 80.0, 170.0])),
+    };
+    let camera = Camera::default();
+    let mut rng = Rng::new(1);
+    let mut buf = Vec::new();
+    Renderer::new(
+        camera,
+        Backdrop::default_with_seed(11, GroundColors::default()),
+    )
+    .render_into(
+        Pose::default(),
+        &[barrel],
+        SensorEffects {
+            gain: 1.0,
+            noise_sigma: 3.0,
+        },
+        &mut rng,
+        &mut buf,
+    );
+    RgbImage::new(camera.width_px, camera.height_px, buf)
+        .unwrap_or_else(|_| RgbImage::from_fn(camera.width_px, camera.height_px, |_, _| [0, 0, 0]))
+}
+
 /// An obstacle image ready for the renderer from an RGB picture (the default barrel or a
 /// user's photo).
 pub fn obstacle_texture(img: &RgbImage) -> Arc<MipTexture> {

@@ -1772,34 +1772,7 @@ mod tests {
 
     /// The rendered camera-like frame of the benches (the robot's reference workload).
     fn rendered_scene() -> RgbImage {
-        use crate::sim::render::{
-            obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
-        };
-        use crate::sim::texture::{default_barrel, GroundColors};
-        let barrel = ObstacleLook {
-            x_m: 0.3,
-            y_m: 3.5,
-            diameter_m: 0.60,
-            height_m: 0.60,
-            image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
-        };
-        let mut rng = crate::rng::Rng::new(1);
-        let mut buf = Vec::new();
-        Renderer::new(
-            Camera::default(),
-            Backdrop::default_with_seed(11, GroundColors::default()),
-        )
-        .render_into(
-            Pose::default(),
-            &[barrel],
-            SensorEffects {
-                gain: 1.0,
-                noise_sigma: 3.0,
-            },
-            &mut rng,
-            &mut buf,
-        );
-        RgbImage::new(320, 240, buf).expect("320x240 frame")
+        crate::sim::render::reference_camera_frame()
     }
 
     #[test]
