@@ -1463,14 +1463,7 @@ mod tests {
     use crate::vision::{Region, RgbImage};
     use proptest::prelude::*;
 
-    const GOLDEN: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpeg7-golden/");
-    const IMAGES: [&str; 5] = [
-        "corridor_320x240",
-        "flat_green_320x240",
-        "pinknoise_320x240",
-        "texture_320x240",
-        "two_colors_320x240",
-    ];
+    use crate::vision::golden::{self, IMAGES};
 
     // -----------------------------------------------------------------------------------------
     // Naive reference: the spec literally, one pixel at a time, raster order.
@@ -1617,14 +1610,8 @@ mod tests {
     // -----------------------------------------------------------------------------------------
     // Golden data
 
-    fn golden(name: &str) -> (RgbImage, serde_json::Value) {
-        let img = RgbImage::open(std::path::Path::new(&format!("{GOLDEN}{name}.png")))
-            .expect("golden png");
-        let json = serde_json::from_str(
-            &std::fs::read_to_string(format!("{GOLDEN}{name}.json")).expect("golden json"),
-        )
-        .expect("golden json parses");
-        (img, json)
+    fn golden_pair(name: &str) -> (RgbImage, serde_json::Value) {
+        golden::load(name)
     }
 
     fn from_json(v: &serde_json::Value) -> DominantColor {
@@ -1652,7 +1639,7 @@ mod tests {
         let mut ex = DcdExtractor::new(DcdParams::default());
         let mut bad = vec![];
         for name in IMAGES {
-            let (img, json) = golden(name);
+            let (img, json) = golden_pair(name);
             for (ri, reg) in Region::ALL.iter().enumerate() {
                 let v = img.crop(reg.rect(img.width(), img.height()));
                 let got = ex.extract(&v);
@@ -1675,7 +1662,7 @@ mod tests {
         // of 100; our colours with percentage >= 1 of 32 are a subset in the same order.
         let mut ex = DcdExtractor::new(DcdParams::default());
         for name in IMAGES {
-            let (img, json) = golden(name);
+            let (img, json) = golden_pair(name);
             for (ri, reg) in Region::ALL.iter().enumerate() {
                 let raw = ex.extract_raw(&img.crop(reg.rect(img.width(), img.height())));
                 let want: Vec<[u8; 3]> = json["regions"][ri]["dcd_raw"]["colors"]
@@ -1704,14 +1691,14 @@ mod tests {
         let mut ex = DcdExtractor::new(DcdParams::default());
         let mut descs = std::collections::HashMap::new();
         for name in IMAGES {
-            let (img, json) = golden(name);
+            let (img, json) = golden_pair(name);
             for (ri, reg) in Region::ALL.iter().enumerate() {
                 let d = ex.extract(&img.crop(reg.rect(img.width(), img.height())));
                 assert_eq!(d, from_json(&json["regions"][ri]["dcd"]));
                 descs.insert(format!("{name}/{reg}"), d);
             }
         }
-        let csv = std::fs::read_to_string(format!("{GOLDEN}distances.csv")).expect("csv");
+        let csv = golden::read("distances.csv");
         let mut lines = csv.lines();
         let header: Vec<&str> = lines.next().expect("header").split(',').collect();
         let col = |n: &str| header.iter().position(|h| *h == n).expect("column");
@@ -1758,7 +1745,7 @@ mod tests {
     fn fast_equals_naive_on_golden_regions() {
         let mut ex = DcdExtractor::new(DcdParams::default());
         for name in IMAGES {
-            let (img, _) = golden(name);
+            let (img, _) = golden_pair(name);
             for reg in [Region::Center, Region::Top] {
                 let v = img.crop(reg.rect(img.width(), img.height()));
                 assert_eq!(
@@ -1777,7 +1764,7 @@ mod tests {
 
     #[test]
     fn frame_api_equals_naive_on_rendered_scene_and_pinknoise() {
-        for img in [rendered_scene(), golden("pinknoise_320x240").0] {
+        for img in [rendered_scene(), golden_pair("pinknoise_320x240").0] {
             let whole = img.view();
             let rect = Region::Center.rect(img.width(), img.height());
             let centre = img.crop(rect);
@@ -1796,7 +1783,7 @@ mod tests {
 
     #[test]
     fn variance_with_sc_uses_the_xm2015_form() {
-        let (img, _) = golden("corridor_320x240");
+        let (img, _) = golden_pair("corridor_320x240");
         let mut ex = DcdExtractor::new(DcdParams::default());
         let a = ex.extract(&img.crop(Region::Left.rect(320, 240)));
         let b = ex.extract(&img.crop(Region::Right.rect(320, 240)));
