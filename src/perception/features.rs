@@ -16,36 +16,19 @@
 
 use crate::vision::htd::{HtdError, HtdMode};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
-use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Names of the five features, in vector order (CSV columns, model inputs).
 pub const FEATURE_NAMES: [&str; 5] = ["dcd_ref", "dcd_whole", "htd_ref", "ehd_ref", "ehd_amount"];
 
-/// How the descriptors behind the features are computed.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// How the descriptors behind the features are computed. Model files record these by name
+/// ([`FeatureSettings::htd_mode_name`], [`FeatureSettings::dcd_variant_name`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FeatureSettings {
     /// HTD mode; `resample` describes the whole 160x120 centre (the XM mode refuses it).
-    pub htd_mode: HtdModeSetting,
+    pub htd_mode: HtdMode,
     /// DCD matching with the variance term (XM default when both carry variance) or without.
     pub dcd_variance: bool,
-}
-
-/// Serializable mirror of [`HtdMode`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum HtdModeSetting {
-    Xm,
-    Resample,
-}
-
-impl From<HtdModeSetting> for HtdMode {
-    fn from(m: HtdModeSetting) -> Self {
-        match m {
-            HtdModeSetting::Xm => HtdMode::Xm,
-            HtdModeSetting::Resample => HtdMode::Resample,
-        }
-    }
 }
 
 /// Name of this feature vector definition, stored in model files: a model only runs on
@@ -56,8 +39,8 @@ impl FeatureSettings {
     /// The HTD mode as model files name it.
     pub fn htd_mode_name(&self) -> &'static str {
         match self.htd_mode {
-            HtdModeSetting::Xm => "xm",
-            HtdModeSetting::Resample => "resample",
+            HtdMode::Xm => "xm",
+            HtdMode::Resample => "resample",
         }
     }
 
@@ -73,8 +56,8 @@ impl FeatureSettings {
     /// Reads the settings back from a model's names; `None` for names this code does not know.
     pub fn from_names(htd_mode: &str, dcd_variant: &str) -> Option<Self> {
         let htd_mode = match htd_mode {
-            "xm" => HtdModeSetting::Xm,
-            "resample" => HtdModeSetting::Resample,
+            "xm" => HtdMode::Xm,
+            "resample" => HtdMode::Resample,
             _ => return None,
         };
         let dcd_variance = match dcd_variant {
@@ -92,7 +75,7 @@ impl FeatureSettings {
 impl Default for FeatureSettings {
     fn default() -> Self {
         Self {
-            htd_mode: HtdModeSetting::Resample,
+            htd_mode: HtdMode::Resample,
             dcd_variance: false,
         }
     }
@@ -145,7 +128,7 @@ impl FeatureExtractor {
                 spatial_coherency: false,
                 ..dcd::DcdParams::default()
             }),
-            htd_x: htd::HtdExtractor::new(settings.htd_mode.into()),
+            htd_x: htd::HtdExtractor::new(settings.htd_mode),
             ehd_x: ehd::EhdExtractor::new(),
             reference: None,
         }

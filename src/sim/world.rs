@@ -31,28 +31,10 @@ fn load_png(
     key: &str,
     scenario_path: &str,
 ) -> Result<RgbImage, ScenarioError> {
-    let path = base.join(rel);
-    let read = image::ImageReader::open(&path)
-        .map_err(|e| e.to_string())
-        .and_then(|r| r.with_guessed_format().map_err(|e| e.to_string()))
-        .and_then(|r| r.decode().map_err(|e| e.to_string()));
-    match read {
-        Ok(img) => {
-            let rgb = img.to_rgb8();
-            let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-            RgbImage::new(w, h, rgb.into_raw()).map_err(|e| ScenarioError::Invalid {
-                path: scenario_path.to_string(),
-                problems: vec![(key.to_string(), e.to_string())],
-            })
-        }
-        Err(reason) => Err(ScenarioError::Invalid {
-            path: scenario_path.to_string(),
-            problems: vec![(
-                key.to_string(),
-                format!("cannot read image {}: {reason}", path.display()),
-            )],
-        }),
-    }
+    RgbImage::open_any(&base.join(rel)).map_err(|e| ScenarioError::Invalid {
+        path: scenario_path.to_string(),
+        problems: vec![(key.to_string(), e.to_string())],
+    })
 }
 
 impl World {

@@ -108,8 +108,15 @@ impl RgbImage {
         Self::new(width, height, data)
     }
 
-    /// Reads a PNG (or any format the `image` crate was built with) from disk.
+    /// Reads a camera frame (PNG, JPEG, PNM) from disk; refuses frames under 32x32.
     pub fn open(path: &std::path::Path) -> Result<Self, ImageError> {
+        let img = Self::open_any(path)?;
+        img.check_frame_size()?;
+        Ok(img)
+    }
+
+    /// Reads an image of any size (textures, obstacle pictures) from disk.
+    pub fn open_any(path: &std::path::Path) -> Result<Self, ImageError> {
         let read_err = |reason: String| ImageError::Read {
             path: path.display().to_string(),
             reason,
@@ -122,9 +129,7 @@ impl RgbImage {
             .map_err(|e| read_err(e.to_string()))?;
         let rgb = decoded.to_rgb8();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-        let img = Self::new(w, h, rgb.into_raw())?;
-        img.check_frame_size()?;
-        Ok(img)
+        Self::new(w, h, rgb.into_raw())
     }
 
     /// Writes the image as PNG (lossless).
