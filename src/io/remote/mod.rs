@@ -1,0 +1,1 @@
+//! Remote operation over MQTT: command decoding (sans-IO) and the async broker link.
