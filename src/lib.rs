@@ -15,7 +15,9 @@
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
+pub mod config;
 pub mod control;
+pub mod daemon;
 pub mod io;
 pub mod perception;
 pub mod plot;

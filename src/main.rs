@@ -20,6 +20,18 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The daemon: sources, perception, control, motor and MQTT until SIGTERM/SIGINT (or the
+    /// end of the mission when configured). Without --config: the built-in simulation.
+    Run {
+        /// Configuration file (default: the built-in config/sim.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override a key: section.key=value (repeatable), applied after the file.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Prints the built-in default configuration (config/sim.toml) with its comments.
+    PrintDefaultConfig,
     /// The closed loop in the simulated world: vision pipeline vs the ideal reference.
     Simulate {
         /// Scenario TOML (default: the thesis' Table 6, config/scenarios/table6.toml).
@@ -148,6 +160,8 @@ impl From<HtdModeArg> for HtdMode {
 
 fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
     match command {
+        Command::Run { config, set } => odbot::cli::run::run(config.as_deref(), &set),
+        Command::PrintDefaultConfig => odbot::cli::run::print_default_config(),
         Command::Descriptors {
             image,
             json,
@@ -227,15 +241,11 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
     let cli = Cli::parse();
+    // `run` sets up logging from its configuration; every other command logs at info.
+    if !matches!(cli.command, Command::Run { .. }) {
+        odbot::cli::run::init_logging("info", odbot::config::LogFormat::Text);
+    }
     let result = dispatch(cli.command);
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -71,7 +71,7 @@ fn report(frames: &mut Vec<Frame>, stats: &mut Stats, json: bool, out: &mut impl
                     return false;
                 }
             }
-            Ok(Decoded::Other { .. }) => stats.count(Ok(())),
+            Ok(Decoded::Other { .. } | Decoded::Heading { .. }) => stats.count(Ok(())),
             Err(r) => stats.count(Err(r)),
         }
     }

@@ -4,6 +4,7 @@
 pub mod descriptors;
 pub mod gps;
 pub mod presence;
+pub mod run;
 pub mod simulate;
 pub mod synth;
 pub mod train;

@@ -172,7 +172,12 @@ pub struct RunResult {
 }
 
 /// Sensor effects of one frame: noise, auto-iris gain and shake, drawn from the run's RNG.
-fn frame_effects(world: &World, rng: &mut Rng, iris_phase: &mut f64) -> (SensorEffects, Camera) {
+/// (The closed loop and the daemon's simulated camera draw them the same way.)
+pub fn frame_effects(
+    world: &World,
+    rng: &mut Rng,
+    iris_phase: &mut f64,
+) -> (SensorEffects, Camera) {
     let spec = world.scenario.camera;
     let mut gain = spec.gain;
     if spec.auto_iris > 0.0 {

@@ -74,7 +74,7 @@ impl SimGps {
         }
     }
 
-    /// The sentences due at `t_ms` (GGA then RMC), or none between fixes.
+    /// The sentences due at `t_ms` (GGA, RMC, then HDT), or none between fixes.
     pub fn poll(&mut self, t_ms: u64, truth: Enu, speed_mps: f64, heading_deg: f64) -> Vec<String> {
         if t_ms < self.next_ms {
             return Vec::new();
@@ -102,6 +102,9 @@ impl SimGps {
                 "GPRMC,{time},A,{lat},{ns},{lon},{ew},{knots:.3},{:.1},{date},,,A",
                 heading_deg.rem_euclid(360.0)
             )),
+            // A GNSS compass (dual antenna) reports the true heading also at standstill,
+            // where a course over ground means nothing.
+            with_checksum(&format!("GPHDT,{:.2},T", heading_deg.rem_euclid(360.0))),
         ]
     }
 }
@@ -126,10 +129,11 @@ mod tests {
         let mut g = SimGps::new(frame, 5.0, 0.0, 1);
         let t0 = 1_765_000_000_000u64;
         let first = g.poll(t0, Enu::new(10.0, 20.0), 1.0, 90.0);
-        assert_eq!(first.len(), 2);
+        assert_eq!(first.len(), 3);
         assert!(first[0].starts_with("$GPGGA,") && first[1].starts_with("$GPRMC,"));
+        assert!(first[2].starts_with("$GPHDT,90.00,T*"), "{}", first[2]);
         assert!(g.poll(t0 + 100, Enu::new(10.0, 20.0), 1.0, 90.0).is_empty());
-        assert_eq!(g.poll(t0 + 200, Enu::new(10.0, 20.0), 1.0, 90.0).len(), 2);
+        assert_eq!(g.poll(t0 + 200, Enu::new(10.0, 20.0), 1.0, 90.0).len(), 3);
         // The latitude field decodes back to the position to better than a millimetre.
         let f: Vec<&str> = first[0].split(',').collect();
         let lat = f[2][..2].parse::<f64>().unwrap() + f[2][2..].parse::<f64>().unwrap() / 60.0;

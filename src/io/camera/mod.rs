@@ -1,4 +1,37 @@
-//! Camera backends: the V4L2 device, a recorded video file, and the simulator's renderer.
-//! Each delivers RGB frames to the daemon's camera thread; the daemon stamps them.
+//! Camera backends: the V4L2 device, a recorded video file, and (in `daemon::sim`) the
+//! simulator's renderer. Each is a [`FrameSource`] that the daemon's camera thread pulls
+//! from; the thread stamps, paces and publishes the frames.
 
+pub mod file;
 pub mod v4l2;
+
+use crate::vision::RgbImage;
+
+/// One frame as a source delivered it.
+#[derive(Clone, Debug)]
+pub struct CapturedFrame {
+    pub image: RgbImage,
+}
+
+/// Why a source produced no frame.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    /// This frame is unusable (corrupt, truncated, wrong size); the next may be fine. The
+    /// camera thread counts it, logs it and goes on.
+    #[error("{source_name}: bad frame: {reason}")]
+    BadFrame { source_name: String, reason: String },
+    /// The source cannot deliver any more frames (device gone, file unreadable).
+    #[error("{source_name}: {reason}")]
+    Failed { source_name: String, reason: String },
+}
+
+/// A camera backend.
+pub trait FrameSource: Send {
+    /// For logs: backend and device or file.
+    fn describe(&self) -> String;
+    /// Blocks until the next frame; `Ok(None)` at the end of a recorded stream.
+    fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError>;
+    /// The rate the camera thread paces this source at, or `None` when the source paces
+    /// itself (a device delivers frames at its own rate).
+    fn pace_fps(&self) -> Option<f64>;
+}

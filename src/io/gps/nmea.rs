@@ -155,6 +155,11 @@ pub struct Position {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Decoded {
     Position(Position),
+    /// A true heading (HDT) from a GNSS compass or gyro, degrees clockwise from north.
+    Heading {
+        sentence: String,
+        heading_deg: f64,
+    },
     /// Understood but carries no position we use (VTG, GSA, or a sentence without a fix).
     Other {
         sentence: String,
@@ -225,7 +230,7 @@ pub fn decode(line: &str) -> Result<Decoded, Reject> {
         return Err(Reject::Unsupported);
     }
     let kind = &head[head.len() - 3..];
-    if !matches!(kind, "GGA" | "RMC" | "GLL" | "VTG" | "GSA") {
+    if !matches!(kind, "GGA" | "RMC" | "GLL" | "VTG" | "GSA" | "HDT") {
         return Err(Reject::Unsupported);
     }
     let parsed = nmea::parse_str(line).map_err(|e| match e {
@@ -235,6 +240,20 @@ pub fn decode(line: &str) -> Result<Decoded, Reject> {
     })?;
     let sentence = head.to_string();
     use nmea::ParseResult as P;
+    if let P::HDT(h) = &parsed {
+        return Ok(match h.heading.map(decimal) {
+            Some(heading_deg)
+                if heading_deg.is_finite() && (0.0..=360.0).contains(&heading_deg) =>
+            {
+                Decoded::Heading {
+                    sentence,
+                    heading_deg: heading_deg.rem_euclid(360.0),
+                }
+            }
+            Some(_) => return Err(Reject::Other),
+            None => Decoded::Other { sentence },
+        });
+    }
     let pos = match parsed {
         P::GGA(g) => {
             let quality = g.fix_type.map(fix_quality);
@@ -384,6 +403,25 @@ mod tests {
             Ok(Decoded::Other { .. }) => {}
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn hdt_gives_a_true_heading_from_any_talker() {
+        for (body, want) in [("GPHDT,274.07,T", 274.07), ("GNHDT,0.5,T", 0.5)] {
+            let sum = body.bytes().fold(0u8, |a, b| a ^ b);
+            match decode(&format!("${body}*{sum:02X}")) {
+                Ok(Decoded::Heading { heading_deg, .. }) => {
+                    assert!((heading_deg - want).abs() < 1e-9, "{body}: {heading_deg}")
+                }
+                other => panic!("{body}: {other:?}"),
+            }
+        }
+        let body = "GPHDT,,T";
+        let sum = body.bytes().fold(0u8, |a, b| a ^ b);
+        assert!(matches!(
+            decode(&format!("${body}*{sum:02X}")),
+            Ok(Decoded::Other { .. })
+        ));
     }
 
     #[test]

@@ -1,0 +1,644 @@
+//! The on-robot daemon (`odbot run`): wires the sources, perception, the control core and the
+//! motor with tokio, as ARCHITECTURE.md draws it:
+//!
+//! ```text
+//! camera thread ──watch (latest frame)──▶ perception thread ──mpsc(8)──▶ control loop ──watch──▶ motor thread
+//! gps task ──mpsc(64) NMEA lines──────────────────────────────────────▶ control loop
+//! remote (MQTT) ──mpsc──▶ control loop ──events broadcast(256) / telemetry watch──▶ remote
+//! ```
+//!
+//! Queues and what happens when they are full: the frame `watch` and the motor `watch` hold
+//! only the latest value (a slow reader skips, never queues); perception results (8) and NMEA
+//! lines (64) are dropped and counted when the control loop does not keep up; the events
+//! broadcast (256) drops the oldest for a lagging reader; the decision-log writer (1024
+//! lines) drops and counts.
+//!
+//! Blocking work runs on dedicated threads (camera capture and decoding, perception, serial
+//! I/O), never on the reactor. The control loop ticks at `control.rate_hz` and also at once
+//! when a perception result or an operator command arrives, so a frame never waits for the
+//! next period. Shutdown (SIGTERM, SIGINT, mission complete, or a failed task) commands a
+//! stop first, then cancels every task; a panicked task stops the motors and makes the
+//! daemon exit non-zero so that systemd restarts it.
+
+pub mod camera;
+pub mod clock;
+pub mod core;
+pub mod gps;
+pub mod latency;
+pub mod motor;
+pub mod perceive;
+pub mod position;
+pub mod sim;
+pub mod stats;
+pub mod systemd;
+pub mod trace;
+
+use self::camera::LatestFrame;
+use self::clock::Clock;
+use self::core::{Core, CoreSettings};
+use self::gps::GpsLine;
+use self::motor::{MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor};
+use self::position::FixPolicy;
+use self::sim::SimWorld;
+use self::stats::Stats;
+use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
+use crate::control::{Command, Enu, Event, LocalFrame, MotorCommand, Perceived};
+use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
+use crate::perception::model::Model;
+use crate::perception::pipeline::Perception;
+use std::io::Write;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{broadcast, mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+/// Why the daemon stopped, when it stopped cleanly.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Outcome {
+    /// The last waypoint was reached and `mission.exit_on_complete` is set.
+    MissionComplete,
+    /// SIGTERM or SIGINT.
+    Signal(&'static str),
+    /// The caller's cancellation token (library use, tests).
+    Cancelled,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DaemonError {
+    /// A configured input cannot be used (exit status 2).
+    #[error("{0}")]
+    Setup(String),
+    /// A task failed or panicked while running (exit status 1; systemd restarts).
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug)]
+pub struct Report {
+    pub outcome: Outcome,
+    /// The simulated vehicle's run, when the simulator was in use.
+    pub sim: Option<sim::SimOutcome>,
+    pub latency: Option<latency::LatencySummary>,
+}
+
+/// An operator's input to the control loop (from MQTT, or a test).
+#[derive(Clone, Debug, PartialEq)]
+pub enum RemoteInput {
+    Command(Command),
+    LinkUp,
+    LinkDown,
+}
+
+/// Extension points for tests and library users: each replaces what the config names.
+#[derive(Default)]
+pub struct Hooks {
+    /// A camera in place of the configured one.
+    pub camera: Option<Box<dyn FrameSource>>,
+    /// Where the mock motor records (otherwise a private log).
+    pub mock_log: Option<MockLog>,
+    /// Cancelling it shuts the daemon down like a signal.
+    pub cancel: Option<CancellationToken>,
+    /// Operator inputs (in addition to MQTT when enabled).
+    pub remote: Option<mpsc::Receiver<RemoteInput>>,
+    /// Receives every decision-trace record (as well as the configured log file).
+    pub trace: Option<mpsc::UnboundedSender<trace::TraceRecord>>,
+    /// Receives every event.
+    pub events: Option<broadcast::Sender<Event>>,
+    /// Shared counters (for tests that look inside).
+    pub stats: Option<Arc<Stats>>,
+}
+
+/// The sim camera backend.
+struct SimCamera {
+    sim: Arc<SimWorld>,
+    clock: Clock,
+    fps: f64,
+    buf: Vec<u8>,
+}
+
+impl FrameSource for SimCamera {
+    fn describe(&self) -> String {
+        "sim (scene renderer)".into()
+    }
+
+    fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
+        match self.sim.render(self.clock.now_ms(), &mut self.buf) {
+            Some(image) => Ok(Some(CapturedFrame { image })),
+            None => Err(CameraError::BadFrame {
+                source_name: self.describe(),
+                reason: "renderer produced a frame of the wrong size".into(),
+            }),
+        }
+    }
+
+    fn pace_fps(&self) -> Option<f64> {
+        Some(self.fps)
+    }
+}
+
+/// A worker thread's end, for the supervisor.
+struct WorkerExit {
+    name: &'static str,
+    panicked: Option<String>,
+}
+
+fn spawn_worker(
+    name: &'static str,
+    exits: mpsc::UnboundedSender<WorkerExit>,
+    f: impl FnOnce() + Send + 'static,
+) -> Result<std::thread::JoinHandle<()>, DaemonError> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+            let panicked = r.err().map(|p| {
+                p.downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| p.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into())
+            });
+            let _ = exits.send(WorkerExit { name, panicked });
+        })
+        .map_err(|e| DaemonError::Failed(format!("cannot start the {name} thread: {e}")))
+}
+
+/// Everything resolved from the config before the tasks start.
+struct Resolved {
+    camera: Box<dyn FrameSource>,
+    sim: Option<Arc<SimWorld>>,
+    frame: LocalFrame,
+    waypoints: Vec<Enu>,
+    perception: Perception,
+}
+
+fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, DaemonError> {
+    let setup = DaemonError::Setup;
+    let uses_sim = cfg.camera.backend == CameraBackend::Sim
+        || cfg.gps.backend == GpsBackend::Sim
+        || cfg.motor.backend == MotorBackend::Sim;
+    let sim = if uses_sim {
+        let world = sim::load_world(&cfg.sim.scenario).map_err(|e| setup(e.to_string()))?;
+        Some(Arc::new(SimWorld::new(
+            world,
+            clock.now_ms(),
+            cfg.gps.rate_hz,
+        )))
+    } else {
+        None
+    };
+    let frame = match (&sim, cfg.gps.backend) {
+        (Some(s), GpsBackend::Sim) => s.world().frame,
+        _ => LocalFrame::new(crate::control::LatLon::new(
+            cfg.mission.origin_lat,
+            cfg.mission.origin_lon,
+        )),
+    };
+    let waypoints: Vec<Enu> = if cfg.mission.waypoints.is_empty() {
+        sim.as_ref()
+            .map(|s| s.world().route.clone())
+            .unwrap_or_default()
+    } else {
+        cfg.mission
+            .waypoints
+            .iter()
+            .map(|w| frame.to_enu(w.latlon()))
+            .collect()
+    };
+    let camera: Box<dyn FrameSource> = match hooks.camera.take() {
+        Some(c) => c,
+        None => match cfg.camera.backend {
+            CameraBackend::Sim => Box::new(SimCamera {
+                sim: sim
+                    .clone()
+                    .ok_or_else(|| setup("camera.backend = \"sim\" without a simulator".into()))?,
+                clock,
+                fps: cfg.camera.fps,
+                buf: Vec::new(),
+            }),
+            CameraBackend::File => Box::new(
+                crate::io::camera::file::FileCamera::open(
+                    &cfg.camera.path,
+                    cfg.camera.fps,
+                    cfg.camera.pace,
+                    cfg.camera.loop_file,
+                )
+                .map_err(|e| setup(format!("camera.path: {e}")))?,
+            ),
+            CameraBackend::V4l2 => open_v4l2(cfg)?,
+        },
+    };
+    let model = if cfg.perception.model.as_os_str().is_empty() {
+        Model::from_json(crate::cli::presence::DEFAULT_MODEL_JSON, None)
+            .map_err(|e| setup(format!("built-in model: {e}")))?
+    } else {
+        Model::load(&cfg.perception.model, None)
+            .map_err(|e| setup(format!("perception.model: {e}")))?
+    };
+    let perception =
+        Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))?;
+    Ok(Resolved {
+        camera,
+        sim,
+        frame,
+        waypoints,
+        perception,
+    })
+}
+
+fn open_v4l2(cfg: &Config) -> Result<Box<dyn FrameSource>, DaemonError> {
+    Err(DaemonError::Setup(format!(
+        "camera.backend = \"v4l2\" ({}): the V4L2 backend is not wired in yet",
+        cfg.camera.path.display()
+    )))
+}
+
+fn motor_sink(
+    cfg: &Config,
+    sim: &Option<Arc<SimWorld>>,
+    mock_log: MockLog,
+    stats: &Arc<Stats>,
+    cancel: &CancellationToken,
+) -> Result<Box<dyn MotorSink>, DaemonError> {
+    Ok(match cfg.motor.backend {
+        MotorBackend::Serial => Box::new(SerialMotor::new(
+            &cfg.motor.path,
+            cfg.motor.baud,
+            stats.clone(),
+            cancel.clone(),
+        )),
+        MotorBackend::Mock => Box::new(MockMotor::new(mock_log, &cfg.motor.path)),
+        MotorBackend::Sim => Box::new(SimMotor {
+            sim: sim.clone().ok_or_else(|| {
+                DaemonError::Setup("motor.backend = \"sim\" without a simulator".into())
+            })?,
+        }),
+    })
+}
+
+/// Writes decision-trace lines on its own thread (disk stalls never reach the loop).
+fn trace_writer(
+    path: &std::path::Path,
+    exits: mpsc::UnboundedSender<WorkerExit>,
+) -> Result<Option<std::sync::mpsc::SyncSender<String>>, DaemonError> {
+    if path.as_os_str().is_empty() {
+        return Ok(None);
+    }
+    let file = std::fs::File::create(path)
+        .map_err(|e| DaemonError::Setup(format!("log.decision_log: {}: {e}", path.display())))?;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<String>(1024);
+    spawn_worker("decision-log", exits, move || {
+        let mut w = std::io::BufWriter::new(file);
+        while let Ok(line) = rx.recv() {
+            if writeln!(w, "{line}").is_err() {
+                tracing::error!("decision log: write failed; no more lines");
+                return;
+            }
+            // Flush when the queue is drained, so the file is current but writes are batched.
+            if let Ok(l) = rx.try_recv() {
+                let _ = writeln!(w, "{l}");
+            } else {
+                let _ = w.flush();
+            }
+        }
+        let _ = w.flush();
+    })?;
+    Ok(Some(tx))
+}
+
+/// Runs the daemon until a signal, the end of the mission (when configured), the caller's
+/// cancellation, or a failed task.
+pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
+    let clock = Clock::start();
+    let resolved = resolve(&cfg, &mut hooks, clock)?;
+    let stats = hooks.stats.take().unwrap_or_default();
+    let cancel = CancellationToken::new();
+    let external = hooks.cancel.take().unwrap_or_default();
+    let (exits_tx, mut exits_rx) = mpsc::unbounded_channel::<WorkerExit>();
+    let events = hooks
+        .events
+        .take()
+        .unwrap_or_else(|| broadcast::channel(256).0);
+    let handle = tokio::runtime::Handle::current();
+    let notifier = systemd::Notifier::from_env();
+
+    tracing::info!(
+        robot = %cfg.robot.id,
+        camera = %resolved.camera.describe(),
+        gps = ?cfg.gps.backend,
+        motor = ?cfg.motor.backend,
+        waypoints = resolved.waypoints.len(),
+        mode = %cfg.control.start_mode,
+        "odbot starting"
+    );
+    if let Some(s) = &resolved.sim {
+        let sc = &s.world().scenario;
+        tracing::info!(
+            scenario = %sc.description,
+            obstacles = sc.obstacles.len(),
+            start_x_m = sc.robot.x_m,
+            start_y_m = sc.robot.y_m,
+            heading_deg = sc.robot.heading_deg,
+            "simulator ready"
+        );
+    }
+
+    // Camera -> perception.
+    let (frame_tx, frame_rx) = watch::channel::<LatestFrame>(None);
+    let (result_tx, mut result_rx) = mpsc::channel::<(Perceived, Instant)>(8);
+    let mut threads = Vec::new();
+    {
+        let (source, stats, cancel) = (resolved.camera, stats.clone(), cancel.clone());
+        threads.push(spawn_worker("camera", exits_tx.clone(), move || {
+            let _ = camera::run(source, clock, frame_tx, stats, cancel);
+        })?);
+    }
+    {
+        let (perception, stats, cancel, handle) = (
+            resolved.perception,
+            stats.clone(),
+            cancel.clone(),
+            handle.clone(),
+        );
+        threads.push(spawn_worker("perception", exits_tx.clone(), move || {
+            perceive::run(perception, frame_rx, result_tx, stats, handle, cancel)
+        })?);
+    }
+
+    // GPS.
+    let (gps_tx, mut gps_rx) = mpsc::channel::<GpsLine>(64);
+    match cfg.gps.backend {
+        GpsBackend::Serial => {
+            let (path, baud, stats, cancel) = (
+                cfg.gps.path.clone(),
+                cfg.gps.baud,
+                stats.clone(),
+                cancel.clone(),
+            );
+            threads.push(spawn_worker("gps", exits_tx.clone(), move || {
+                gps::run_serial(path, baud, clock, gps_tx, stats, cancel)
+            })?);
+        }
+        GpsBackend::File => {
+            let (path, stats, cancel) = (cfg.gps.path.clone(), stats.clone(), cancel.clone());
+            std::fs::metadata(&path)
+                .map_err(|e| DaemonError::Setup(format!("gps.path: {}: {e}", path.display())))?;
+            threads.push(spawn_worker("gps", exits_tx.clone(), move || {
+                if let Err(e) = gps::run_file(&path, clock, gps_tx, stats, cancel) {
+                    tracing::error!(path = %path.display(), error = %e, "GPS log unreadable");
+                }
+            })?);
+        }
+        GpsBackend::Sim => {
+            let sim = resolved.sim.clone().ok_or_else(|| {
+                DaemonError::Setup("gps.backend = \"sim\" without a simulator".into())
+            })?;
+            tokio::spawn(gps::run_sim(
+                sim,
+                clock,
+                gps_tx,
+                stats.clone(),
+                cancel.clone(),
+            ));
+        }
+    }
+
+    // Motor.
+    let (motor_tx, motor_rx) = watch::channel(MotorCommand::STOP);
+    let motor_tx = Arc::new(motor_tx);
+    {
+        let mock_log = hooks.mock_log.take().unwrap_or_default();
+        let sink = motor_sink(&cfg, &resolved.sim, mock_log, &stats, &cancel)?;
+        let timing = MotorTiming {
+            rate_hz: cfg.motor.rate_hz,
+            reconnect_min_ms: cfg.motor.reconnect_min_ms,
+            reconnect_max_ms: cfg.motor.reconnect_max_ms,
+        };
+        let (stats, events, cancel, handle) = (
+            stats.clone(),
+            events.clone(),
+            cancel.clone(),
+            handle.clone(),
+        );
+        threads.push(spawn_worker("motor", exits_tx.clone(), move || {
+            motor::run(sink, timing, clock, motor_rx, stats, events, handle, cancel)
+        })?);
+    }
+
+    let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone())?;
+    let mut remote_rx = hooks.remote.take();
+    let hook_trace = hooks.trace.take();
+
+    let mut core = Core::new(CoreSettings {
+        control: cfg.control_params(),
+        start_mode: cfg.control.start_mode,
+        frame: resolved.frame,
+        waypoints: resolved.waypoints,
+        fix: FixPolicy {
+            max_hdop: cfg.gps.max_hdop,
+            min_fix_quality: cfg.gps.min_fix_quality,
+            course_min_speed_mps: cfg.gps.course_min_speed_mps,
+        },
+        link_loss: cfg.mqtt.on_link_loss,
+    });
+
+    let _ = notifier.ready();
+    let watchdog_every = notifier.watchdog_interval().map(|d| d / 2);
+    let mut last_watchdog = Instant::now();
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let summary_every =
+        (cfg.log.summary_period_s > 0.0).then(|| Duration::from_secs_f64(cfg.log.summary_period_s));
+    let mut last_summary = Instant::now();
+    let mut sigterm = signals::Signals::new()?;
+    let mut pending_latency: Option<(u64, Instant)> = None;
+
+    let outcome: Result<Outcome, DaemonError> = loop {
+        // Which input woke the loop: a new presence or a command acts at once.
+        tokio::select! {
+            biased;
+            sig = sigterm.recv() => break Ok(Outcome::Signal(sig)),
+            _ = external.cancelled() => break Ok(Outcome::Cancelled),
+            Some(exit) = exits_rx.recv() => {
+                match exit.panicked {
+                    Some(msg) => break Err(DaemonError::Failed(format!("the {} task panicked: {msg}", exit.name))),
+                    None => {
+                        tracing::warn!(task = exit.name, "task ended");
+                        continue;
+                    }
+                }
+            }
+            Some(input) = recv_remote(&mut remote_rx) => {
+                let t_ms = clock.now_ms();
+                match input {
+                    RemoteInput::Command(c) => {
+                        tracing::info!(command = ?c, "operator command");
+                        core.on_command(c);
+                    }
+                    RemoteInput::LinkUp => core.on_link(t_ms, true),
+                    RemoteInput::LinkDown => core.on_link(t_ms, false),
+                }
+            }
+            Some((p, captured_at)) = result_rx.recv() => {
+                if core.on_perceived(p) {
+                    pending_latency = Some((p.frame, captured_at));
+                }
+            }
+            Some(line) = gps_rx.recv() => {
+                let outcome = core.on_nmea(line.t_ms, &line.line);
+                if let position::LineOutcome::Refused(r) = &outcome {
+                    tracing::debug!(reason = %r, "GPS fix refused");
+                }
+                continue;
+            }
+            _ = tick.tick() => {}
+        }
+        let t_ms = clock.now_ms();
+        let report = core.tick(t_ms);
+        motor_tx.send_replace(report.output.command);
+        // Capture to command handed to the motor task, once per frame.
+        if let Some((frame, captured_at)) = pending_latency.take() {
+            if report.trace.frame == Some(frame) {
+                stats.record_latency(captured_at.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        for e in &report.output.events {
+            tracing::info!(kind = e.kind.name(), detail = %e.detail, t_ms = e.t_ms, "event");
+            let _ = events.send(e.clone());
+        }
+        if let Some(tx) = &trace_tx {
+            if tx.try_send(report.trace.to_line()).is_err() {
+                Stats::bump(&stats.trace_dropped);
+            }
+        }
+        if let Some(tx) = &hook_trace {
+            let _ = tx.send(report.trace.clone());
+        }
+        if let Some(every) = watchdog_every {
+            if last_watchdog.elapsed() >= every {
+                let _ = notifier.watchdog();
+                last_watchdog = Instant::now();
+            }
+        }
+        if let Some(every) = summary_every {
+            if last_summary.elapsed() >= every {
+                log_summary(&core, &stats, &report.trace);
+                last_summary = Instant::now();
+            }
+        }
+        if report.mission_complete && cfg.mission.exit_on_complete {
+            break Ok(Outcome::MissionComplete);
+        }
+    };
+
+    // Stop first, then tear down.
+    motor_tx.send_replace(MotorCommand::STOP);
+    let _ = notifier.stopping();
+    match &outcome {
+        Ok(o) => tracing::info!(reason = ?o, "shutting down: motors stopped"),
+        Err(e) => tracing::error!(error = %e, "shutting down after a failure: motors stopped"),
+    }
+    // Give the motor thread a moment to send the stop before it is cancelled (it sends a
+    // stop again as its last sentence).
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    cancel.cancel();
+    let deadline = Instant::now() + Duration::from_secs(2);
+    for t in threads {
+        while !t.is_finished() && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        if !t.is_finished() {
+            tracing::warn!(thread = ?t.thread().name(), "thread did not stop in time");
+        }
+    }
+    let sim_outcome = resolved.sim.as_ref().map(|s| s.outcome(clock.now_ms()));
+    if let Some(o) = sim_outcome {
+        tracing::info!(
+            x_m = o.position.x_m,
+            y_m = o.position.y_m,
+            collided = o.collided,
+            min_clearance_m = o.min_clearance_m,
+            path_length_m = o.path_length_m,
+            "simulated run"
+        );
+        if o.collided && matches!(outcome, Ok(Outcome::MissionComplete)) {
+            tracing::warn!("the mission completed, but the robot touched an obstacle on the way");
+        }
+    }
+    let latency = stats.latency();
+    if let Some(l) = latency {
+        tracing::info!(
+            frames = l.count,
+            p50_ms = l.p50_ms,
+            p99_ms = l.p99_ms,
+            max_ms = l.max_ms,
+            "capture-to-command latency (last 1024 frames)"
+        );
+    }
+    outcome.map(|outcome| Report {
+        outcome,
+        sim: sim_outcome,
+        latency,
+    })
+}
+
+async fn recv_remote(rx: &mut Option<mpsc::Receiver<RemoteInput>>) -> Option<RemoteInput> {
+    match rx {
+        Some(r) => match r.recv().await {
+            Some(v) => Some(v),
+            None => {
+                *rx = None;
+                std::future::pending().await
+            }
+        },
+        None => std::future::pending().await,
+    }
+}
+
+fn log_summary(core: &Core, stats: &Stats, last: &trace::TraceRecord) {
+    let l = stats.latency();
+    tracing::info!(
+        mode = %core.mode(),
+        frames = Stats::get(&stats.frames_captured),
+        processed = Stats::get(&stats.frames_processed),
+        bad_frames = Stats::get(&stats.frames_bad),
+        presence = last.presence,
+        avoiding = last.avoiding,
+        speed_mps = last.speed_mps,
+        steer_deg = last.steer_deg,
+        waypoint = last.waypoint_index,
+        nmea_lines = core.counters.nmea_lines,
+        nmea_rejected = core.counters.nmea_rejected,
+        latency_p50_ms = l.map(|l| l.p50_ms),
+        latency_p99_ms = l.map(|l| l.p99_ms),
+        "status"
+    );
+}
+
+mod signals {
+    //! SIGTERM and SIGINT as one stream.
+    use super::DaemonError;
+    use tokio::signal::unix::{signal, Signal, SignalKind};
+
+    pub struct Signals {
+        term: Signal,
+        int: Signal,
+    }
+
+    impl Signals {
+        pub fn new() -> Result<Self, DaemonError> {
+            let f = |k| signal(k).map_err(|e| DaemonError::Failed(format!("signal handler: {e}")));
+            Ok(Self {
+                term: f(SignalKind::terminate())?,
+                int: f(SignalKind::interrupt())?,
+            })
+        }
+
+        pub async fn recv(&mut self) -> &'static str {
+            tokio::select! {
+                _ = self.term.recv() => "SIGTERM",
+                _ = self.int.recv() => "SIGINT",
+            }
+        }
+    }
+}

@@ -1,0 +1,71 @@
+//! The perception thread: waits for a new frame on the camera's `watch`, runs the pure
+//! [`Perception`] stage on it (descriptors, features, MLP: milliseconds of CPU, so never on
+//! the async reactor) and sends the result, tagged with the frame's sequence number and
+//! capture time, to the control loop. The result channel is bounded; when it is full the
+//! control loop is stalled, the result is dropped and counted (the watchdog deals with a
+//! stalled loop).
+
+use super::camera::LatestFrame;
+use super::stats::Stats;
+use crate::control::avoid::PresenceReading;
+use crate::control::Perceived;
+use crate::perception::pipeline::Perception;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::runtime::Handle;
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+/// Runs until cancelled or the camera is gone.
+pub fn run(
+    mut perception: Perception,
+    mut frames: watch::Receiver<LatestFrame>,
+    results: mpsc::Sender<(Perceived, Instant)>,
+    stats: Arc<Stats>,
+    handle: Handle,
+    cancel: CancellationToken,
+) {
+    loop {
+        let changed = handle.block_on(async {
+            tokio::select! {
+                _ = cancel.cancelled() => false,
+                r = frames.changed() => r.is_ok(),
+            }
+        });
+        if !changed {
+            return;
+        }
+        let Some(frame) = frames.borrow_and_update().clone() else {
+            continue;
+        };
+        match perception.process(&frame.image) {
+            Ok(r) => {
+                Stats::bump(&stats.frames_processed);
+                let latency_ms = frame.captured_at.elapsed().as_secs_f64() * 1e3;
+                let p = Perceived {
+                    presence: PresenceReading {
+                        centre: r.presence,
+                        left: None,
+                        right: None,
+                    },
+                    frame: frame.seq,
+                    captured_ms: frame.captured_ms,
+                    latency_ms,
+                };
+                tracing::debug!(
+                    frame = frame.seq,
+                    presence = r.presence,
+                    latency_ms,
+                    "perceived"
+                );
+                if results.try_send((p, frame.captured_at)).is_err() {
+                    Stats::bump(&stats.results_dropped);
+                }
+            }
+            Err(e) => {
+                Stats::bump(&stats.perception_errors);
+                tracing::warn!(frame = frame.seq, error = %e, "perception failed on a frame");
+            }
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! Counters shared by the daemon's tasks (atomics: written by one task, read by the summary
+//! log and telemetry), and the capture-to-command latency window.
+
+use super::latency::{LatencySummary, LatencyWindow};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+/// Latency samples kept for the percentiles (at 30 fps, the last ~34 s).
+const LATENCY_WINDOW: usize = 1024;
+
+#[derive(Debug)]
+pub struct Stats {
+    pub frames_captured: AtomicU64,
+    pub frames_bad: AtomicU64,
+    pub frames_processed: AtomicU64,
+    pub perception_errors: AtomicU64,
+    /// Perception results the control loop was too busy to take.
+    pub results_dropped: AtomicU64,
+    pub gps_lines: AtomicU64,
+    pub gps_truncated: AtomicU64,
+    /// NMEA lines the control loop was too busy to take.
+    pub gps_dropped: AtomicU64,
+    pub motor_writes: AtomicU64,
+    pub motor_errors: AtomicU64,
+    pub motor_acks: AtomicU64,
+    pub trace_dropped: AtomicU64,
+    latency: Mutex<LatencyWindow>,
+}
+
+impl Default for Stats {
+    fn default() -> Self {
+        Self {
+            frames_captured: AtomicU64::new(0),
+            frames_bad: AtomicU64::new(0),
+            frames_processed: AtomicU64::new(0),
+            perception_errors: AtomicU64::new(0),
+            results_dropped: AtomicU64::new(0),
+            gps_lines: AtomicU64::new(0),
+            gps_truncated: AtomicU64::new(0),
+            gps_dropped: AtomicU64::new(0),
+            motor_writes: AtomicU64::new(0),
+            motor_errors: AtomicU64::new(0),
+            motor_acks: AtomicU64::new(0),
+            trace_dropped: AtomicU64::new(0),
+            latency: Mutex::new(LatencyWindow::new(LATENCY_WINDOW)),
+        }
+    }
+}
+
+impl Stats {
+    pub fn bump(counter: &AtomicU64) {
+        counter.fetch_add(1, Ordering::Relaxed);
+    }
+
+    pub fn get(counter: &AtomicU64) -> u64 {
+        counter.load(Ordering::Relaxed)
+    }
+
+    pub fn record_latency(&self, ms: f64) {
+        self.latency
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .record(ms);
+    }
+
+    pub fn latency(&self) -> Option<LatencySummary> {
+        self.latency
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .summary()
+    }
+}

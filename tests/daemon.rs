@@ -1,0 +1,596 @@
+//! The daemon end to end: the simulated Table 6 mission, the motor and GPS tasks over real
+//! pseudo-terminal pairs, every failsafe, shutdown, and configuration errors.
+
+use odbot::config::Config;
+use odbot::control::{Command, Event, EventKind, Mode};
+use odbot::daemon::motor::MockLog;
+use odbot::daemon::stats::Stats;
+use odbot::daemon::trace::TraceRecord;
+use odbot::daemon::{self, DaemonError, Hooks, Outcome, RemoteInput};
+use odbot::io::camera::{CameraError, CapturedFrame, FrameSource};
+use odbot::vision::RgbImage;
+use serialport::SerialPort;
+use std::io::Read;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{broadcast, mpsc};
+use tokio_util::sync::CancellationToken;
+
+fn config(sets: &[&str]) -> Config {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Config::load(None, &sets).expect("config")
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// Collects traces and events while a daemon runs.
+struct Observed {
+    traces: mpsc::UnboundedReceiver<TraceRecord>,
+    events: broadcast::Receiver<Event>,
+}
+
+impl Observed {
+    fn hooks() -> (Hooks, Observed) {
+        let (ttx, traces) = mpsc::unbounded_channel();
+        let (etx, events) = broadcast::channel(4096);
+        (
+            Hooks {
+                trace: Some(ttx),
+                events: Some(etx),
+                ..Hooks::default()
+            },
+            Observed { traces, events },
+        )
+    }
+
+    fn drain(&mut self) -> (Vec<TraceRecord>, Vec<Event>) {
+        let mut t = Vec::new();
+        while let Ok(r) = self.traces.try_recv() {
+            t.push(r);
+        }
+        let mut e = Vec::new();
+        while let Ok(x) = self.events.try_recv() {
+            e.push(x);
+        }
+        (t, e)
+    }
+}
+
+#[test]
+fn the_sim_config_drives_table6_to_the_target_avoiding_the_obstacle() {
+    let (hooks, mut seen) = Observed::hooks();
+    let cfg = config(&["log.summary_period_s=0"]);
+    let t0 = Instant::now();
+    let report = runtime()
+        .block_on(async {
+            tokio::time::timeout(Duration::from_secs(60), daemon::run(cfg, hooks)).await
+        })
+        .expect("mission within 60 s")
+        .expect("daemon ran");
+    assert_eq!(report.outcome, Outcome::MissionComplete);
+    let sim = report.sim.expect("sim outcome");
+    assert!(!sim.collided, "{sim:?}");
+    assert!(sim.min_clearance_m > 0.0, "{sim:?}");
+    let target = odbot::control::Enu::new(7.90, 1.68);
+    assert!(sim.position.distance_m(target) < 0.6, "{sim:?}");
+    let (traces, events) = seen.drain();
+    let kinds: Vec<EventKind> = events.iter().map(|e| e.kind).collect();
+    assert!(kinds.contains(&EventKind::AvoidanceStart), "{kinds:?}");
+    assert!(kinds.contains(&EventKind::MissionComplete), "{kinds:?}");
+    assert!(traces.iter().any(|t| t.avoiding && t.steer_deg > 0.0));
+    let latency = report.latency.expect("latency measured");
+    eprintln!(
+        "table6 daemon run: {:.1} s, path {:.2} m, clearance {:.2} m, latency p50 {:.2} ms p99 {:.2} ms",
+        t0.elapsed().as_secs_f64(),
+        sim.path_length_m,
+        sim.min_clearance_m,
+        latency.p50_ms,
+        latency.p99_ms
+    );
+}
+
+/// A camera that delivers plain frames, then does what the test asks.
+struct ScriptedCamera {
+    frames: u64,
+    stall_after: Option<u64>,
+    panic_after: Option<u64>,
+}
+
+impl FrameSource for ScriptedCamera {
+    fn describe(&self) -> String {
+        "scripted test camera".into()
+    }
+
+    fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
+        self.frames += 1;
+        if self.panic_after.is_some_and(|n| self.frames > n) {
+            panic!("scripted camera failure");
+        }
+        if self.stall_after.is_some_and(|n| self.frames > n) {
+            std::thread::sleep(Duration::from_millis(50));
+            return Err(CameraError::BadFrame {
+                source_name: self.describe(),
+                reason: "stalled".into(),
+            });
+        }
+        let image = RgbImage::from_fn(320, 240, |x, y| {
+            if y < 120 {
+                [120, 160, 220]
+            } else {
+                [(60 + (x * 7 + y * 3) % 40) as u8, 110, 50]
+            }
+        });
+        Ok(Some(CapturedFrame { image }))
+    }
+
+    fn pace_fps(&self) -> Option<f64> {
+        Some(20.0)
+    }
+}
+
+fn run_for(cfg: Config, mut hooks: Hooks, d: Duration) -> Result<daemon::Report, DaemonError> {
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    runtime().block_on(async move {
+        let c = cancel.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(d).await;
+            c.cancel();
+        });
+        daemon::run(cfg, hooks).await
+    })
+}
+
+#[test]
+fn a_camera_that_stops_delivering_stops_the_robot_within_the_frame_timeout() {
+    let (mut hooks, mut seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: Some(20),
+        panic_after: None,
+    }));
+    let log = MockLog::default();
+    hooks.mock_log = Some(log.clone());
+    let cfg = config(&["motor.backend=mock", "log.summary_period_s=0"]);
+    let report = run_for(cfg, hooks, Duration::from_millis(2500)).expect("ran");
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    let (traces, events) = seen.drain();
+    let moving = traces.iter().position(|t| t.speed_mps > 0.0);
+    assert!(moving.is_some(), "the robot drove while frames came");
+    let stale = traces
+        .iter()
+        .position(|t| t.stop_reason.as_deref() == Some("frame_stale") && t.frame.is_some())
+        .expect("frame_stale failsafe");
+    let last_frame_t = traces
+        .iter()
+        .filter(|t| t.frame == traces[stale].frame)
+        .map(|t| t.t_ms)
+        .min()
+        .expect("ticks with the last frame");
+    // The last frame arrived about 1 s in; the stop comes 250 ms after its capture (+ at
+    // most one 50 ms tick). The first tick that used it ran a few ms after the capture.
+    let reaction_ms = traces[stale].t_ms - last_frame_t;
+    assert!(
+        (230..=320).contains(&reaction_ms),
+        "reaction {reaction_ms} ms"
+    );
+    assert!(traces[stale..].iter().all(|t| t.speed_mps == 0.0));
+    assert!(events
+        .iter()
+        .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("camera frame")));
+    let cmds = log.lock().expect("log");
+    assert_eq!(cmds.last().map(|c| c.speed_mps), Some(0.0));
+}
+
+#[test]
+fn perception_slower_than_its_deadline_stops_and_reports() {
+    let (hooks, mut seen) = Observed::hooks();
+    // Perception takes a few ms; a 0.01 ms deadline makes every result late.
+    let cfg = config(&[
+        "motor.backend=mock",
+        "failsafe.perception_deadline_ms=0.01",
+        "log.summary_period_s=0",
+    ]);
+    run_for(cfg, hooks, Duration::from_millis(1500)).expect("ran");
+    let (traces, events) = seen.drain();
+    let with_frames: Vec<&TraceRecord> = traces.iter().filter(|t| t.frame.is_some()).collect();
+    assert!(!with_frames.is_empty());
+    assert!(with_frames
+        .iter()
+        .all(|t| t.speed_mps == 0.0 && t.stop_reason.as_deref() == Some("perception_late")));
+    assert!(events
+        .iter()
+        .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("deadline")));
+}
+
+#[test]
+fn a_lost_gps_fix_holds_the_robot() {
+    // A GPS log with good fixes for 1 s, then only "no fix" sentences.
+    let dir = std::env::temp_dir().join(format!("odbot-gpslost-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let log = dir.join("gps.log");
+    let mut text = String::new();
+    let nmea = |body: &str| odbot::sim::gps::with_checksum(body).trim_end().to_string();
+    for i in 0..40u64 {
+        let t_ms = i * 100;
+        let hdt = nmea("GPHDT,0.0,T");
+        let gga = if i < 10 {
+            nmea("GPGGA,120000.00,3953.4600,N,03246.8600,E,1,08,0.9,850.0,M,36.0,M,,")
+        } else {
+            nmea("GPGGA,120000.00,,,,,0,00,,,M,,M,,")
+        };
+        text.push_str(&format!("{t_ms}\t{gga}\n{t_ms}\t{hdt}\n"));
+    }
+    std::fs::write(&log, text).expect("log");
+    let (mut hooks, mut seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let gps_path = format!("gps.path={}", log.display());
+    let cfg = config(&[
+        "motor.backend=mock",
+        "gps.backend=file",
+        &gps_path,
+        "mission.origin_lat=39.8910",
+        "mission.origin_lon=32.7810",
+        "mission.waypoints=[{lat = 39.8919, lon = 32.7810}]",
+        "log.summary_period_s=0",
+    ]);
+    run_for(cfg, hooks, Duration::from_millis(3000)).expect("ran");
+    let (traces, _) = seen.drain();
+    assert!(
+        traces.iter().any(|t| t.speed_mps > 0.0),
+        "drives while the fix is good"
+    );
+    let held = traces
+        .iter()
+        .position(|t| t.stop_reason.as_deref() == Some("fix_stale"))
+        .expect("fix_stale failsafe");
+    assert!(
+        traces[held..]
+            .iter()
+            .all(|t| t.speed_mps == 0.0 && t.mode == "auto"),
+        "holds position in auto mode"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_panicking_task_stops_the_motors_and_fails_the_run() {
+    let mut hooks = Hooks::default();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: Some(10),
+    }));
+    let log = MockLog::default();
+    hooks.mock_log = Some(log.clone());
+    let cfg = config(&["motor.backend=mock", "log.summary_period_s=0"]);
+    let r = run_for(cfg, hooks, Duration::from_secs(10));
+    match r {
+        Err(DaemonError::Failed(m)) => assert!(m.contains("camera"), "{m}"),
+        other => panic!("expected a failure, got {other:?}"),
+    }
+    let cmds = log.lock().expect("log");
+    assert!(cmds.iter().any(|c| c.speed_mps > 0.0), "it was driving");
+    assert_eq!(
+        cmds.last().map(|c| c.speed_mps),
+        Some(0.0),
+        "last command a stop"
+    );
+}
+
+/// Reads `$ODDRV` sentences from the master side of a pty for `d`.
+fn read_sentences(master: &mut serialport::TTYPort, d: Duration) -> Vec<(Instant, String)> {
+    let mut out = Vec::new();
+    let mut buf = [0u8; 1024];
+    let mut partial = String::new();
+    let end = Instant::now() + d;
+    master
+        .set_timeout(Duration::from_millis(20))
+        .expect("timeout");
+    while Instant::now() < end {
+        match master.read(&mut buf) {
+            Ok(n) => {
+                partial.push_str(&String::from_utf8_lossy(&buf[..n]));
+                while let Some(i) = partial.find("\r\n") {
+                    let line: String = partial.drain(..i + 2).collect();
+                    out.push((Instant::now(), line.trim_end().to_string()));
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(e) => panic!("pty read: {e}"),
+        }
+    }
+    out
+}
+
+fn parse_drive(line: &str) -> (i64, i64, u32) {
+    let body = line.strip_prefix('$').expect("$");
+    let (payload, sum) = body.rsplit_once('*').expect("*");
+    let computed = payload.bytes().fold(0u8, |a, b| a ^ b);
+    assert_eq!(format!("{computed:02X}"), sum, "checksum of {line}");
+    let f: Vec<&str> = payload.split(',').collect();
+    assert_eq!(f[0], "ODDRV", "{line}");
+    (
+        f[1].parse().expect("speed"),
+        f[2].parse().expect("steer"),
+        f[3].parse().expect("seq"),
+    )
+}
+
+#[test]
+fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let (cmd_tx, cmd_rx) = mpsc::channel(16);
+    let mut hooks = Hooks::default();
+    hooks.remote = Some(cmd_rx);
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let motor_path = format!("motor.path={slave_path}");
+    let cfg = config(&[
+        "motor.backend=serial",
+        &motor_path,
+        "motor.rate_hz=25",
+        "control.start_mode=hold",
+        "log.summary_period_s=0",
+    ]);
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    // Hold mode: a constant stop, sent at exactly the configured rate.
+    let _ = read_sentences(&mut master, Duration::from_millis(300));
+    let held = read_sentences(&mut master, Duration::from_secs(2));
+    let n = held.len();
+    assert!((46..=54).contains(&n), "{n} sentences in 2 s at 25 Hz");
+    let parsed: Vec<(i64, i64, u32)> = held.iter().map(|(_, l)| parse_drive(l)).collect();
+    assert!(parsed.iter().all(|p| p.0 == 0 && p.1 == 0));
+    for w in parsed.windows(2) {
+        assert_eq!(w[1].2, w[0].2.wrapping_add(1), "sequence numbers count up");
+    }
+    // Manual drive: 0.5 m/s, 10 deg right, ttl 400 ms -> then a stop.
+    rt.block_on(async {
+        cmd_tx
+            .send(RemoteInput::Command(Command::SetMode(Mode::Manual)))
+            .await
+            .expect("send");
+        cmd_tx
+            .send(RemoteInput::Command(Command::Drive {
+                speed_mps: 0.5,
+                steer_deg: 10.0,
+                ttl_ms: Some(400),
+            }))
+            .await
+            .expect("send");
+    });
+    let driven = read_sentences(&mut master, Duration::from_millis(800));
+    let p: Vec<(i64, i64, u32)> = driven.iter().map(|(_, l)| parse_drive(l)).collect();
+    let first = p.iter().position(|x| x.0 == 500).expect("drive sentence");
+    assert_eq!(p[first].1, 1000, "steer in centidegrees, positive right");
+    let stop = p[first..]
+        .iter()
+        .position(|x| x.0 == 0)
+        .expect("stop after the ttl");
+    let drive_ms = driven[first + stop].0 - driven[first].0;
+    assert!(
+        (350..=500).contains(&(drive_ms.as_millis() as u64)),
+        "manual command lasted {drive_ms:?}"
+    );
+    cancel.cancel();
+    let tail = read_sentences(&mut master, Duration::from_millis(500));
+    let report = rt.block_on(daemon).expect("join").expect("ran");
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    let last = tail
+        .last()
+        .map(|(_, l)| parse_drive(l))
+        .expect("a final sentence");
+    assert_eq!((last.0, last.1), (0, 0), "the last sentence is a stop");
+}
+
+#[test]
+fn a_broken_motor_link_reconnects_with_backoff_not_a_tight_loop() {
+    let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let (mut hooks, mut seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let stats = Arc::new(Stats::default());
+    hooks.stats = Some(stats.clone());
+    let motor_path = format!("motor.path={slave_path}");
+    let cfg = config(&[
+        "motor.backend=serial",
+        &motor_path,
+        "motor.reconnect_min_ms=100",
+        "motor.reconnect_max_ms=800",
+        "log.summary_period_s=0",
+    ]);
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    std::thread::sleep(Duration::from_millis(500));
+    let writes_before = Stats::get(&stats.motor_writes);
+    assert!(writes_before > 0, "wrote while the link was up");
+    // Pull the cable: the pty master and slave go away.
+    drop(master);
+    drop(slave);
+    std::thread::sleep(Duration::from_secs(3));
+    cancel.cancel();
+    rt.block_on(daemon).expect("join").expect("ran");
+    let errors = Stats::get(&stats.motor_errors);
+    let (_, events) = seen.drain();
+    let faults = events
+        .iter()
+        .filter(|e| e.kind == EventKind::Fault && e.detail.contains("motor link"))
+        .count();
+    // 100, 200, 400, 800, 800 ms...: about 5-7 attempts in 3 s, never hundreds.
+    assert!((2..=10).contains(&errors), "{errors} motor errors in 3 s");
+    assert!(
+        faults >= 2 && faults as u64 <= errors,
+        "{faults} fault events"
+    );
+}
+
+#[test]
+fn the_gps_task_reads_a_real_nmea_stream_over_a_pty_counting_the_garbage() {
+    use odbot::daemon::gps::run_serial;
+    use odbot::daemon::position::{FixPolicy, FixTracker, LineOutcome};
+    use std::io::Write;
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let path = slave.name().expect("slave");
+    let (tx, mut rx) = mpsc::channel(256);
+    let stats = Arc::new(Stats::default());
+    let cancel = CancellationToken::new();
+    let clock = odbot::daemon::clock::Clock::start();
+    let reader = {
+        let (stats, cancel) = (stats.clone(), cancel.clone());
+        std::thread::spawn(move || run_serial(path.into(), 9600, clock, tx, stats, cancel))
+    };
+    std::thread::sleep(Duration::from_millis(200));
+    let good = [
+        "$GNGGA,120000.00,3953.4600,N,03246.8600,E,1,12,0.8,850.0,M,36.0,M,,*",
+        "$GPRMC,120000.20,A,3953.4610,N,03246.8610,E,1.5,45.0,131226,,,A*",
+        "$GLGLL,3953.4620,N,03246.8620,E,120000.40,A,A*",
+    ];
+    let with_sum = |s: &str| {
+        let body = &s[1..s.len() - 1];
+        let sum = body.bytes().fold(0u8, |a, b| a ^ b);
+        format!("{s}{sum:02X}\r\n")
+    };
+    let mut stream: Vec<u8> = Vec::new();
+    for _ in 0..5 {
+        for g in good {
+            stream.extend_from_slice(with_sum(g).as_bytes());
+        }
+        stream.extend_from_slice(&[0x00, 0xff, 0x13, 0x88, 0xb5, 0x62]); // binary (UBX) noise
+        stream.extend_from_slice(
+            b"$GPGGA,120001.00,3953.4600,N,03246.8600,E,1,08,0.9,850.0,M,36.0,M,,*00\r\n",
+        ); // bad checksum
+        stream.extend_from_slice(b"$GPRMC,120001.20,A,3953.46"); // cut off ...
+        stream.extend_from_slice(b"$$GPGSV,3,1,11*4A\r\n"); // ... by the next sentence
+    }
+    master.write_all(&stream).expect("write");
+    master.flush().expect("flush");
+    std::thread::sleep(Duration::from_millis(500));
+    cancel.cancel();
+    reader.join().expect("reader");
+    let mut tracker = FixTracker::new(
+        odbot::control::LocalFrame::new(odbot::control::LatLon::new(39.891, 32.781)),
+        FixPolicy {
+            max_hdop: 5.0,
+            min_fix_quality: 1,
+            course_min_speed_mps: 0.3,
+        },
+    );
+    let (mut fixes, mut rejected) = (0, 0);
+    while let Ok(l) = rx.try_recv() {
+        match tracker.on_line(l.t_ms, &l.line) {
+            LineOutcome::Fix => fixes += 1,
+            LineOutcome::Rejected(_) => rejected += 1,
+            _ => {}
+        }
+    }
+    assert_eq!(fixes, 15, "3 good sentences x 5");
+    assert_eq!(rejected, 10, "bad checksum and unsupported GSV x 5");
+    assert_eq!(Stats::get(&stats.gps_truncated), 5, "the cut RMC x 5");
+    let ll = tracker.latest.expect("position");
+    assert!(
+        (ll.lat_deg - (39.0 + 53.4620 / 60.0)).abs() < 1e-7,
+        "{ll:?}"
+    );
+    assert!(
+        (ll.lon_deg - (32.0 + 46.8620 / 60.0)).abs() < 1e-7,
+        "{ll:?}"
+    );
+}
+
+#[test]
+fn a_bad_config_lists_every_problem_and_exits_2() {
+    let dir = std::env::temp_dir().join(format!("odbot-badcfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("bad.toml");
+    std::fs::write(
+        &path,
+        "[camera]\nbackend = \"sim\"\nfps = \"fast\"\n[motor]\nspeed = 3\n[nonsense]\n",
+    )
+    .expect("write");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args(["run", "--config"])
+        .arg(&path)
+        .output()
+        .expect("odbot");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    for needle in ["bad.toml", "camera.fps", "motor.speed", "nonsense"] {
+        assert!(err.contains(needle), "{needle} missing from: {err}");
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args(["run", "--set", "avoidance.threshold=high"])
+        .output()
+        .expect("odbot");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("avoidance.threshold"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn print_default_config_is_the_embedded_sim_config() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .arg("print-default-config")
+        .output()
+        .expect("odbot");
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).expect("utf-8");
+    assert_eq!(text, include_str!("../config/sim.toml"));
+}
+
+#[test]
+fn sigterm_commands_a_stop_and_exits_0() {
+    let dir = std::env::temp_dir().join(format!("odbot-sigterm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let motor_log = dir.join("motor.jsonl");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args(["run", "--set", "motor.backend=mock", "--set"])
+        .arg(format!("motor.path={}", motor_log.display()))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("odbot");
+    std::thread::sleep(Duration::from_millis(2500));
+    let pid = child.id().to_string();
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill");
+    assert!(killed.success());
+    let status = child.wait().expect("wait");
+    assert_eq!(status.code(), Some(0));
+    let text = std::fs::read_to_string(&motor_log).expect("mock log");
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json"))
+        .collect();
+    assert!(
+        lines.iter().any(|v| v["speed_mps"].as_f64() > Some(0.0)),
+        "it drove"
+    );
+    let last = lines.last().expect("commands");
+    assert_eq!(last["speed_mps"].as_f64(), Some(0.0));
+    assert_eq!(last["steer_deg"].as_f64(), Some(0.0));
+    let _ = std::fs::remove_dir_all(&dir);
+}
