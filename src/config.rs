@@ -864,7 +864,6 @@ impl Config {
                 steer_deg: a.steer_deg.min(self.limits.max_steer_deg),
                 speed_mps: a.speed_mps,
                 policy: a.policy,
-                ..AvoidParams::default()
             },
             limits: self.limits,
             failsafe: self.failsafe,

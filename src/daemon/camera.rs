@@ -76,7 +76,7 @@ pub fn run(
                 Stats::bump(&stats.frames_bad);
                 bad_in_a_row += 1;
                 // Log the first of a run of bad frames and then every 100th, not each one.
-                if bad_in_a_row == 1 || bad_in_a_row % 100 == 0 {
+                if bad_in_a_row == 1 || bad_in_a_row.is_multiple_of(100) {
                     tracing::warn!(error = %e, in_a_row = bad_in_a_row, "camera: bad frame skipped");
                 }
             }

@@ -124,10 +124,10 @@ impl FixTracker {
             Some(Refusal::NoFix)
         } else if let Some(q) = p.fix_quality.filter(|q| *q < self.policy.min_fix_quality) {
             Some(Refusal::Quality(q))
-        } else if let Some(h) = self.hdop.filter(|h| *h > self.policy.max_hdop) {
-            Some(Refusal::Hdop(h))
         } else {
-            None
+            self.hdop
+                .filter(|h| *h > self.policy.max_hdop)
+                .map(Refusal::Hdop)
         };
         self.fix_ms = Some(t_ms);
         if let Some(r) = refusal {
