@@ -12,10 +12,12 @@
 //! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
 //! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
 //! - [`plot`]: SVG/PNG figures for the tools.
+//! - [`daemon`]: the on-robot daemon (`odbot run`) and its systemd integration.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;
 pub mod control;
+pub mod daemon;
 pub mod io;
 pub mod perception;
 pub mod plot;
