@@ -49,12 +49,6 @@ pub const CAPTURE_TIMEOUT_MS: u64 = 1000;
 /// as a match (30000/1001 = 29.97 fps serves a request for 30).
 pub const FPS_TOLERANCE: f64 = 0.01;
 
-/// Driver buffers in the capture queue. Few keep the frame handed out the newest one (the
-/// camera thread dequeues continuously; a slow consumer drops frames in the daemon's
-/// latest-frame slot, not here); one fewer than three and a late requeue stalls the driver.
-#[cfg_attr(not(feature = "v4l2"), allow(dead_code))]
-const BUFFER_COUNT: u32 = 3;
-
 /// What the daemon asks of the camera (the `[camera]` section of the config).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct V4l2Settings {
@@ -106,7 +100,8 @@ impl PixelFormat {
         }
     }
 
-    fn name(self) -> &'static str {
+    /// The canonical fourcc name (`MJPG` also for a device's `JPEG`).
+    pub fn name(self) -> &'static str {
         match self {
             PixelFormat::Yuyv => "YUYV",
             PixelFormat::Mjpg => "MJPG",
@@ -407,6 +402,7 @@ pub fn describe_offers(offers: &[FormatOffer]) -> String {
                 .iter()
                 .map(|e| match &e.intervals {
                     None => format!("{} (rates not listed)", e.size),
+                    Some(list) if list.is_empty() => format!("{} (no rates)", e.size),
                     Some(list) => {
                         let rates: Vec<String> = list.iter().map(|i| i.to_string()).collect();
                         format!("{} ({} fps)", e.size, rates.join(", "))
@@ -659,7 +655,9 @@ pub enum CameraError {
         requested: String,
         got: String,
     },
-    #[error("{}: no frame within {timeout_ms} ms", .device.display())]
+    #[error("{}: the driver's frame layout is unusable: {source}", .device.display())]
+    Layout { device: PathBuf, source: FrameError },
+    #[error("{}: no frame within {timeout_ms} ms (the stream restarts at the next capture)", .device.display())]
     Timeout { device: PathBuf, timeout_ms: u64 },
     #[error("{}: the driver marked frame {sequence} as corrupt", .device.display())]
     Corrupt { device: PathBuf, sequence: u32 },
@@ -696,7 +694,10 @@ impl V4l2Camera {
         }
     }
 
-    /// Waits for the next frame (up to [`CAPTURE_TIMEOUT_MS`]) and converts it.
+    /// Waits for the next frame (up to [`CAPTURE_TIMEOUT_MS`]) and converts it. After a
+    /// [`CameraError::Timeout`] or a failed dequeue the stream is stopped and the next call
+    /// restarts it; after a corrupt or unconvertible frame it keeps running, so the caller
+    /// logs the error and calls again (a device that is gone keeps failing to restart).
     pub fn capture(&mut self) -> Result<CapturedFrame, CameraError> {
         #[cfg(feature = "v4l2")]
         {
@@ -728,6 +729,7 @@ mod device {
 
     use super::*;
     use std::io;
+    use std::path::Path;
     use std::time::Duration;
     use v4l::buffer::{Flags as BufFlags, Type};
     use v4l::capability::Flags as CapFlags;
@@ -740,9 +742,18 @@ mod device {
     use v4l::video::Capture;
     use v4l::{Format, FourCC, Fraction};
 
+    /// Driver buffers in the capture queue. The camera thread holds one while it converts
+    /// it; with two, the driver would have a single buffer to fill meanwhile and drop frames
+    /// whenever a conversion is slow. More than three only queues older frames ahead of the
+    /// newest (a slow consumer drops frames in the daemon's latest-frame slot, not here).
+    const BUFFER_COUNT: u32 = 3;
+
     pub(super) struct Device {
-        // The stream holds the device's file handle; `None` only after it was stopped.
+        /// The running stream; `None` after a failed dequeue until the next capture
+        /// restarts it (the v4l stream cannot resume after a timeout: it would queue the
+        /// same buffer twice).
         stream: Option<Stream<'static>>,
+        dev: v4l::Device,
         path: PathBuf,
         pub(super) negotiated: Negotiated,
         converter: FrameConverter,
@@ -820,14 +831,11 @@ mod device {
                 stride: got.stride,
                 range,
             })
-            .map_err(|source| CameraError::Frame {
+            .map_err(|source| CameraError::Layout {
                 device: path.clone(),
-                sequence: 0,
                 source,
             })?;
-            let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, BUFFER_COUNT)
-                .map_err(ioctl("VIDIOC_REQBUFS"))?;
-            stream.set_timeout(Duration::from_millis(CAPTURE_TIMEOUT_MS));
+            let stream = start_stream(&dev, &path)?;
             tracing::info!(
                 device = %path.display(),
                 card = %caps.card,
@@ -840,6 +848,7 @@ mod device {
             );
             Ok(Self {
                 stream: Some(stream),
+                dev,
                 path,
                 negotiated,
                 converter,
@@ -848,25 +857,30 @@ mod device {
 
         pub(super) fn capture(&mut self) -> Result<CapturedFrame, CameraError> {
             let path = &self.path;
-            let stream = self.stream.as_mut().ok_or_else(|| CameraError::Ioctl {
-                device: path.clone(),
-                what: "VIDIOC_DQBUF",
-                source: io::Error::other("the stream was stopped"),
-            })?;
-            let (buf, meta) = stream.next().map_err(|source| {
-                if source.kind() == io::ErrorKind::TimedOut {
-                    CameraError::Timeout {
-                        device: path.clone(),
-                        timeout_ms: CAPTURE_TIMEOUT_MS,
+            let stream = match &mut self.stream {
+                Some(stream) => stream,
+                empty => empty.insert(start_stream(&self.dev, path)?),
+            };
+            let (buf, meta) = match stream.next() {
+                Ok(next) => next,
+                Err(source) => {
+                    if let Some(stream) = self.stream.take() {
+                        shut_down(stream, path);
                     }
-                } else {
-                    CameraError::Ioctl {
-                        device: path.clone(),
-                        what: "VIDIOC_DQBUF",
-                        source,
-                    }
+                    return Err(if source.kind() == io::ErrorKind::TimedOut {
+                        CameraError::Timeout {
+                            device: path.clone(),
+                            timeout_ms: CAPTURE_TIMEOUT_MS,
+                        }
+                    } else {
+                        CameraError::Ioctl {
+                            device: path.clone(),
+                            what: "VIDIOC_DQBUF",
+                            source,
+                        }
+                    });
                 }
-            })?;
+            };
             let sequence = meta.sequence;
             if meta.flags.contains(BufFlags::ERROR) {
                 return Err(CameraError::Corrupt {
@@ -898,27 +912,44 @@ mod device {
 
     impl Drop for Device {
         fn drop(&mut self) {
-            // The v4l stream panics in its own Drop when VIDIOC_STREAMOFF fails (other than
-            // for an unplugged device). Stop it here first: on success its Drop's second
-            // STREAMOFF is a no-op; on failure it is leaked (mappings and descriptor stay
-            // until exit) rather than taking the controller down.
-            if let Some(mut stream) = self.stream.take() {
-                match stream.stop() {
-                    Ok(()) => drop(stream),
-                    Err(e) if e.raw_os_error() == Some(libc_enodev()) => drop(stream),
-                    Err(e) => {
-                        tracing::warn!(device = %self.path.display(), error = %e, "camera stream did not stop; leaking its buffers");
-                        std::mem::forget(stream);
-                    }
+            if let Some(stream) = self.stream.take() {
+                shut_down(stream, &self.path);
+            }
+        }
+    }
+
+    /// Maps the buffers and arms the dequeue timeout; streaming starts at the first
+    /// dequeue.
+    fn start_stream(dev: &v4l::Device, path: &Path) -> Result<Stream<'static>, CameraError> {
+        let mut stream =
+            Stream::with_buffers(dev, Type::VideoCapture, BUFFER_COUNT).map_err(|source| {
+                CameraError::Ioctl {
+                    device: path.to_owned(),
+                    what: "VIDIOC_REQBUFS",
+                    source,
                 }
+            })?;
+        stream.set_timeout(Duration::from_millis(CAPTURE_TIMEOUT_MS));
+        Ok(stream)
+    }
+
+    /// Stops a stream and releases its buffers. The v4l stream panics in its own Drop when
+    /// VIDIOC_STREAMOFF fails (other than for an unplugged device), so it is stopped here
+    /// first: on success the second STREAMOFF in its Drop is a no-op; on failure the stream
+    /// is leaked (its mappings stay until exit) rather than taking the controller down.
+    fn shut_down(mut stream: Stream<'static>, path: &Path) {
+        match stream.stop() {
+            Ok(()) => drop(stream),
+            Err(e) if e.raw_os_error() == Some(ENODEV) => drop(stream),
+            Err(e) => {
+                tracing::warn!(device = %path.display(), error = %e, "camera stream did not stop; leaking its buffers");
+                std::mem::forget(stream);
             }
         }
     }
 
     /// ENODEV, the errno of an unplugged device (the value the v4l crate tests for).
-    fn libc_enodev() -> i32 {
-        19
-    }
+    const ENODEV: i32 = 19;
 
     fn open_hint(e: &io::Error) -> &'static str {
         match e.kind() {
