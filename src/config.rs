@@ -88,7 +88,7 @@ pub enum MotorBackend {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PixelFormat {
-    /// MJPG if the device offers it at the size, else YUYV.
+    /// YUYV when the device offers the size and rate in it, else MJPG.
     Auto,
     Yuyv,
     Mjpg,

@@ -12,6 +12,7 @@
 //! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
 //! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
 //! - [`plot`]: SVG/PNG figures for the tools.
+//! - [`daemon`]: the on-robot daemon (`odbot run`) and its systemd integration.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
 
 pub mod cli;

@@ -247,10 +247,24 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
 }
 
 fn open_v4l2(cfg: &Config) -> Result<Box<dyn FrameSource>, DaemonError> {
-    Err(DaemonError::Setup(format!(
-        "camera.backend = \"v4l2\" ({}): the V4L2 backend is not wired in yet",
-        cfg.camera.path.display()
-    )))
+    use crate::config::PixelFormat;
+    use crate::io::camera::v4l2::{FormatPreference, V4l2Settings};
+    let settings = V4l2Settings {
+        device: cfg.camera.path.clone(),
+        width: cfg.camera.width,
+        height: cfg.camera.height,
+        fps: cfg.camera.fps.round() as u32,
+        format: match cfg.camera.format {
+            PixelFormat::Auto => FormatPreference::Auto,
+            PixelFormat::Yuyv => FormatPreference::Yuyv,
+            PixelFormat::Mjpg => FormatPreference::Mjpg,
+        },
+    };
+    // A camera that cannot be opened is a runtime failure (exit 1): systemd retries, and
+    // the device may appear (USB re-enumeration) by then.
+    crate::io::camera::V4l2Source::open(&settings)
+        .map(|s| Box::new(s) as Box<dyn FrameSource>)
+        .map_err(|e| DaemonError::Failed(e.to_string()))
 }
 
 fn motor_sink(
@@ -442,7 +456,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         link_loss: cfg.mqtt.on_link_loss,
     });
 
-    let _ = notifier.ready();
+    if let Err(e) = notifier.ready() {
+        tracing::warn!(error = %e, "systemd notify (READY) failed");
+    }
     let watchdog_every = notifier.watchdog_interval().map(|d| d / 2);
     let mut last_watchdog = Instant::now();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
@@ -516,7 +532,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         }
         if let Some(every) = watchdog_every {
             if last_watchdog.elapsed() >= every {
-                let _ = notifier.watchdog();
+                if let Err(e) = notifier.watchdog() {
+                    tracing::warn!(error = %e, "systemd watchdog notify failed");
+                }
                 last_watchdog = Instant::now();
             }
         }
@@ -533,7 +551,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
 
     // Stop first, then tear down.
     motor_tx.send_replace(MotorCommand::STOP);
-    let _ = notifier.stopping();
+    if let Err(e) = notifier.stopping() {
+        tracing::warn!(error = %e, "systemd notify (STOPPING) failed");
+    }
     match &outcome {
         Ok(o) => tracing::info!(reason = ?o, "shutting down: motors stopped"),
         Err(e) => tracing::error!(error = %e, "shutting down after a failure: motors stopped"),

@@ -35,3 +35,49 @@ pub trait FrameSource: Send {
     /// itself (a device delivers frames at its own rate).
     fn pace_fps(&self) -> Option<f64>;
 }
+
+/// The V4L2 device as a [`FrameSource`] (the device paces itself).
+pub struct V4l2Source {
+    camera: v4l2::V4l2Camera,
+    device: std::path::PathBuf,
+}
+
+impl V4l2Source {
+    pub fn open(settings: &v4l2::V4l2Settings) -> Result<Self, v4l2::CameraError> {
+        let camera = v4l2::V4l2Camera::open(settings)?;
+        Ok(Self {
+            camera,
+            device: settings.device.clone(),
+        })
+    }
+}
+
+impl FrameSource for V4l2Source {
+    fn describe(&self) -> String {
+        format!("v4l2 {}", self.device.display())
+    }
+
+    fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
+        use v4l2::CameraError as E;
+        match self.camera.capture() {
+            Ok(f) => Ok(Some(CapturedFrame { image: f.image })),
+            Err(e @ (E::Corrupt { .. } | E::Frame { .. })) => Err(CameraError::BadFrame {
+                source_name: self.describe(),
+                reason: e.to_string(),
+            }),
+            Err(e) => {
+                // A timeout or a failed dequeue restarts the stream at the next call; wait a
+                // little so that a camera that is gone is retried, not spun on.
+                std::thread::sleep(std::time::Duration::from_millis(100));
+                Err(CameraError::BadFrame {
+                    source_name: self.describe(),
+                    reason: e.to_string(),
+                })
+            }
+        }
+    }
+
+    fn pace_fps(&self) -> Option<f64> {
+        None
+    }
+}
