@@ -126,7 +126,7 @@ impl FrameSource for ScriptedCamera {
                 [(60 + (x * 7 + y * 3) % 40) as u8, 110, 50]
             }
         });
-        Ok(Some(CapturedFrame { image }))
+        Ok(Some(CapturedFrame { image, raw: None }))
     }
 
     fn pace_fps(&self) -> Option<f64> {

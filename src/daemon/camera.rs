@@ -6,7 +6,7 @@
 
 use super::clock::Clock;
 use super::stats::Stats;
-use crate::io::camera::{CameraError, FrameSource};
+use crate::io::camera::{CameraError, FrameSource, RawFrame};
 use crate::vision::RgbImage;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -21,6 +21,8 @@ pub struct CameraFrame {
     pub captured_ms: u64,
     pub captured_at: Instant,
     pub image: RgbImage,
+    /// The device's bytes, when the source has them (see `CapturedFrame::raw`).
+    pub raw: Option<RawFrame>,
 }
 
 /// The latest frame (none before the first).
@@ -31,6 +33,7 @@ pub fn run(
     mut source: Box<dyn FrameSource>,
     clock: Clock,
     tx: watch::Sender<LatestFrame>,
+    tap: Option<std::sync::mpsc::SyncSender<Arc<CameraFrame>>>,
     stats: Arc<Stats>,
     cancel: CancellationToken,
 ) -> Result<(), CameraError> {
@@ -63,10 +66,17 @@ pub fn run(
                     captured_ms: clock.at(captured_at),
                     captured_at,
                     image: frame.image,
+                    raw: frame.raw,
                 };
                 seq += 1;
                 Stats::bump(&stats.frames_captured);
-                tx.send_replace(Some(Arc::new(f)));
+                let f = Arc::new(f);
+                if let Some(tap) = &tap {
+                    if tap.try_send(f.clone()).is_err() {
+                        Stats::bump(&stats.tap_dropped);
+                    }
+                }
+                tx.send_replace(Some(f));
             }
             Ok(None) => {
                 tracing::warn!(source = %name, frames = seq, "camera: end of the recording; no more frames");

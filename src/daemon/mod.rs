@@ -107,6 +107,13 @@ pub struct Hooks {
     pub events: Option<broadcast::Sender<Event>>,
     /// Shared counters (for tests that look inside).
     pub stats: Option<Arc<Stats>>,
+    /// Receives every camera frame as captured (the recorder). Bounded by the caller; a
+    /// full tap drops the frame for the tap only and counts it in `Stats::tap_dropped`.
+    pub frame_tap: Option<std::sync::mpsc::SyncSender<Arc<camera::CameraFrame>>>,
+    /// Receives every NMEA line as the control loop takes it (the recorder).
+    pub gps_tap: Option<mpsc::UnboundedSender<GpsLine>>,
+    /// Receives every operator input with the time the control loop took it (the recorder).
+    pub remote_tap: Option<mpsc::UnboundedSender<(u64, RemoteInput)>>,
 }
 
 /// The sim camera backend.
@@ -124,7 +131,7 @@ impl FrameSource for SimCamera {
 
     fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
         match self.sim.render(self.clock.now_ms(), &mut self.buf) {
-            Some(image) => Ok(Some(CapturedFrame { image })),
+            Some(image) => Ok(Some(CapturedFrame { image, raw: None })),
             None => Err(CameraError::BadFrame {
                 source_name: self.describe(),
                 reason: "renderer produced a frame of the wrong size".into(),
@@ -363,8 +370,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     let mut threads = Vec::new();
     {
         let (source, stats, cancel) = (resolved.camera, stats.clone(), cancel.clone());
+        let tap = hooks.frame_tap.take();
         threads.push(spawn_worker("camera", exits_tx.clone(), move || {
-            let _ = camera::run(source, clock, frame_tx, stats, cancel);
+            let _ = camera::run(source, clock, frame_tx, tap, stats, cancel);
         })?);
     }
     {
@@ -441,6 +449,8 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
 
     let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone())?;
     let mut remote_rx = hooks.remote.take();
+    let gps_tap = hooks.gps_tap.take();
+    let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
 
     let mut core = Core::new(CoreSettings {
@@ -486,6 +496,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             }
             Some(input) = recv_remote(&mut remote_rx) => {
                 let t_ms = clock.now_ms();
+                if let Some(tap) = &remote_tap {
+                    let _ = tap.send((t_ms, input.clone()));
+                }
                 match input {
                     RemoteInput::Command(c) => {
                         tracing::info!(command = ?c, "operator command");
@@ -502,6 +515,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             }
             Some(line) = gps_rx.recv() => {
                 let outcome = core.on_nmea(line.t_ms, &line.line);
+                if let Some(tap) = &gps_tap {
+                    let _ = tap.send(line);
+                }
                 if let position::LineOutcome::Refused(r) = &outcome {
                     tracing::debug!(reason = %r, "GPS fix refused");
                 }

@@ -24,6 +24,8 @@ pub struct Stats {
     pub motor_errors: AtomicU64,
     pub motor_acks: AtomicU64,
     pub trace_dropped: AtomicU64,
+    /// Frames the recorder's tap was too slow to take.
+    pub tap_dropped: AtomicU64,
     latency: Mutex<LatencyWindow>,
 }
 
@@ -42,6 +44,7 @@ impl Default for Stats {
             motor_errors: AtomicU64::new(0),
             motor_acks: AtomicU64::new(0),
             trace_dropped: AtomicU64::new(0),
+            tap_dropped: AtomicU64::new(0),
             latency: Mutex::new(LatencyWindow::new(LATENCY_WINDOW)),
         }
     }

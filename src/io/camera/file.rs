@@ -47,7 +47,10 @@ impl FrameSource for FileCamera {
             match self.video.next() {
                 Some(Ok(frame)) => {
                     self.delivered += 1;
-                    return Ok(Some(CapturedFrame { image: frame.image }));
+                    return Ok(Some(CapturedFrame {
+                        image: frame.image,
+                        raw: None,
+                    }));
                 }
                 Some(Err(e)) if e.frame_index().is_some() => {
                     return Err(CameraError::BadFrame {

@@ -11,6 +11,16 @@ use crate::vision::RgbImage;
 #[derive(Clone, Debug)]
 pub struct CapturedFrame {
     pub image: RgbImage,
+    /// The bytes exactly as a device delivered them (V4L2 MJPG or YUYV), for the recorder;
+    /// `None` for sources whose decoded image is the original (files, the simulator).
+    pub raw: Option<RawFrame>,
+}
+
+/// A device buffer and its V4L2 fourcc.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RawFrame {
+    pub fourcc: [u8; 4],
+    pub bytes: Vec<u8>,
 }
 
 /// Why a source produced no frame.
@@ -60,7 +70,13 @@ impl FrameSource for V4l2Source {
     fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
         use v4l2::CameraError as E;
         match self.camera.capture() {
-            Ok(f) => Ok(Some(CapturedFrame { image: f.image })),
+            Ok(f) => Ok(Some(CapturedFrame {
+                image: f.image,
+                raw: Some(RawFrame {
+                    fourcc: f.fourcc,
+                    bytes: f.raw,
+                }),
+            })),
             Err(e @ (E::Corrupt { .. } | E::Frame { .. })) => Err(CameraError::BadFrame {
                 source_name: self.describe(),
                 reason: e.to_string(),
