@@ -14,9 +14,10 @@
 //!   offered exactly (the camera model and the regions assume the configured size; a
 //!   silent rescale would change what the features mean). The frame rate matches an offered
 //!   rate within [`FPS_TOLERANCE`] (so 30000/1001 serves 30 fps), the nearest one if several
-//!   do, or any rate a stepwise range covers. `auto` tries YUYV first: its pixels are exact,
-//!   its conversion costs well under a millisecond at 320x240 and it gives the same pixels as
-//!   a Y4M recording; MJPG is the fallback for the modes USB 2 bandwidth reserves for it.
+//!   do, or any rate a stepwise range covers. `auto` tries YUYV first: its pixels carry no
+//!   compression artefacts and are the same as a Y4M recording's; MJPG is the fallback for
+//!   the modes USB 2 bandwidth reserves for it. (Conversion at 320x240, measured in the test
+//!   profile on a loaded 2-core machine: YUYV 0.25 ms, a synthetic MJPG frame 0.36 ms.)
 //! - [`FrameConverter`]: YUYV (4:2:2, any `bytesperline` stride) and MJPG to RGB, with the
 //!   size checks. YUYV is converted with the integer tables of
 //!   [`crate::video::y4m::YuvToRgb`] (BT.601, limited range unless the driver reports full
