@@ -238,7 +238,7 @@ mod tests {
     fn nmea_time_fields_become_milliseconds_of_the_day() {
         assert_eq!(
             nmea_time_ms("GPGGA,092750.25,5321.6802,N"),
-            Some(33_670_250)
+            Some(34_070_250)
         );
         assert_eq!(nmea_time_ms("GNRMC,235959,A"), Some(86_399_000));
         assert_eq!(
