@@ -305,9 +305,8 @@ impl Robot {
         let deadline = Instant::now() + within;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            match self.next_input(left).await? {
-                RemoteInput::Command(c) => return Some(c),
-                _ => {}
+            if let RemoteInput::Command(c) = self.next_input(left).await? {
+                return Some(c);
             }
         }
     }
@@ -325,7 +324,9 @@ async fn setup(id: &str, inputs_capacity: usize) -> (u16, Operator, Robot) {
         Some(RemoteInput::LinkUp)
     );
     assert!(
-        op.wait_status("online", Duration::from_secs(5)).await.is_some(),
+        op.wait_status("online", Duration::from_secs(5))
+            .await
+            .is_some(),
         "online status"
     );
     (port, op, robot)
@@ -340,12 +341,19 @@ async fn status_is_online_retained_and_offline_after_a_clean_exit() {
     // A late operator still learns the robot is online: the status is retained.
     let mut late = Operator::connect(port, "late").await;
     late.subscribe("odbot/status/status").await;
-    assert_eq!(late.wait_status("online", T).await, Some(true), "retained online");
+    assert_eq!(
+        late.wait_status("online", T).await,
+        Some(true),
+        "retained online"
+    );
 
     robot.cancel.cancel();
     let result = timeout(T, robot.handle).await.expect("exits promptly");
     assert!(matches!(result, Ok(Ok(()))), "{result:?}");
-    assert!(late.wait_status("offline", T).await.is_some(), "offline on exit");
+    assert!(
+        late.wait_status("offline", T).await.is_some(),
+        "offline on exit"
+    );
 
     let mut later = Operator::connect(port, "later").await;
     later.subscribe("odbot/status/status").await;
@@ -421,9 +429,13 @@ async fn valid_commands_of_every_kind_arrive_decoded() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_commands_are_rejected_on_events_and_never_reach_the_daemon() {
     let (_port, mut op, mut robot) = setup("bad", 16).await;
-    let too_many = format!("[{}]", vec![r#"{"lat":52,"lon":13}"#; 11].join(","));
+    let too_many = format!("[{}]", [r#"{"lat":52,"lon":13}"#; 11].join(","));
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![
-        ("cmd/drive", br#"{"speed_mps":1,"steer_deg":"#.to_vec(), "malformed JSON"),
+        (
+            "cmd/drive",
+            br#"{"speed_mps":1,"steer_deg":"#.to_vec(),
+            "malformed JSON",
+        ),
         (
             "cmd/drive",
             br#"{"speed_mps":"fast","steer_deg":0}"#.to_vec(),
@@ -464,7 +476,10 @@ async fn bad_commands_are_rejected_on_events_and_never_reach_the_daemon() {
         assert!(ev["t_ms"].as_u64().unwrap_or(0) > 1_600_000_000_000);
     }
     // Nothing reached the daemon, and the link still serves a valid command.
-    assert!(robot.inputs.try_recv().is_err(), "no input from a bad command");
+    assert!(
+        robot.inputs.try_recv().is_err(),
+        "no input from a bad command"
+    );
     op.publish(&robot.topic("cmd/estop"), "engage").await;
     assert_eq!(robot.next_command(T).await, Some(Command::EstopEngage));
 }
@@ -483,7 +498,10 @@ fn snapshot(t_ms: u64) -> Telemetry {
 async fn telemetry_route_and_events_are_published() {
     let (_port, mut op, robot) = setup("telem", 8).await;
     // No snapshot yet: nothing is published.
-    assert!(op.next_on("/telemetry", Duration::from_millis(300)).await.is_none());
+    assert!(op
+        .next_on("/telemetry", Duration::from_millis(300))
+        .await
+        .is_none());
 
     robot.telemetry.send_replace(Some(snapshot(1_000)));
     let start = Instant::now();
@@ -499,14 +517,31 @@ async fn telemetry_route_and_events_are_published() {
         robot.telemetry.send_replace(Some(snapshot(t * 100_000)));
     }
     let rate_hz = seqs.len() as f64 / 2.0;
-    eprintln!("telemetry: {} messages in 2 s at 20 Hz configured", seqs.len());
+    eprintln!(
+        "telemetry: {} messages in 2 s at 20 Hz configured",
+        seqs.len()
+    );
     assert!((14.0..=26.0).contains(&rate_hz), "{rate_hz} Hz");
     assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
     let v = first.unwrap_or_default();
     for f in [
-        "t_ms", "seq", "mode", "lat", "lon", "fix_quality", "hdop", "heading_deg", "speed_mps",
-        "steer_deg", "presence", "avoiding", "waypoint_index", "waypoint_distance_m",
-        "frame_age_ms", "latency_p50_ms", "latency_p99_ms",
+        "t_ms",
+        "seq",
+        "mode",
+        "lat",
+        "lon",
+        "fix_quality",
+        "hdop",
+        "heading_deg",
+        "speed_mps",
+        "steer_deg",
+        "presence",
+        "avoiding",
+        "waypoint_index",
+        "waypoint_distance_m",
+        "frame_age_ms",
+        "latency_p50_ms",
+        "latency_p99_ms",
     ] {
         assert!(v.get(f).is_some(), "telemetry lacks {f}: {v}");
     }
@@ -549,7 +584,10 @@ async fn link_loss_is_reported_and_reconnected_with_backoff_without_stale_teleme
     eprintln!("connect attempts in 2 s with backoff 50..400 ms: {attempts}");
     // 50 + 100 + 200 + 400 + 400 + ... ms: about 7 attempts in 2 s.
     assert!((3..=12).contains(&attempts), "{attempts} attempts");
-    assert!(robot.inputs.try_recv().is_err(), "no LinkUp while unreachable");
+    assert!(
+        robot.inputs.try_recv().is_err(),
+        "no LinkUp while unreachable"
+    );
 
     relay.refuse.store(false, Ordering::SeqCst);
     assert_eq!(robot.next_input(T).await, Some(RemoteInput::LinkUp));
@@ -570,7 +608,10 @@ async fn link_loss_is_reported_and_reconnected_with_backoff_without_stale_teleme
     relay.refuse.store(false, Ordering::SeqCst);
     let back_at = Instant::now();
     assert_eq!(robot.next_input(T).await, Some(RemoteInput::LinkUp));
-    eprintln!("reconnected {:?} after the relay accepted again", back_at.elapsed());
+    eprintln!(
+        "reconnected {:?} after the relay accepted again",
+        back_at.elapsed()
+    );
     // After the reconnect the first telemetry messages come at the configured rate, not as
     // a burst of what would have been queued during the outage.
     let mut count = 0;
@@ -589,7 +630,10 @@ async fn link_loss_is_reported_and_reconnected_with_backoff_without_stale_teleme
 
     // A command after the reconnect is delivered: the subscription was renewed.
     op.publish("odbot/loss/cmd/mode", "hold").await;
-    assert_eq!(robot.next_command(T).await, Some(Command::SetMode(Mode::Hold)));
+    assert_eq!(
+        robot.next_command(T).await,
+        Some(Command::SetMode(Mode::Hold))
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -628,7 +672,10 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
     let flooder = Operator::connect(port, "flooder").await;
     let start = Instant::now();
     for i in 0..FLOOD {
-        let payload = format!(r#"{{"speed_mps":{},"steer_deg":0}}"#, (i % 10) as f64 / 10.0);
+        let payload = format!(
+            r#"{{"speed_mps":{},"steer_deg":0}}"#,
+            (i % 10) as f64 / 10.0
+        );
         flooder.publish("odbot/flood/cmd/drive", payload).await;
     }
     let published = start.elapsed();
@@ -669,7 +716,10 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
          {estop_latency:?}; whole test {total:?}"
     );
     assert!(max_len <= CAPACITY);
-    assert!(delivered >= CAPACITY, "commands still got through: {delivered}");
+    assert!(
+        delivered >= CAPACITY,
+        "commands still got through: {delivered}"
+    );
     assert!(delivered < FLOOD, "the queue did not grow: {delivered}");
     assert!(rejected_events >= 1);
     // 20 reported one by one per second plus one summary per housekeeping tick (5 per s).

@@ -120,7 +120,11 @@ pub enum Rejection {
 
 /// Decodes the payload of `odbot/<id>/cmd/<topic_suffix>` (`topic_suffix` is `drive`, `mode`,
 /// `estop` or `waypoints`).
-pub fn decode(topic_suffix: &str, payload: &[u8], ctx: &DecodeContext) -> Result<Command, Rejection> {
+pub fn decode(
+    topic_suffix: &str,
+    payload: &[u8],
+    ctx: &DecodeContext,
+) -> Result<Command, Rejection> {
     // The topic is checked first so an unknown topic is reported as such whatever it carries.
     if !matches!(topic_suffix, "drive" | "mode" | "estop" | "waypoints") {
         return Err(Rejection::UnknownTopic(topic_suffix.to_string()));
@@ -358,7 +362,10 @@ mod tests {
             Ok(drive(0.5, -10.0, 500))
         );
         assert_eq!(
-            dec("drive", r#"{"speed_mps":-0.2,"steer_deg":5.5,"ttl_ms":200}"#),
+            dec(
+                "drive",
+                r#"{"speed_mps":-0.2,"steer_deg":5.5,"ttl_ms":200}"#
+            ),
             Ok(drive(-0.2, 5.5, 200))
         );
     }
@@ -490,7 +497,10 @@ mod tests {
         assert_eq!(dec("mode", "manual\n"), Ok(Command::SetMode(Mode::Manual)));
         assert_eq!(dec("mode", r#""hold""#), Ok(Command::SetMode(Mode::Hold)));
         assert_eq!(dec("mode", "estop"), Err(Rejection::EstopViaMode));
-        assert_eq!(dec("mode", "fly"), Err(Rejection::UnknownMode("fly".into())));
+        assert_eq!(
+            dec("mode", "fly"),
+            Err(Rejection::UnknownMode("fly".into()))
+        );
         assert_eq!(dec("mode", ""), Err(Rejection::UnknownMode(String::new())));
         assert_eq!(
             dec("mode", r#"{"mode":"auto"}"#),

@@ -26,8 +26,8 @@ use super::telemetry::{
 };
 use crate::control::{Command, Event, EventKind};
 use rumqttc::{
-    AsyncClient, ClientError, ConnectionError, EventLoop, LastWill, MqttOptions, Outgoing,
-    Packet, QoS,
+    AsyncClient, ClientError, ConnectionError, EventLoop, LastWill, MqttOptions, Outgoing, Packet,
+    QoS,
 };
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -421,9 +421,7 @@ pub async fn run(
         clock,
     } = link;
     let mut state = Link::new(settings, ctx, inputs, clock, client);
-    let result = state
-        .serve(&cancel, net_rx, &stop, telemetry, events)
-        .await;
+    let result = state.serve(&cancel, net_rx, &stop, telemetry, events).await;
     stop.cancel();
     drop(task);
     info!(counters = ?state.counters, "mqtt link stopped");
@@ -512,7 +510,9 @@ async fn drive_eventloop(
 
 fn describe(e: &ConnectionError) -> String {
     match e {
-        ConnectionError::ConnectionRefused(code) => format!("broker refused the connection: {code:?}"),
+        ConnectionError::ConnectionRefused(code) => {
+            format!("broker refused the connection: {code:?}")
+        }
         other => other.to_string(),
     }
 }
@@ -646,7 +646,12 @@ impl Link {
         let offline = Status::new(LinkState::Offline).to_json();
         let queued = self
             .client
-            .try_publish(self.settings.topic("status"), QoS::AtLeastOnce, true, offline)
+            .try_publish(
+                self.settings.topic("status"),
+                QoS::AtLeastOnce,
+                true,
+                offline,
+            )
             .and_then(|_| self.client.try_disconnect());
         if let Err(e) = queued {
             warn!(error = %e, "could not queue the offline status; the broker's last will reports it");
@@ -743,7 +748,10 @@ impl Link {
         }
         if !self.urgent.is_empty() {
             self.counters.busy += 1;
-            self.reject(topic, "controller busy: e-stop or link change still waiting for the control loop");
+            self.reject(
+                topic,
+                "controller busy: e-stop or link change still waiting for the control loop",
+            );
             return;
         }
         match self.inputs.try_send(RemoteInput::Command(cmd)) {
@@ -798,7 +806,12 @@ impl Link {
 
     fn reject(&mut self, topic: &str, reason: &str) {
         self.counters.rejected += 1;
-        let detail = format!("{}: {reason}", topic.strip_prefix(&format!("odbot/{}/", self.settings.robot_id)).unwrap_or(topic));
+        let detail = format!(
+            "{}: {reason}",
+            topic
+                .strip_prefix(&format!("odbot/{}/", self.settings.robot_id))
+                .unwrap_or(topic)
+        );
         if self.throttle.allow(Instant::now(), &detail) {
             warn!(topic, reason, "command rejected");
             self.publish_rejection(detail);
@@ -988,7 +1001,10 @@ mod tests {
     fn a_ca_file_without_the_tls_feature_is_a_clear_error() {
         let mut s = MqttSettings::new("7", "localhost", 8883);
         s.tls_ca_file = Some("/etc/odbot/ca.pem".into());
-        let e = mqtt_options(&s).err().map(|e| e.to_string()).unwrap_or_default();
+        let e = mqtt_options(&s)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(e.contains("mqtt-tls feature"), "{e}");
     }
 
@@ -997,7 +1013,10 @@ mod tests {
     fn a_missing_ca_file_names_the_file() {
         let mut s = MqttSettings::new("7", "localhost", 8883);
         s.tls_ca_file = Some("/nonexistent/ca.pem".into());
-        let e = mqtt_options(&s).err().map(|e| e.to_string()).unwrap_or_default();
+        let e = mqtt_options(&s)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(e.contains("/nonexistent/ca.pem"), "{e}");
     }
 }

@@ -195,7 +195,7 @@ impl RouteRecorder {
             }
         }
         self.latest = Some(p);
-        if self.accepted % self.stride == 0 {
+        if self.accepted.is_multiple_of(self.stride) {
             self.kept.push(p);
             if self.kept.len() >= self.max_points - 1 {
                 let mut i = 0;
@@ -244,11 +244,12 @@ mod tests {
 
     #[test]
     fn status_json_matches_the_contract() {
-        let v: Value = serde_json::from_slice(&Status::new(LinkState::Offline).to_json())
-            .unwrap_or_default();
+        let v: Value =
+            serde_json::from_slice(&Status::new(LinkState::Offline).to_json()).unwrap_or_default();
         assert_eq!(v["state"], "offline");
         assert_eq!(v["version"], env!("CARGO_PKG_VERSION"));
-        let back: Result<Status, _> = serde_json::from_slice(br#"{"state":"online","version":"x"}"#);
+        let back: Result<Status, _> =
+            serde_json::from_slice(br#"{"state":"online","version":"x"}"#);
         assert_eq!(back.ok().map(|s| s.state), Some(LinkState::Online));
     }
 
@@ -346,7 +347,11 @@ mod tests {
         assert!(pts.len() <= 1000, "{} points", pts.len());
         assert!(pts.len() >= 500, "not decimated too far: {}", pts.len());
         assert_eq!(pts[0], track(0), "starts at the start");
-        assert_eq!(pts[pts.len() - 1], track(n - 1), "ends at the latest position");
+        assert_eq!(
+            pts[pts.len() - 1],
+            track(n - 1),
+            "ends at the latest position"
+        );
         // Evenly spaced in sample count (all but the appended latest point).
         let step = pts[1].lat_deg - pts[0].lat_deg;
         for w in pts[..pts.len() - 1].windows(2) {
