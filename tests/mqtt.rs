@@ -79,10 +79,13 @@ async fn start_broker() -> u16 {
 }
 
 /// A TCP relay in front of the broker: `cut()` closes every relayed connection (the robot
-/// sees its link die), `refuse(true)` closes new connections at once (broker unreachable).
+/// sees its link die), `freeze()` stops forwarding but keeps the sockets open (a radio link
+/// gone quiet: only the keep-alive notices), `refuse` closes new connections at once (broker
+/// unreachable).
 struct Relay {
     port: u16,
     cut: broadcast::Sender<()>,
+    freeze: broadcast::Sender<()>,
     refuse: Arc<AtomicBool>,
     accepted: Arc<AtomicUsize>,
 }
@@ -94,9 +97,15 @@ impl Relay {
             .expect("bind relay");
         let port = listener.local_addr().expect("relay addr").port();
         let (cut, _) = broadcast::channel(4);
+        let (freeze, _) = broadcast::channel(4);
         let refuse = Arc::new(AtomicBool::new(false));
         let accepted = Arc::new(AtomicUsize::new(0));
-        let (cut2, refuse2, accepted2) = (cut.clone(), refuse.clone(), accepted.clone());
+        let (cut2, freeze2, refuse2, accepted2) = (
+            cut.clone(),
+            freeze.clone(),
+            refuse.clone(),
+            accepted.clone(),
+        );
         tokio::spawn(async move {
             while let Ok((mut inbound, _)) = listener.accept().await {
                 accepted2.fetch_add(1, Ordering::SeqCst);
@@ -104,6 +113,7 @@ impl Relay {
                     continue; // dropped: closed at once
                 }
                 let mut cut_rx = cut2.subscribe();
+                let mut freeze_rx = freeze2.subscribe();
                 tokio::spawn(async move {
                     let Ok(mut outbound) =
                         tokio::net::TcpStream::connect(("127.0.0.1", broker_port)).await
@@ -113,6 +123,8 @@ impl Relay {
                     tokio::select! {
                         _ = tokio::io::copy_bidirectional(&mut inbound, &mut outbound) => {}
                         _ = cut_rx.recv() => {}
+                        // Silent until cut: both sockets stay open, nothing moves.
+                        _ = freeze_rx.recv() => { let _ = cut_rx.recv().await; }
                     }
                 });
             }
@@ -120,6 +132,7 @@ impl Relay {
         Relay {
             port,
             cut,
+            freeze,
             refuse,
             accepted,
         }
@@ -127,6 +140,10 @@ impl Relay {
 
     fn cut(&self) {
         let _ = self.cut.send(());
+    }
+
+    fn freeze(&self) {
+        let _ = self.freeze.send(());
     }
 }
 
@@ -730,4 +747,41 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
     );
     assert!(summarised > 0, "the suppressed rejections are summed up");
     assert!(estop_latency < Duration::from_secs(2), "{estop_latency:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_link_gone_quiet_is_noticed_by_the_keep_alive() {
+    let broker = start_broker().await;
+    let relay = Relay::start(broker).await;
+    let mut s = settings("quiet", relay.port);
+    s.keep_alive_s = 1;
+    let mut robot = start_robot(s, 8);
+    assert_eq!(robot.next_input(T).await, Some(RemoteInput::LinkUp));
+    relay.freeze();
+    let frozen_at = Instant::now();
+    assert_eq!(
+        robot.next_input(Duration::from_secs(5)).await,
+        Some(RemoteInput::LinkDown),
+        "a silent link is detected"
+    );
+    let detected = frozen_at.elapsed();
+    eprintln!("silent link detected after {detected:?} with keep_alive_s = 1");
+    assert!(detected <= Duration::from_millis(3500), "{detected:?}");
+    relay.cut();
+    assert_eq!(robot.next_input(T).await, Some(RemoteInput::LinkUp));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_link_ends_cleanly_when_the_daemon_drops_its_inputs() {
+    let (_port, mut op, robot) = setup("gone", 8).await;
+    drop(robot.inputs);
+    let result = timeout(T, robot.handle).await.expect("the link notices");
+    assert!(
+        matches!(result, Ok(Err(RemoteError::InputsClosed))),
+        "{result:?}"
+    );
+    assert!(
+        op.wait_status("offline", T).await.is_some(),
+        "offline published"
+    );
 }

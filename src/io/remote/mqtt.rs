@@ -602,6 +602,7 @@ impl Link {
                     }
                     Err(_) => self.daemon_gone = true,
                 },
+                _ = inputs.closed() => self.daemon_gone = true,
                 ev = net.recv() => match ev {
                     Some(ev) => self.on_net(ev),
                     // The event-loop task ended by itself: cannot happen before `stop`.
