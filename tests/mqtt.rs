@@ -785,3 +785,47 @@ async fn the_link_ends_cleanly_when_the_daemon_drops_its_inputs() {
         "offline published"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_input_queue_rejects_commands_but_holds_the_estop_until_there_is_room() {
+    let (_port, mut op, mut robot) = setup("busy", 2).await;
+    let drive = r#"{"speed_mps":0.5,"steer_deg":0}"#;
+    for _ in 0..3 {
+        op.publish(&robot.topic("cmd/drive"), drive).await;
+    }
+    let ev = op.next_json("/events", T).await.expect("busy rejection");
+    assert!(
+        ev["detail"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("controller busy: 2 commands already waiting"),
+        "{ev}"
+    );
+    op.publish(&robot.topic("cmd/estop"), "engage").await;
+    op.publish(&robot.topic("cmd/mode"), "auto").await;
+    let ev = op
+        .next_json("/events", T)
+        .await
+        .expect("rejection while the e-stop waits");
+    assert!(
+        ev["detail"]
+            .as_str()
+            .unwrap_or_default()
+            .starts_with("cmd/mode: controller busy: e-stop"),
+        "{ev}"
+    );
+    // The control loop drains: the two queued drives, then the e-stop, and nothing else.
+    let mut got = Vec::new();
+    while let Some(c) = robot.next_command(Duration::from_millis(500)).await {
+        got.push(c);
+    }
+    let want_drive = Command::Drive {
+        speed_mps: 0.5,
+        steer_deg: 0.0,
+        ttl_ms: Some(500),
+    };
+    assert_eq!(
+        got,
+        vec![want_drive.clone(), want_drive, Command::EstopEngage]
+    );
+}
