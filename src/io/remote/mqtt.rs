@@ -225,7 +225,8 @@ pub struct RemoteLink {
     /// wait, so none overtakes them.
     pub inputs: mpsc::Sender<RemoteInput>,
     /// The daemon's latest snapshot (`None` until it has one). A `watch`: the link samples it
-    /// at `telemetry_hz`, so a fast daemon never builds a backlog here.
+    /// at `telemetry_hz`, so a fast daemon never builds a backlog here. The position of every
+    /// snapshot the link sees (at most one per change, online or not) feeds the `route`.
     pub telemetry: watch::Receiver<Option<Telemetry>>,
     /// The controller's events. A `broadcast` with the daemon's capacity: a link that falls
     /// behind loses the oldest (it logs how many). While the broker is unreachable the link
@@ -603,11 +604,6 @@ impl Link {
                     Err(_) => self.daemon_gone = true,
                 },
                 _ = inputs.closed() => self.daemon_gone = true,
-                ev = net.recv() => match ev {
-                    Some(ev) => self.on_net(ev),
-                    // The event-loop task ended by itself: cannot happen before `stop`.
-                    None => break,
-                },
                 ev = events.recv(), if self.events_open => self.on_event(ev),
                 changed = telemetry.changed(), if self.telemetry_open => {
                     if changed.is_err() {
@@ -619,7 +615,8 @@ impl Link {
                         }
                     }
                 }
-                _ = telemetry_tick.tick() => {
+                // Disabled while offline: telemetry is dropped, never queued.
+                _ = telemetry_tick.tick(), if self.connected => {
                     let payload = telemetry.borrow().as_ref().map(|t| TelemetryMessage {
                         seq: self.seq + 1,
                         telemetry: t,
@@ -628,6 +625,13 @@ impl Link {
                 }
                 _ = route_tick.tick() => self.publish_route(),
                 _ = housekeeping.tick() => self.housekeeping(),
+                // Last in the biased order: a flood of incoming commands cannot starve the
+                // timers and the daemon's events (they fire rarely, so they cannot starve it).
+                ev = net.recv() => match ev {
+                    Some(ev) => self.on_net(ev),
+                    // The event-loop task ended by itself: cannot happen before `stop`.
+                    None => break,
+                },
             }
         }
         self.close(&mut net, stop).await;
