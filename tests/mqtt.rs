@@ -670,8 +670,11 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
     let drain = tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_millis(50));
         let (mut delivered, mut max_len) = (0usize, 0usize);
+        let mut max_late = Duration::ZERO;
         loop {
-            tick.tick().await;
+            let scheduled = tick.tick().await;
+            // How late this control tick runs: the link shares the runtime with it.
+            max_late = max_late.max(scheduled.elapsed());
             max_len = max_len.max(inputs.len());
             loop {
                 match inputs.try_recv() {
@@ -680,7 +683,9 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
                     }
                     Ok(_) => delivered += 1,
                     Err(mpsc::error::TryRecvError::Empty) => break,
-                    Err(mpsc::error::TryRecvError::Disconnected) => return (delivered, max_len),
+                    Err(mpsc::error::TryRecvError::Disconnected) => {
+                        return (delivered, max_len, max_late)
+                    }
                 }
             }
         }
@@ -725,12 +730,16 @@ async fn a_flood_of_commands_stays_bounded_and_an_estop_still_gets_through() {
     cancel.cancel();
     let result = timeout(T, handle).await.expect("link exits");
     assert!(matches!(result, Ok(Ok(()))), "{result:?}");
-    let (delivered, max_len) = drain.await.expect("drain task");
+    let (delivered, max_len, max_late) = drain.await.expect("drain task");
     eprintln!(
         "flood: {FLOOD} drive commands published in {published:?}; delivered {delivered}, \
          inputs queue at most {max_len}/{CAPACITY}; {rejected_events} command_rejected events \
          ({summarised} rejections summed up); e-stop after the flood delivered in \
-         {estop_latency:?}; whole test {total:?}"
+         {estop_latency:?}; control tick at most {max_late:?} late; whole test {total:?}"
+    );
+    assert!(
+        max_late < Duration::from_millis(50),
+        "the 20 Hz tick slipped by {max_late:?}"
     );
     assert!(max_len <= CAPACITY);
     assert!(
