@@ -30,8 +30,16 @@ fn free_port() -> u16 {
     l.local_addr().expect("local addr").port()
 }
 
-/// Starts rumqttd on 127.0.0.1 and waits until it accepts connections.
+/// Starts rumqttd on 127.0.0.1 and waits until it accepts connections. With
+/// `ODBOT_TEST_MQTT_PORT` set, uses the broker already listening on that loopback port instead
+/// (anonymous access), so the same scenarios run against mosquitto.
 async fn start_broker() -> u16 {
+    if let Some(port) = std::env::var("ODBOT_TEST_MQTT_PORT")
+        .ok()
+        .and_then(|p| p.parse().ok())
+    {
+        return port;
+    }
     let port = free_port();
     let mut servers = HashMap::new();
     servers.insert(
