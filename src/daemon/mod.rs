@@ -42,8 +42,9 @@ use self::position::FixPolicy;
 use self::sim::SimWorld;
 use self::stats::Stats;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
-use crate::control::{Command, Enu, Event, LocalFrame, MotorCommand, Perceived};
+use crate::control::{Enu, Event, LocalFrame, MotorCommand, Perceived};
 use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
+use crate::io::remote::telemetry::Telemetry;
 use crate::perception::model::Model;
 use crate::perception::pipeline::Perception;
 use std::io::Write;
@@ -83,12 +84,7 @@ pub struct Report {
 }
 
 /// An operator's input to the control loop (from MQTT, or a test).
-#[derive(Clone, Debug, PartialEq)]
-pub enum RemoteInput {
-    Command(Command),
-    LinkUp,
-    LinkDown,
-}
+pub use crate::io::remote::mqtt::RemoteInput;
 
 /// Extension points for tests and library users: each replaces what the config names.
 #[derive(Default)]
@@ -168,6 +164,22 @@ fn spawn_worker(
             let _ = exits.send(WorkerExit { name, panicked });
         })
         .map_err(|e| DaemonError::Failed(format!("cannot start the {name} thread: {e}")))
+}
+
+/// Spawns an async task whose panic reaches the supervisor like a thread's.
+fn spawn_task(
+    name: &'static str,
+    exits: mpsc::UnboundedSender<WorkerExit>,
+    f: impl std::future::Future<Output = ()> + Send + 'static,
+) {
+    let task = tokio::spawn(f);
+    tokio::spawn(async move {
+        let panicked = match task.await {
+            Err(e) if e.is_panic() => Some(format!("{e}")),
+            _ => None,
+        };
+        let _ = exits.send(WorkerExit { name, panicked });
+    });
 }
 
 /// Everything resolved from the config before the tasks start.
@@ -448,7 +460,17 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     }
 
     let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone())?;
-    let mut remote_rx = hooks.remote.take();
+    let (telemetry_tx, telemetry_rx) = watch::channel::<Option<Telemetry>>(None);
+    let mut remote_rx =
+        match start_remote(&cfg, &resolved.frame, &mut hooks, &events, &cancel, clock)? {
+            Some((rx, link)) => {
+                if let Some(link) = link {
+                    spawn_task("mqtt", exits_tx.clone(), link.start(telemetry_rx));
+                }
+                Some(rx)
+            }
+            None => None,
+        };
     let gps_tap = hooks.gps_tap.take();
     let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
@@ -546,6 +568,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         if let Some(tx) = &hook_trace {
             let _ = tx.send(report.trace.clone());
         }
+        if telemetry_tx.receiver_count() > 0 {
+            telemetry_tx.send_replace(Some(telemetry(&core, &report, &stats, t_ms)));
+        }
         if let Some(every) = watchdog_every {
             if last_watchdog.elapsed() >= every {
                 if let Err(e) = notifier.watchdog() {
@@ -616,6 +641,122 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         sim: sim_outcome,
         latency,
     })
+}
+
+/// The MQTT link, ready to start once the telemetry channel exists.
+struct PendingLink {
+    settings: crate::io::remote::mqtt::MqttSettings,
+    ctx: crate::io::remote::command::DecodeContext,
+    inputs: mpsc::Sender<RemoteInput>,
+    events: broadcast::Receiver<Event>,
+    clock: Clock,
+    cancel: CancellationToken,
+}
+
+impl PendingLink {
+    async fn start(self, telemetry: watch::Receiver<Option<Telemetry>>) {
+        use crate::io::remote::mqtt::{run, RemoteLink};
+        let clock = self.clock;
+        let link = RemoteLink::new(self.inputs, telemetry, self.events)
+            .with_clock(Arc::new(move || clock.now_ms()));
+        if let Err(e) = run(self.settings, self.ctx, link, self.cancel).await {
+            tracing::error!(error = %e, "MQTT link stopped");
+        }
+    }
+}
+
+/// The channel the control loop reads operator inputs from: MQTT (when enabled) and the
+/// caller's hook, merged.
+#[allow(clippy::type_complexity)]
+fn start_remote(
+    cfg: &Config,
+    frame: &LocalFrame,
+    hooks: &mut Hooks,
+    events: &broadcast::Sender<Event>,
+    cancel: &CancellationToken,
+    clock: Clock,
+) -> Result<Option<(mpsc::Receiver<RemoteInput>, Option<PendingLink>)>, DaemonError> {
+    let hook = hooks.remote.take();
+    if !cfg.mqtt.enabled {
+        return Ok(hook.map(|rx| (rx, None)));
+    }
+    let m = &cfg.mqtt;
+    let password = if m.password_file.as_os_str().is_empty() {
+        None
+    } else {
+        let text = std::fs::read_to_string(&m.password_file).map_err(|e| {
+            DaemonError::Setup(format!(
+                "mqtt.password_file: {}: {e}",
+                m.password_file.display()
+            ))
+        })?;
+        Some(text.lines().next().unwrap_or_default().to_string())
+    };
+    let mut settings =
+        crate::io::remote::mqtt::MqttSettings::new(cfg.robot.id.clone(), m.host.clone(), m.port);
+    settings.username = (!m.username.is_empty()).then(|| m.username.clone());
+    settings.password = password;
+    settings.telemetry_hz = m.telemetry_hz;
+    settings.route_period_s = m.route_period_s;
+    settings.keep_alive_s = m.keep_alive_s;
+    settings.reconnect_min_ms = m.reconnect_min_ms;
+    settings.reconnect_max_ms = m.reconnect_max_ms;
+    settings.tls_ca_file = (!m.tls_ca_file.as_os_str().is_empty()).then(|| m.tls_ca_file.clone());
+    settings
+        .validate()
+        .map_err(|e| DaemonError::Setup(format!("mqtt: {e}")))?;
+    let mut ctx = crate::io::remote::command::DecodeContext::new(*frame, cfg.limits);
+    ctx.default_ttl_ms = m.manual_ttl_ms;
+    // Operator inputs: 64 deep; the link rejects commands ("controller busy") when full and
+    // never drops an e-stop or a link change (see `RemoteLink::inputs`).
+    let (tx, rx) = mpsc::channel(64);
+    if let Some(mut hook) = hook {
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            while let Some(i) = hook.recv().await {
+                if tx.send(i).await.is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    tracing::info!(host = %m.host, port = m.port, robot = %cfg.robot.id, "MQTT remote link enabled");
+    Ok(Some((
+        rx,
+        Some(PendingLink {
+            settings,
+            ctx,
+            inputs: tx,
+            events: events.subscribe(),
+            clock,
+            cancel: cancel.clone(),
+        }),
+    )))
+}
+
+/// The telemetry snapshot after a tick.
+fn telemetry(core: &Core, report: &core::TickReport, stats: &Stats, t_ms: u64) -> Telemetry {
+    let tr = core.tracker();
+    let latency = stats.latency();
+    let out = &report.output;
+    Telemetry {
+        t_ms,
+        mode: out.snapshot.mode,
+        lat: tr.latest.map(|l| l.lat_deg),
+        lon: tr.latest.map(|l| l.lon_deg),
+        fix_quality: tr.fix_quality,
+        hdop: tr.hdop,
+        heading_deg: tr.heading_deg(),
+        speed_mps: Some(out.command.speed_mps),
+        steer_deg: Some(out.command.steer_deg),
+        presence: core.perceived().map(|p| p.presence.centre),
+        avoiding: out.snapshot.avoiding,
+        waypoint_index: out.snapshot.waypoint_index,
+        waypoint_distance_m: out.snapshot.waypoint_distance_m,
+        frame_age_ms: core.perceived().map(|p| t_ms.saturating_sub(p.captured_ms)),
+        latency_p50_ms: latency.map(|l| l.p50_ms),
+        latency_p99_ms: latency.map(|l| l.p99_ms),
+    }
 }
 
 async fn recv_remote(rx: &mut Option<mpsc::Receiver<RemoteInput>>) -> Option<RemoteInput> {
