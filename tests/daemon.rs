@@ -265,14 +265,16 @@ fn a_lost_gps_fix_holds_the_robot() {
 
 #[test]
 fn a_panicking_task_stops_the_motors_and_fails_the_run() {
-    let mut hooks = Hooks::default();
-    hooks.camera = Some(Box::new(ScriptedCamera {
-        frames: 0,
-        stall_after: None,
-        panic_after: Some(10),
-    }));
     let log = MockLog::default();
-    hooks.mock_log = Some(log.clone());
+    let hooks = Hooks {
+        camera: Some(Box::new(ScriptedCamera {
+            frames: 0,
+            stall_after: None,
+            panic_after: Some(10),
+        })),
+        mock_log: Some(log.clone()),
+        ..Hooks::default()
+    };
     let cfg = config(&["motor.backend=mock", "log.summary_period_s=0"]);
     let r = run_for(cfg, hooks, Duration::from_secs(10));
     match r {
@@ -332,15 +334,17 @@ fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let slave_path = slave.name().expect("slave name");
     let (cmd_tx, cmd_rx) = mpsc::channel(16);
-    let mut hooks = Hooks::default();
-    hooks.remote = Some(cmd_rx);
-    hooks.camera = Some(Box::new(ScriptedCamera {
-        frames: 0,
-        stall_after: None,
-        panic_after: None,
-    }));
     let cancel = CancellationToken::new();
-    hooks.cancel = Some(cancel.clone());
+    let hooks = Hooks {
+        remote: Some(cmd_rx),
+        camera: Some(Box::new(ScriptedCamera {
+            frames: 0,
+            stall_after: None,
+            panic_after: None,
+        })),
+        cancel: Some(cancel.clone()),
+        ..Hooks::default()
+    };
     let motor_path = format!("motor.path={slave_path}");
     let cfg = config(&[
         "motor.backend=serial",
