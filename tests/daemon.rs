@@ -598,3 +598,55 @@ fn sigterm_commands_a_stop_and_exits_0() {
     assert_eq!(last["steer_deg"].as_f64(), Some(0.0));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn under_systemd_it_notifies_ready_feeds_the_watchdog_and_says_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = std::env::temp_dir().join(format!("odbot-notify-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let sock_path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&sock_path);
+    let sock = UnixDatagram::bind(&sock_path).expect("bind");
+    sock.set_read_timeout(Some(Duration::from_millis(200)))
+        .expect("timeout");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args(["run", "--set", "motor.backend=mock", "--set", "log.summary_period_s=0.5"])
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "1000000")
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("odbot");
+    let mut got: Vec<(Instant, String)> = Vec::new();
+    let start = Instant::now();
+    let mut buf = [0u8; 512];
+    while start.elapsed() < Duration::from_secs(3) {
+        if let Ok(n) = sock.recv(&mut buf) {
+            got.push((Instant::now(), String::from_utf8_lossy(&buf[..n]).into_owned()));
+        }
+    }
+    let pid = child.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill");
+    let status = child.wait().expect("wait");
+    while let Ok(n) = sock.recv(&mut buf) {
+        got.push((Instant::now(), String::from_utf8_lossy(&buf[..n]).into_owned()));
+    }
+    assert_eq!(status.code(), Some(0));
+    let msgs: Vec<&str> = got.iter().map(|(_, m)| m.as_str()).collect();
+    assert_eq!(msgs.first().copied(), Some("READY=1"), "{msgs:?}");
+    let pings: Vec<Instant> = got
+        .iter()
+        .filter(|(_, m)| m == "WATCHDOG=1")
+        .map(|(t, _)| *t)
+        .collect();
+    // WatchdogSec=1s: fed every 0.5 s from the control loop, never a gap near 1 s.
+    assert!(pings.len() >= 4, "{} pings in 3 s", pings.len());
+    for w in pings.windows(2) {
+        assert!(w[1] - w[0] < Duration::from_millis(800), "{:?}", w[1] - w[0]);
+    }
+    assert!(msgs.iter().any(|m| m.starts_with("STATUS=mode auto")), "{msgs:?}");
+    assert!(msgs.contains(&"STOPPING=1"), "{msgs:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

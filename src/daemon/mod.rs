@@ -491,7 +491,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     if let Err(e) = notifier.ready() {
         tracing::warn!(error = %e, "systemd notify (READY) failed");
     }
-    let watchdog_every = notifier.watchdog_interval().map(|d| d / 2);
+    let watchdog_every = notifier.watchdog_ping_period();
     let mut last_watchdog = Instant::now();
     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -582,6 +582,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         if let Some(every) = summary_every {
             if last_summary.elapsed() >= every {
                 log_summary(&core, &stats, &report.trace);
+                let _ = notifier.status(&status_line(&core, &stats, &report.trace));
                 last_summary = Instant::now();
             }
         }
@@ -770,6 +771,20 @@ async fn recv_remote(rx: &mut Option<mpsc::Receiver<RemoteInput>>) -> Option<Rem
         },
         None => std::future::pending().await,
     }
+}
+
+/// One line for `systemctl status`.
+fn status_line(core: &Core, stats: &Stats, last: &trace::TraceRecord) -> String {
+    let p99 = stats
+        .latency()
+        .map_or("-".to_string(), |l| format!("{:.1} ms", l.p99_ms));
+    format!(
+        "mode {}, presence {}, {:.2} m/s, {} frames, latency p99 {p99}",
+        core.mode(),
+        last.presence.map_or("-".into(), |p| format!("{p:.2}")),
+        last.speed_mps,
+        Stats::get(&stats.frames_captured),
+    )
 }
 
 fn log_summary(core: &Core, stats: &Stats, last: &trace::TraceRecord) {
