@@ -3,17 +3,17 @@
 //! and the daemon's ends of the channels held by the test. A TCP relay between robot and
 //! broker lets the tests cut the link and refuse connections (rumqttd cannot be stopped).
 
+mod support;
+
 use odbot::control::controller::Limits;
 use odbot::control::{Command, Enu, Event, EventKind, LatLon, LocalFrame, Mode};
 use odbot::io::remote::mqtt::{run, MqttSettings, RemoteError, RemoteInput, RemoteLink};
 use odbot::io::remote::{DecodeContext, Telemetry};
-use rumqttc::{AsyncClient, MqttOptions, Packet, QoS};
 use serde_json::Value;
-use std::collections::HashMap;
-use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
+use support::{start_broker, Operator};
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio::time::{timeout, Instant};
 use tokio_util::sync::CancellationToken;
@@ -22,69 +22,6 @@ const ORIGIN: LatLon = LatLon {
     lat_deg: 52.0,
     lon_deg: 13.0,
 };
-
-/// A free loopback port. rumqttd cannot bind port 0 and tell us the port, so the port is
-/// taken from the OS and released just before the broker binds it.
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
-    l.local_addr().expect("local addr").port()
-}
-
-/// Starts rumqttd on 127.0.0.1 and waits until it accepts connections. With
-/// `ODBOT_TEST_MQTT_PORT` set, uses the broker already listening on that loopback port instead
-/// (anonymous access), so the same scenarios run against mosquitto.
-async fn start_broker() -> u16 {
-    if let Some(port) = std::env::var("ODBOT_TEST_MQTT_PORT")
-        .ok()
-        .and_then(|p| p.parse().ok())
-    {
-        return port;
-    }
-    let port = free_port();
-    let mut servers = HashMap::new();
-    servers.insert(
-        "v4".to_string(),
-        rumqttd::ServerSettings {
-            name: "v4".into(),
-            listen: SocketAddr::from(([127, 0, 0, 1], port)),
-            tls: None,
-            next_connection_delay_ms: 1,
-            connections: rumqttd::ConnectionSettings {
-                connection_timeout_ms: 5000,
-                max_payload_size: 1 << 20,
-                max_inflight_count: 200,
-                auth: None,
-                external_auth: None,
-                dynamic_filters: true,
-            },
-        },
-    );
-    let config = rumqttd::Config {
-        id: 0,
-        router: rumqttd::RouterConfig {
-            max_connections: 64,
-            max_outgoing_packet_count: 200,
-            max_segment_size: 16 << 20,
-            max_segment_count: 4,
-            ..Default::default()
-        },
-        v4: Some(servers),
-        ..Default::default()
-    };
-    std::thread::spawn(move || {
-        let mut broker = rumqttd::Broker::new(config);
-        let _ = broker.start();
-    });
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while tokio::net::TcpStream::connect(("127.0.0.1", port))
-        .await
-        .is_err()
-    {
-        assert!(Instant::now() < deadline, "broker did not start");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    port
-}
 
 /// A TCP relay in front of the broker: `cut()` closes every relayed connection (the robot
 /// sees its link die), `freeze()` stops forwarding but keeps the sockets open (a radio link
@@ -152,124 +89,6 @@ impl Relay {
 
     fn freeze(&self) {
         let _ = self.freeze.send(());
-    }
-}
-
-/// What the operator's client receives.
-#[derive(Debug)]
-enum OpMsg {
-    Publish {
-        topic: String,
-        payload: Vec<u8>,
-        retain: bool,
-    },
-    SubAck,
-}
-
-struct Operator {
-    client: AsyncClient,
-    rx: mpsc::UnboundedReceiver<OpMsg>,
-}
-
-impl Operator {
-    async fn connect(port: u16, name: &str) -> Operator {
-        let mut o = MqttOptions::new(name, "127.0.0.1", port);
-        o.set_keep_alive(Duration::from_secs(5));
-        o.set_max_packet_size(1 << 20, 1 << 20);
-        o.set_inflight(100);
-        let (client, mut eventloop) = AsyncClient::new(o, 1024);
-        let (tx, rx) = mpsc::unbounded_channel();
-        let (up_tx, up_rx) = tokio::sync::oneshot::channel();
-        tokio::spawn(async move {
-            let mut up = Some(up_tx);
-            loop {
-                match eventloop.poll().await {
-                    Ok(rumqttc::Event::Incoming(Packet::ConnAck(_))) => {
-                        if let Some(u) = up.take() {
-                            let _ = u.send(());
-                        }
-                    }
-                    Ok(rumqttc::Event::Incoming(Packet::Publish(p))) => {
-                        let msg = OpMsg::Publish {
-                            topic: p.topic,
-                            payload: p.payload.to_vec(),
-                            retain: p.retain,
-                        };
-                        if tx.send(msg).is_err() {
-                            return;
-                        }
-                    }
-                    Ok(rumqttc::Event::Incoming(Packet::SubAck(_))) => {
-                        let _ = tx.send(OpMsg::SubAck);
-                    }
-                    Ok(_) => {}
-                    Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
-                }
-            }
-        });
-        timeout(Duration::from_secs(5), up_rx)
-            .await
-            .expect("operator connects")
-            .expect("operator task alive");
-        Operator { client, rx }
-    }
-
-    async fn subscribe(&mut self, filter: &str) {
-        self.client
-            .subscribe(filter, QoS::AtLeastOnce)
-            .await
-            .expect("subscribe queued");
-        let deadline = Instant::now() + Duration::from_secs(5);
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match timeout(left, self.rx.recv()).await {
-                Ok(Some(OpMsg::SubAck)) => return,
-                Ok(Some(_)) => {}
-                _ => panic!("no SUBACK for {filter}"),
-            }
-        }
-    }
-
-    async fn publish(&self, topic: &str, payload: impl Into<Vec<u8>>) {
-        self.client
-            .publish(topic, QoS::AtLeastOnce, false, payload.into())
-            .await
-            .expect("publish queued");
-    }
-
-    /// The next message on a topic ending with `suffix` (others are skipped).
-    async fn next_on(&mut self, suffix: &str, within: Duration) -> Option<(Vec<u8>, bool)> {
-        let deadline = Instant::now() + within;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match timeout(left, self.rx.recv()).await {
-                Ok(Some(OpMsg::Publish {
-                    topic,
-                    payload,
-                    retain,
-                })) if topic.ends_with(suffix) => return Some((payload, retain)),
-                Ok(Some(_)) => {}
-                _ => return None,
-            }
-        }
-    }
-
-    async fn next_json(&mut self, suffix: &str, within: Duration) -> Option<Value> {
-        let (p, _) = self.next_on(suffix, within).await?;
-        serde_json::from_slice(&p).ok()
-    }
-
-    /// Waits for a status message with the given state; returns whether it was retained.
-    async fn wait_status(&mut self, state: &str, within: Duration) -> Option<bool> {
-        let deadline = Instant::now() + within;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let (p, retain) = self.next_on("/status", left).await?;
-            let v: Value = serde_json::from_slice(&p).ok()?;
-            if v["state"] == state {
-                return Some(retain);
-            }
-        }
     }
 }
 

@@ -1,0 +1,671 @@
+//! The MQTT link end to end through the whole daemon (`odbot::daemon::run` with the built-in
+//! sim config and `mqtt.enabled = true`): an operator (a plain rumqttc client) on the same
+//! broker publishes commands and reads `status`, `telemetry`, `route` and `events`; the
+//! daemon's decision traces, events, operator inputs and (with `motor.backend = "mock"`) motor
+//! commands are tapped through `Hooks`.
+//!
+//! The broker is rumqttd in this process, except for the broker-restart test, which needs a
+//! broker it can kill: mosquitto in a child process (skipped, saying so, without the binary).
+//! The tests run one at a time (a shared lock): each measures timing (e-stop latency, tick
+//! gaps), and the machine has few cores.
+
+mod support;
+
+use odbot::config::Config;
+use odbot::control::{Enu, Event, EventKind};
+use odbot::daemon::motor::{MockLog, RecordedCommand};
+use odbot::daemon::trace::TraceRecord;
+use odbot::daemon::{self, DaemonError, Hooks, RemoteInput, Report};
+use serde_json::Value;
+use std::future::Future;
+use std::sync::Mutex;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use support::{start_broker, Mosquitto, Operator};
+use tokio::sync::{broadcast, mpsc};
+use tokio::time::{timeout, Instant};
+use tokio_util::sync::CancellationToken;
+
+/// One daemon at a time: the timing assertions must not compete with another daemon's
+/// perception for the CPU.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial(test: impl Future<Output = ()>) {
+    let _guard = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(test);
+}
+
+/// Milliseconds since the Unix epoch: the clock of the daemon's `t_ms` (mock log, events).
+fn epoch_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+/// A daemon under test and its taps.
+struct Daemon {
+    id: String,
+    cancel: CancellationToken,
+    handle: tokio::task::JoinHandle<Result<Report, DaemonError>>,
+    traces: mpsc::UnboundedReceiver<TraceRecord>,
+    events: broadcast::Receiver<Event>,
+    inputs: mpsc::UnboundedReceiver<(u64, RemoteInput)>,
+    log: MockLog,
+}
+
+impl Daemon {
+    /// Starts the sim config with MQTT on `port` and the extra `--set`s.
+    fn start(id: &str, port: u16, extra: &[&str]) -> Daemon {
+        let mut sets: Vec<String> = vec![
+            format!("robot.id={id}"),
+            "mqtt.enabled=true".into(),
+            format!("mqtt.port={port}"),
+            "mqtt.telemetry_hz=10".into(),
+            "mqtt.route_period_s=0.5".into(),
+            "mqtt.reconnect_min_ms=100".into(),
+            "mqtt.reconnect_max_ms=400".into(),
+            "mission.exit_on_complete=false".into(),
+            "log.summary_period_s=0".into(),
+        ];
+        sets.extend(extra.iter().map(|s| s.to_string()));
+        let cfg = Config::load(None, &sets).expect("config");
+        let (trace_tx, traces) = mpsc::unbounded_channel();
+        let (events_tx, events) = broadcast::channel(16384);
+        let (tap_tx, inputs) = mpsc::unbounded_channel();
+        let log = MockLog::default();
+        let cancel = CancellationToken::new();
+        let hooks = Hooks {
+            trace: Some(trace_tx),
+            events: Some(events_tx),
+            remote_tap: Some(tap_tx),
+            mock_log: Some(log.clone()),
+            cancel: Some(cancel.clone()),
+            ..Hooks::default()
+        };
+        let handle = tokio::spawn(daemon::run(cfg, hooks));
+        Daemon {
+            id: id.to_string(),
+            cancel,
+            handle,
+            traces,
+            events,
+            inputs,
+            log,
+        }
+    }
+
+    fn topic(&self, suffix: &str) -> String {
+        format!("odbot/{}/{suffix}", self.id)
+    }
+
+    fn motor(&self) -> Vec<RecordedCommand> {
+        self.log.lock().map(|l| l.clone()).unwrap_or_default()
+    }
+
+    /// Polls the mock log until a command after index `from` satisfies `pred`.
+    async fn wait_motor(
+        &self,
+        from: usize,
+        within: Duration,
+        pred: impl Fn(&RecordedCommand) -> bool,
+    ) -> Option<(usize, RecordedCommand)> {
+        let deadline = Instant::now() + within;
+        loop {
+            let log = self.motor();
+            if let Some((i, c)) = log.iter().enumerate().skip(from).find(|(_, c)| pred(c)) {
+                return Some((i, *c));
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+    }
+
+    /// Operator commands the control loop has taken so far (link changes left out).
+    fn commands_taken(&mut self) -> usize {
+        let mut n = 0;
+        while let Ok((_, i)) = self.inputs.try_recv() {
+            if matches!(i, RemoteInput::Command(_)) {
+                n += 1;
+            }
+        }
+        n
+    }
+
+    fn drain_events(&mut self) -> Vec<Event> {
+        let mut v = Vec::new();
+        while let Ok(e) = self.events.try_recv() {
+            v.push(e);
+        }
+        v
+    }
+
+    fn drain_traces(&mut self) -> Vec<TraceRecord> {
+        let mut v = Vec::new();
+        while let Ok(t) = self.traces.try_recv() {
+            v.push(t);
+        }
+        v
+    }
+
+    async fn stop(self) -> Report {
+        self.cancel.cancel();
+        timeout(Duration::from_secs(5), self.handle)
+            .await
+            .expect("daemon stops within 5 s")
+            .expect("daemon task")
+            .expect("daemon ran")
+    }
+}
+
+/// An operator subscribed to the robot's outputs, and the daemon, connected: its `online`
+/// status has arrived.
+async fn connected(id: &str, port: u16, extra: &[&str]) -> (Operator, Daemon) {
+    let mut op = Operator::connect(port, &format!("operator-{id}")).await;
+    op.subscribe(&format!("odbot/{id}/+")).await;
+    let d = Daemon::start(id, port, extra);
+    assert!(
+        op.wait_status("online", Duration::from_secs(10))
+            .await
+            .is_some(),
+        "the daemon reports online"
+    );
+    (op, d)
+}
+
+/// The next telemetry message satisfying `pred`.
+async fn telemetry_where(
+    op: &mut Operator,
+    within: Duration,
+    pred: impl Fn(&Value) -> bool,
+) -> Option<Value> {
+    let deadline = Instant::now() + within;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let v = op.next_json("/telemetry", left).await?;
+        if pred(&v) {
+            return Some(v);
+        }
+    }
+}
+
+/// The next event of `kind` on the `events` topic.
+async fn event_of(op: &mut Operator, kind: &str, within: Duration) -> Option<Value> {
+    let deadline = Instant::now() + within;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let v = op.next_json("/events", left).await?;
+        if v["kind"] == kind {
+            return Some(v);
+        }
+    }
+}
+
+/// `{"lat":..,"lon":..}` of a point of the sim world's local frame.
+fn waypoint_json(p: Enu) -> String {
+    let world = odbot::daemon::sim::load_world(std::path::Path::new("")).expect("table6");
+    let ll = world.frame.to_latlon(p);
+    format!("{{\"lat\":{},\"lon\":{}}}", ll.lat_deg, ll.lon_deg)
+}
+
+const DRIVING: Duration = Duration::from_secs(10);
+
+#[test]
+fn an_estop_stops_the_motor_within_100_ms_and_latches_until_release() {
+    serial(async {
+        let port = start_broker().await;
+        let (mut op, d) = connected("e1", port, &["motor.backend=mock"]).await;
+        let (moving, _) = d
+            .wait_motor(0, DRIVING, |c| c.speed_mps > 0.0)
+            .await
+            .expect("the robot drives its mission");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            d.motor()[moving..].iter().all(|c| c.speed_mps > 0.0),
+            "still driving before the e-stop"
+        );
+
+        let t_pub_ms = epoch_ms();
+        op.publish(&d.topic("cmd/estop"), "engage").await;
+        let (stop_i, stop) = d
+            .wait_motor(0, Duration::from_secs(2), |c| {
+                c.t_ms >= t_pub_ms && c.speed_mps == 0.0
+            })
+            .await
+            .expect("a stop command after the e-stop");
+        // The daemon's clock truncates twice (its epoch anchor and the elapsed time), so it
+        // reads up to 2 ms behind this process' wall clock: the bound adds those 2 ms.
+        let latency_ms = stop.t_ms.saturating_sub(t_pub_ms) + 2;
+        eprintln!("e-stop: publish -> first stop command in the motor log <= {latency_ms} ms");
+        assert!(latency_ms < 100, "e-stop took {latency_ms} ms");
+        let t = telemetry_where(&mut op, Duration::from_secs(2), |v| v["mode"] == "estop")
+            .await
+            .expect("telemetry reports the e-stop");
+        assert_eq!(t["speed_mps"], 0.0);
+
+        // Latched: neither a mode change nor a drive command moves it.
+        op.publish(&d.topic("cmd/mode"), "auto").await;
+        op.publish(&d.topic("cmd/mode"), "manual").await;
+        op.publish(
+            &d.topic("cmd/drive"),
+            r#"{"speed_mps":0.5,"steer_deg":0,"ttl_ms":1000}"#,
+        )
+        .await;
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        let after = d.motor();
+        assert!(after.len() > stop_i + 5, "the motor task keeps sending");
+        assert!(
+            after[stop_i..].iter().all(|c| c.speed_mps == 0.0),
+            "stopped until release"
+        );
+        assert!(
+            telemetry_where(&mut op, Duration::from_secs(1), |v| v["mode"] == "estop")
+                .await
+                .is_some(),
+            "still in estop"
+        );
+
+        op.publish(&d.topic("cmd/estop"), "release").await;
+        let t = telemetry_where(&mut op, Duration::from_secs(2), |v| v["mode"] != "estop")
+            .await
+            .expect("telemetry after the release");
+        assert_eq!(t["mode"], "hold");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(
+            d.motor()[stop_i..].iter().all(|c| c.speed_mps == 0.0),
+            "hold does not drive"
+        );
+        d.stop().await;
+        assert!(
+            op.wait_status("offline", Duration::from_secs(3))
+                .await
+                .is_some(),
+            "offline after a clean exit"
+        );
+    });
+}
+
+#[test]
+fn an_expired_manual_drive_command_stops_the_robot() {
+    serial(async {
+        let port = start_broker().await;
+        let (mut op, d) = connected("ttl", port, &["motor.backend=mock"]).await;
+        op.publish(&d.topic("cmd/mode"), "manual").await;
+        telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
+            .await
+            .expect("manual mode");
+        // Entering manual without a drive command stands still.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let start = d.motor().len();
+        assert_eq!(
+            d.motor().last().map(|c| c.speed_mps),
+            Some(0.0),
+            "manual without a command stands still"
+        );
+        let t_pub_ms = epoch_ms();
+        op.publish(
+            &d.topic("cmd/drive"),
+            r#"{"speed_mps":0.4,"steer_deg":5,"ttl_ms":300}"#,
+        )
+        .await;
+        let (go_i, go) = d
+            .wait_motor(start, Duration::from_secs(2), |c| c.speed_mps > 0.0)
+            .await
+            .expect("the drive command moves the robot");
+        assert_eq!((go.speed_mps, go.steer_deg), (0.4, 5.0));
+        let (stop_i, stop) = d
+            .wait_motor(go_i, Duration::from_secs(2), |c| c.speed_mps == 0.0)
+            .await
+            .expect("a stop when the command expires");
+        let drove_ms = stop.t_ms - go.t_ms;
+        eprintln!(
+            "manual ttl 300 ms: drive from {} ms to {} ms after publishing ({drove_ms} ms)",
+            go.t_ms.saturating_sub(t_pub_ms),
+            stop.t_ms.saturating_sub(t_pub_ms)
+        );
+        // The ttl runs from the tick that took the command; the stop comes at the first tick
+        // (50 ms period) after it ran out.
+        assert!((280..=380).contains(&drove_ms), "drove {drove_ms} ms");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert!(d.motor()[stop_i..].iter().all(|c| c.speed_mps == 0.0));
+        assert!(
+            telemetry_where(&mut op, Duration::from_secs(1), |v| v["mode"] == "manual")
+                .await
+                .is_some(),
+            "an expiry stops but stays in manual"
+        );
+        d.stop().await;
+    });
+}
+
+#[test]
+fn bad_commands_are_rejected_and_change_nothing() {
+    serial(async {
+        let port = start_broker().await;
+        let (mut op, mut d) = connected("bad", port, &["motor.backend=mock"]).await;
+        d.wait_motor(0, DRIVING, |c| c.speed_mps > 0.0)
+            .await
+            .expect("the robot drives its mission");
+        let before = telemetry_where(&mut op, Duration::from_secs(2), |_| true)
+            .await
+            .expect("telemetry");
+        assert_eq!(before["mode"], "auto");
+        let _ = d.commands_taken();
+        let _ = d.drain_traces();
+        let from = d.motor().len();
+        let bad: Vec<(&str, Vec<u8>)> = vec![
+            ("cmd/drive", b"{\"speed_mps\":0.5,".to_vec()),
+            (
+                "cmd/drive",
+                br#"{"speed_mps":"fast","steer_deg":0}"#.to_vec(),
+            ),
+            ("cmd/drive", br#"{"speed_mps":NaN,"steer_deg":0}"#.to_vec()),
+            (
+                "cmd/drive",
+                br#"{"speed_mps":1e300,"steer_deg":0}"#.to_vec(),
+            ),
+            ("cmd/mode", b"fly".to_vec()),
+            ("cmd/mode", b"estop".to_vec()),
+            ("cmd/estop", b"maybe".to_vec()),
+            ("cmd/waypoints", br#"[{"lat":91.0,"lon":0.0}]"#.to_vec()),
+            ("cmd/waypoints", br#"[{"lat":0.0,"lon":200.0}]"#.to_vec()),
+            ("cmd/waypoints", br#"[{"lat":0.0,"lon":0.0}"#.to_vec()),
+            ("cmd/waypoints", br#"{"lat":1,"lon":2}"#.to_vec()),
+            ("cmd/launch", b"now".to_vec()),
+            ("cmd/mode", vec![0xff, 0xfe, 0x61]),
+        ];
+        for (topic, payload) in &bad {
+            op.publish(&d.topic(topic), payload.clone()).await;
+            // Spaced, so that no rejection is summed up by the link's report throttle.
+            tokio::time::sleep(Duration::from_millis(60)).await;
+        }
+        let mut details = Vec::new();
+        for _ in &bad {
+            let e = event_of(&mut op, "command_rejected", Duration::from_secs(3))
+                .await
+                .expect("a command_rejected event for each bad command");
+            details.push(e["detail"].as_str().unwrap_or_default().to_string());
+        }
+        for ((topic, _), detail) in bad.iter().zip(&details) {
+            assert!(
+                detail.starts_with(topic),
+                "{detail:?} names {topic} and why"
+            );
+        }
+        eprintln!("rejections: {details:#?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert_eq!(
+            d.commands_taken(),
+            0,
+            "no bad command reached the control loop"
+        );
+        let traces = d.drain_traces();
+        assert!(traces.len() > 10);
+        assert!(traces.iter().all(|t| t.mode == "auto"), "mode unchanged");
+        assert!(
+            traces
+                .iter()
+                .all(|t| t.waypoint_index == before["waypoint_index"].as_u64().map(|i| i as usize)),
+            "mission unchanged"
+        );
+        let motor = d.motor();
+        assert!(
+            motor[from..].iter().all(|c| c.speed_mps > 0.0),
+            "the robot drove on as before"
+        );
+        d.stop().await;
+    });
+}
+
+#[test]
+fn waypoints_uploaded_over_mqtt_are_driven_to() {
+    serial(async {
+        let port = start_broker().await;
+        // The simulated vehicle moves (motor.backend = sim). The target is 2.5 m north of the
+        // start, 4.5 m clear of the Table 6 obstacle at (5.00, 2.15).
+        let (mut op, d) = connected("wp", port, &[]).await;
+        let target = Enu::new(0.5, 2.5);
+        op.publish(
+            &d.topic("cmd/waypoints"),
+            format!("[{}]", waypoint_json(target)),
+        )
+        .await;
+        let t0 = Instant::now();
+        let reached = event_of(&mut op, "waypoint_reached", Duration::from_secs(15))
+            .await
+            .expect("waypoint_reached");
+        let done = event_of(&mut op, "mission_complete", Duration::from_secs(2))
+            .await
+            .expect("mission_complete");
+        eprintln!(
+            "uploaded waypoint reached in {:.1} s: {} / {}",
+            t0.elapsed().as_secs_f64(),
+            reached["detail"],
+            done["detail"]
+        );
+        let report = d.stop().await;
+        let sim = report.sim.expect("sim outcome");
+        assert!(!sim.collided);
+        assert!(
+            sim.position.distance_m(target) < 0.6,
+            "ended at {:?}",
+            sim.position
+        );
+    });
+}
+
+#[test]
+fn the_daemon_reconnects_after_the_broker_restarts_and_the_mission_goes_on() {
+    serial(async {
+        let Some(mut broker) = Mosquitto::start().await else {
+            eprintln!(
+                "SKIPPED: no mosquitto binary on PATH or in /usr/sbin (apt-get install mosquitto)"
+            );
+            return;
+        };
+        let (mut op, mut d) = connected("restart", broker.port, &[]).await;
+        let before = telemetry_where(&mut op, DRIVING, |v| {
+            v["mode"] == "auto" && v["speed_mps"].as_f64() > Some(0.0) && !v["lat"].is_null()
+        })
+        .await
+        .expect("driving in auto");
+        let seq_before = before["seq"].as_u64().unwrap_or(0);
+        broker.kill();
+        let killed = Instant::now();
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        broker.restart().await.expect("mosquitto restarts");
+        let restarted = Instant::now();
+        // The operator's subscriptions died with the broker: a fresh client.
+        let mut op = Operator::connect(broker.port, "operator-restart-2").await;
+        op.subscribe("odbot/restart/+").await;
+        assert!(
+            op.wait_status("online", Duration::from_secs(5))
+                .await
+                .is_some(),
+            "online again after the restart"
+        );
+        let after = telemetry_where(&mut op, Duration::from_secs(3), |_| true)
+            .await
+            .expect("telemetry resumes");
+        eprintln!(
+            "broker down {:.1} s; online + telemetry again {:.2} s after the restart",
+            (restarted - killed).as_secs_f64(),
+            restarted.elapsed().as_secs_f64()
+        );
+        assert_eq!(after["mode"], "auto", "the mission goes on in auto");
+        assert!(after["seq"].as_u64().unwrap_or(0) > seq_before);
+        let moved = ((after["lat"].as_f64().unwrap_or(0.0)
+            - before["lat"].as_f64().unwrap_or(0.0))
+        .powi(2)
+            + (after["lon"].as_f64().unwrap_or(0.0) - before["lon"].as_f64().unwrap_or(0.0))
+                .powi(2))
+        .sqrt();
+        assert!(moved > 1e-6, "the robot drove on while the broker was down");
+        let events = d.drain_events();
+        assert!(
+            events
+                .iter()
+                .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("carrying on")),
+            "{events:?}"
+        );
+        let traces = d.drain_traces();
+        assert!(traces.iter().all(|t| t.mode == "auto"));
+        d.stop().await;
+    });
+}
+
+/// Peak resident memory of this process, kB (Linux).
+fn vm_hwm_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+#[test]
+fn a_flood_of_commands_keeps_the_control_loop_on_time() {
+    serial(async {
+        const FLOOD: usize = 10_000;
+        let port = start_broker().await;
+        let (mut op, mut d) = connected("flood", port, &["motor.backend=mock"]).await;
+        op.publish(&d.topic("cmd/mode"), "manual").await;
+        telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
+            .await
+            .expect("manual mode");
+        let _ = d.drain_traces();
+        let _ = d.commands_taken();
+        let hwm_before = vm_hwm_kb();
+        let flooder = Operator::connect(port, "flooder").await;
+        let topic = d.topic("cmd/drive");
+        let t0 = Instant::now();
+        for i in 0..FLOOD {
+            let payload = format!(
+                r#"{{"speed_mps":0.3,"steer_deg":{},"ttl_ms":400}}"#,
+                (i % 21) as f64 - 10.0
+            );
+            flooder.publish(&topic, payload).await;
+        }
+        let published = t0.elapsed();
+        // The e-stop right behind the flood still gets through.
+        op.publish(&d.topic("cmd/estop"), "engage").await;
+        let t_estop = Instant::now();
+        telemetry_where(&mut op, Duration::from_secs(10), |v| v["mode"] == "estop")
+            .await
+            .expect("the e-stop after the flood");
+        let estop_after = t_estop.elapsed();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let traces = d.drain_traces();
+        let taken = d.commands_taken();
+        // "controller busy" rejections are the link's own: they reach the operator, not the
+        // daemon's event bus. Throttled, so one message may sum up many.
+        let mut rejected = Vec::new();
+        while let Ok(m) = op.rx.try_recv() {
+            if let support::OpMsg::Publish { topic, payload, .. } = m {
+                let v: Value = serde_json::from_slice(&payload).unwrap_or_default();
+                if topic.ends_with("/events") && v["kind"] == "command_rejected" {
+                    rejected.push(v["detail"].as_str().unwrap_or_default().to_string());
+                }
+            }
+        }
+        let max_gap_ms = traces
+            .windows(2)
+            .map(|w| w[1].t_ms - w[0].t_ms)
+            .max()
+            .unwrap_or(u64::MAX);
+        let hwm_after = vm_hwm_kb();
+        eprintln!(
+            "flood through the daemon: {FLOOD} drive commands published in {published:?}; \
+             the control loop took {taken} operator inputs; {} rejection events, last {:?}; \
+             {} ticks, longest gap {max_gap_ms} ms; e-stop seen in telemetry {estop_after:?} \
+             after publishing; peak RSS {hwm_before:?} -> {hwm_after:?} kB",
+            rejected.len(),
+            rejected.last(),
+            traces.len()
+        );
+        assert!(traces.len() > 20, "the loop ticked during the flood");
+        assert!(max_gap_ms <= 100, "a tick gap of {max_gap_ms} ms");
+        assert!(
+            taken > 0,
+            "the control loop took the commands it had room for"
+        );
+        if let (Some(a), Some(b)) = (hwm_before, hwm_after) {
+            assert!(b < a + 64 * 1024, "peak RSS grew {} kB", b - a);
+        }
+        let last = d.motor().last().copied().expect("motor commands");
+        assert_eq!(last.speed_mps, 0.0, "stopped by the e-stop");
+        d.stop().await;
+    });
+}
+
+#[test]
+fn telemetry_and_route_carry_real_values() {
+    serial(async {
+        let port = start_broker().await;
+        let (mut op, d) = connected("telem", port, &[]).await;
+        let world = odbot::daemon::sim::load_world(std::path::Path::new("")).expect("table6");
+        let origin = world.frame.origin();
+        let t = telemetry_where(&mut op, DRIVING, |v| {
+            !v["lat"].is_null() && !v["presence"].is_null() && !v["latency_p50_ms"].is_null()
+        })
+        .await
+        .expect("telemetry with a fix, a frame and a latency");
+        for key in [
+            "t_ms",
+            "seq",
+            "mode",
+            "lat",
+            "lon",
+            "fix_quality",
+            "hdop",
+            "heading_deg",
+            "speed_mps",
+            "steer_deg",
+            "presence",
+            "avoiding",
+            "waypoint_index",
+            "waypoint_distance_m",
+            "frame_age_ms",
+            "latency_p50_ms",
+            "latency_p99_ms",
+        ] {
+            assert!(t.get(key).is_some(), "telemetry lacks {key}: {t}");
+        }
+        assert_eq!(t["mode"], "auto");
+        let lat = t["lat"].as_f64().unwrap_or(f64::NAN);
+        let lon = t["lon"].as_f64().unwrap_or(f64::NAN);
+        // Within about 10 m of the scenario's origin.
+        assert!((lat - origin.lat_deg).abs() < 1e-4, "{t}");
+        assert!((lon - origin.lon_deg).abs() < 1e-4, "{t}");
+        let presence = t["presence"].as_f64().unwrap_or(-1.0);
+        assert!((0.0..=1.0).contains(&presence), "{t}");
+        let p50 = t["latency_p50_ms"].as_f64().unwrap_or(-1.0);
+        assert!(p50 > 0.0 && p50 < 100.0, "{t}");
+        assert!(
+            t["t_ms"].as_u64().unwrap_or(0) > 1_577_836_800_000,
+            "epoch ms"
+        );
+        assert!(t["waypoint_distance_m"].as_f64().is_some(), "{t}");
+        let route = op
+            .next_json("/route", Duration::from_secs(3))
+            .await
+            .expect("a route message");
+        let points = route["points"].as_array().cloned().unwrap_or_default();
+        assert!(!points.is_empty(), "{route}");
+        for p in &points {
+            let lat = p[0].as_f64().unwrap_or(f64::NAN);
+            let lon = p[1].as_f64().unwrap_or(f64::NAN);
+            assert!((lat - origin.lat_deg).abs() < 1e-4 && (lon - origin.lon_deg).abs() < 1e-4);
+        }
+        eprintln!("telemetry: {t}\nroute: {} points", points.len());
+        d.stop().await;
+    });
+}
