@@ -544,6 +544,8 @@ fn a_flood_of_commands_keeps_the_control_loop_on_time() {
         let _ = d.drain_traces();
         let _ = d.commands_taken();
         let hwm_before = vm_hwm_kb();
+        let mut watcher = Operator::connect(port, "flood-watcher").await;
+        watcher.subscribe(&d.topic("events")).await;
         let flooder = Operator::connect(port, "flooder").await;
         let topic = d.topic("cmd/drive");
         let t0 = Instant::now();
@@ -568,7 +570,7 @@ fn a_flood_of_commands_keeps_the_control_loop_on_time() {
         // "controller busy" rejections are the link's own: they reach the operator, not the
         // daemon's event bus. Throttled, so one message may sum up many.
         let mut rejected = Vec::new();
-        while let Ok(m) = op.rx.try_recv() {
+        while let Ok(m) = watcher.rx.try_recv() {
             if let support::OpMsg::Publish { topic, payload, .. } = m {
                 let v: Value = serde_json::from_slice(&payload).unwrap_or_default();
                 if topic.ends_with("/events") && v["kind"] == "command_rejected" {
