@@ -71,6 +71,10 @@ impl Daemon {
             "mqtt.reconnect_max_ms=400".into(),
             "mission.exit_on_complete=false".into(),
             "log.summary_period_s=0".into(),
+            // The perception failsafes stop the robot when the CPU is starved (other builds
+            // on the machine); these tests are about the link, so they get more slack.
+            "failsafe.perception_deadline_ms=1000".into(),
+            "failsafe.frame_timeout_ms=1000".into(),
         ];
         sets.extend(extra.iter().map(|s| s.to_string()));
         let cfg = Config::load(None, &sets).expect("config");
