@@ -675,3 +675,55 @@ fn telemetry_and_route_carry_real_values() {
         d.stop().await;
     });
 }
+
+#[test]
+fn manual_mode_holds_when_the_broker_goes_away() {
+    serial(async {
+        let Some(mut broker) = Mosquitto::start().await else {
+            eprintln!(
+                "SKIPPED: no mosquitto binary on PATH or in /usr/sbin (apt-get install mosquitto)"
+            );
+            return;
+        };
+        let (mut op, mut d) = connected("lost", broker.port, &["motor.backend=mock"]).await;
+        op.publish(&d.topic("cmd/mode"), "manual").await;
+        telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
+            .await
+            .expect("manual mode");
+        // A long ttl: only the link-loss policy can stop this before 5 s.
+        op.publish(
+            &d.topic("cmd/drive"),
+            r#"{"speed_mps":0.4,"steer_deg":0,"ttl_ms":5000}"#,
+        )
+        .await;
+        let (go_i, _) = d
+            .wait_motor(0, Duration::from_secs(2), |c| c.speed_mps > 0.0)
+            .await
+            .expect("driving by hand");
+        let _ = d.drain_events();
+        let t_kill_ms = epoch_ms();
+        broker.kill();
+        let (stop_i, stop) = d
+            .wait_motor(go_i, Duration::from_secs(3), |c| c.speed_mps == 0.0)
+            .await
+            .expect("the robot stops when the link goes");
+        let reaction_ms = stop.t_ms.saturating_sub(t_kill_ms);
+        eprintln!("manual, broker killed: first stop command {reaction_ms} ms later");
+        assert!(
+            reaction_ms < 1000,
+            "stopped {reaction_ms} ms after the broker died"
+        );
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(d.motor()[stop_i..].iter().all(|c| c.speed_mps == 0.0));
+        let events = d.drain_events();
+        assert!(
+            events
+                .iter()
+                .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("holding position")),
+            "{events:?}"
+        );
+        let traces = d.drain_traces();
+        assert_eq!(traces.last().map(|t| t.mode.as_str()), Some("hold"));
+        d.stop().await;
+    });
+}
