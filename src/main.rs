@@ -43,10 +43,19 @@ enum Command {
         /// Presence model (default: the built-in model).
         #[arg(long)]
         model: Option<PathBuf>,
-        /// Avoidance policy: `scenario` (as the scenario file says; the thesis' by default) or
-        /// `hysteresis` (turn until presence <= 0.35, then 1 m straight before navigating).
+        /// Avoidance policy: `scenario` (as the scenario file says; the thesis' by default),
+        /// `hysteresis` (turn until presence <= 0.35, then 1 m straight before navigating) or
+        /// `freer-side` (left and right presence: turn away from the more obstructed side,
+        /// commit until the centre is clear, never steer back into an obstacle in view).
         #[arg(long, value_enum, default_value_t = PolicyArg::Scenario)]
         policy: PolicyArg,
+        /// With --random: write one CSV row per scenario and controller (outcome, obstacle
+        /// offsets from the path, collision circumstances).
+        #[arg(long)]
+        outcomes: Option<PathBuf>,
+        /// With --random: run only the ideal reference (no rendering; seconds for 200).
+        #[arg(long)]
+        ideal_only: bool,
     },
     /// MPEG-7 DCD, HTD, EHD and SCD of the six regions of one image.
     Descriptors {
@@ -129,6 +138,8 @@ enum Command {
 enum PolicyArg {
     Scenario,
     Hysteresis,
+    #[value(name = "freer_side", alias = "freer-side")]
+    FreerSide,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -162,6 +173,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             json,
             model,
             policy,
+            outcomes,
+            ideal_only,
         } => odbot::cli::simulate::run(odbot::cli::simulate::SimulateArgs {
             scenario,
             random,
@@ -173,7 +186,10 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             policy: match policy {
                 PolicyArg::Scenario => odbot::cli::simulate::Policy::Scenario,
                 PolicyArg::Hysteresis => odbot::cli::simulate::Policy::Hysteresis,
+                PolicyArg::FreerSide => odbot::cli::simulate::Policy::FreerSide,
             },
+            outcomes,
+            ideal_only,
         }),
         Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
         Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),

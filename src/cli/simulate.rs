@@ -5,6 +5,7 @@
 
 use super::presence::load_model;
 use super::CliError;
+use crate::control::avoid::{AvoidParams, Side};
 use crate::perception::pipeline::Perception;
 use crate::plot::{Color, Dash, Figure, LegendPos, Marker, Panel, Series};
 use crate::sim::closed_loop::{self, IdealEstimator, RunResult, VisionEstimator};
@@ -29,14 +30,31 @@ pub struct SimulateArgs {
     pub json: bool,
     pub model: Option<PathBuf>,
     pub policy: Policy,
+    /// `--random`: per-scenario outcomes CSV.
+    pub outcomes: Option<PathBuf>,
+    /// `--random`: run only the ideal reference (fast: no rendering).
+    pub ideal_only: bool,
 }
 
-/// Avoidance policy for the run: the thesis' as the scenario says, or with hysteresis and a
-/// straight stretch after each episode.
+/// Avoidance policy for the run: the thesis' as the scenario says, with hysteresis and a
+/// straight stretch after each episode, or the side-aware `freer_side` policy
+/// ([`AvoidPolicy::FreerSide`], which also computes the left and right presences).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Policy {
     Scenario,
     Hysteresis,
+    FreerSide,
+}
+
+impl Policy {
+    /// The name `--policy` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Policy::Scenario => "scenario",
+            Policy::Hysteresis => "hysteresis",
+            Policy::FreerSide => "freer_side",
+        }
+    }
 }
 
 /// Release threshold and hold distance of [`Policy::Hysteresis`].
@@ -44,10 +62,25 @@ pub const HYSTERESIS_RELEASE: f64 = 0.35;
 pub const HYSTERESIS_HOLD_M: f64 = 1.0;
 
 fn apply_policy(s: &mut Scenario, policy: Policy) {
-    if policy == Policy::Hysteresis {
-        s.control.avoid_release_threshold = Some(HYSTERESIS_RELEASE);
-        s.control.avoid_hold_m = HYSTERESIS_HOLD_M;
+    match policy {
+        Policy::Scenario => {}
+        Policy::Hysteresis => {
+            s.control.avoid_release_threshold = Some(HYSTERESIS_RELEASE);
+            s.control.avoid_hold_m = HYSTERESIS_HOLD_M;
+        }
+        Policy::FreerSide => {
+            let p = AvoidParams::freer_side();
+            s.control.avoid_policy = p.policy;
+            s.control.avoid_release_threshold = Some(p.release_threshold);
+            s.control.avoid_hold_m = p.hold_after_m;
+        }
     }
+}
+
+/// The vision estimator a world's avoidance policy needs (side presences only if it reads
+/// them).
+fn vision_for(world: &World, perception: Perception) -> VisionEstimator {
+    VisionEstimator::new(perception).with_sides(world.control.avoid.policy.needs_sides())
 }
 
 #[derive(Serialize)]
@@ -86,11 +119,21 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
     let model = load_model(args.model.as_deref())?;
     let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     if let Some(n) = args.random {
-        return run_random(n, args.seed, perception()?, args.json, args.policy);
+        return run_random(
+            &RandomArgs {
+                n,
+                seed: args.seed,
+                json: args.json,
+                policy: args.policy,
+                outcomes: args.outcomes.as_deref(),
+                ideal_only: args.ideal_only,
+            },
+            &model,
+        );
     }
     let (world, name) = load_world(args.scenario.as_deref(), args.policy)?;
     let t0 = std::time::Instant::now();
-    let mut vision = VisionEstimator::new(perception()?);
+    let mut vision = vision_for(&world, perception()?);
     let runs = vec![
         closed_loop::run(&world, &mut vision),
         closed_loop::run(
@@ -371,49 +414,142 @@ impl Stats {
     }
 }
 
-fn run_random(
+/// Options of a `--random` batch.
+struct RandomArgs<'a> {
     n: usize,
     seed: u64,
-    perception: Perception,
     json: bool,
     policy: Policy,
-) -> Result<(), CliError> {
+    outcomes: Option<&'a Path>,
+    ideal_only: bool,
+}
+
+/// Signed distance of each obstacle from the straight start-to-target line (positive = right
+/// of the direction of travel), for the outcomes file.
+fn obstacle_offsets_m(world: &World) -> Vec<f64> {
+    let s = &world.scenario;
+    let Some(t) = world.route.last() else {
+        return vec![0.0; world.discs.len()];
+    };
+    let (ux, uy) = (t.x_m - s.robot.x_m, t.y_m - s.robot.y_m);
+    let len = ux.hypot(uy).max(1e-9);
+    world
+        .discs
+        .iter()
+        .map(|d| ((d.x_m - s.robot.x_m) * uy - (d.y_m - s.robot.y_m) * ux) / len)
+        .collect()
+}
+
+fn outcome_row(i: usize, world: &World, r: &RunResult) -> String {
+    let offsets: Vec<String> = obstacle_offsets_m(world)
+        .iter()
+        .map(|o| format!("{o:.3}"))
+        .collect();
+    let diameters: Vec<String> = world
+        .discs
+        .iter()
+        .map(|d| format!("{:.3}", d.diameter_m))
+        .collect();
+    let sides: String = r
+        .turn_sides
+        .iter()
+        .map(|s| match s {
+            Side::Left => 'L',
+            Side::Right => 'R',
+        })
+        .collect();
+    let c = r.collision.as_ref();
+    let opt = |v: Option<String>| v.unwrap_or_default();
+    format!(
+        "{i},{},{},{},{},{:.4},{:.3},{},{},{},{},{},{},{},{},{},{}",
+        r.controller,
+        world.discs.len(),
+        r.reached,
+        r.collided,
+        r.min_clearance_m,
+        r.path_length_m,
+        r.steps,
+        r.turning_points.len(),
+        sides,
+        offsets.join(";"),
+        diameters.join(";"),
+        opt(c.map(|c| c.obstacle.to_string())),
+        opt(c.map(|c| format!("{:.3}", c.obstacle_offset_m))),
+        opt(c.map(|c| format!("{:.1}", c.bearing_deg))),
+        opt(c.map(|c| c.avoiding.to_string())),
+        opt(c.and_then(|c| c.steps_since_avoidance.map(|s| s.to_string()))),
+    )
+}
+
+const OUTCOMES_HEADER: &str = "scenario,controller,obstacles,reached,collided,min_clearance_m,path_length_m,steps,turns,turn_sides,obstacle_offsets_m,obstacle_diameters_m,hit_obstacle,hit_offset_m,hit_bearing_deg,hit_while_avoiding,hit_steps_since_avoidance";
+
+fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Result<(), CliError> {
+    let RandomArgs {
+        n,
+        seed,
+        json,
+        policy,
+        ..
+    } = *args;
     let t0 = std::time::Instant::now();
-    let mut vision_est = VisionEstimator::new(perception);
+    let mut vision_est: Option<VisionEstimator> = None;
     let (mut vision, mut ideal) = (Stats::default(), Stats::default());
     let mut failures = Vec::new();
+    let mut rows = Vec::new();
     let mut steps = 0usize;
+    let mut vision_s = 0.0;
     for i in 0..n {
         let mut scenario = random::scenario(seed, i);
         apply_policy(&mut scenario, policy);
         let world = World::new(scenario, &format!("random scenario {i}"))
             .map_err(|e| CliError::Runtime(e.into()))?;
-        let v = closed_loop::run(&world, &mut vision_est);
         let id = closed_loop::run(
             &world,
             &mut IdealEstimator {
                 rule: IdealRule::Thesis,
             },
         );
+        ideal.add(&id, id.path_length_m);
+        rows.push(outcome_row(i, &world, &id));
+        let ideal_word = if id.collided {
+            "collided"
+        } else if id.reached {
+            "reached"
+        } else {
+            "did not reach"
+        };
+        if args.ideal_only {
+            if !id.reached || id.collided {
+                failures.push(format!(
+                    "scenario {i}: ideal {ideal_word} (min clearance {:.2} m)",
+                    id.min_clearance_m
+                ));
+            }
+            continue;
+        }
+        let est = match &mut vision_est {
+            Some(e) => e,
+            None => {
+                let p = Perception::new(model, None, None)
+                    .map_err(|e| CliError::Input(e.into()))?;
+                vision_est.insert(vision_for(&world, p))
+            }
+        };
+        let tv = std::time::Instant::now();
+        let v = closed_loop::run(&world, est);
+        vision_s += tv.elapsed().as_secs_f64();
         steps += v.steps;
         vision.add(&v, id.path_length_m);
-        ideal.add(&id, id.path_length_m);
+        rows.push(outcome_row(i, &world, &v));
         if !v.reached || v.collided {
             failures.push(format!(
-                "scenario {i}: vision {} (min clearance {:.2} m); ideal {}",
+                "scenario {i}: vision {} (min clearance {:.2} m); ideal {ideal_word}",
                 if v.collided {
                     "collided"
                 } else {
                     "did not reach the target"
                 },
                 v.min_clearance_m,
-                if id.collided {
-                    "collided"
-                } else if id.reached {
-                    "reached"
-                } else {
-                    "did not reach"
-                }
             ));
         }
         if !json && (i + 1) % 10 == 0 {
@@ -428,18 +564,42 @@ fn run_random(
     vision.finish(n);
     ideal.finish(n);
     let secs = t0.elapsed().as_secs_f64();
+    if let Some(path) = args.outcomes {
+        let mut text = String::from(OUTCOMES_HEADER);
+        text.push('\n');
+        for r in &rows {
+            text.push_str(r);
+            text.push('\n');
+        }
+        std::fs::write(path, text)
+            .with_context(|| format!("{}: cannot write", path.display()))
+            .map_err(CliError::Runtime)?;
+        eprintln!(
+            "odbot simulate: per-scenario outcomes written to {}",
+            path.display()
+        );
+    }
+    let controllers: Vec<(&str, &Stats)> = if args.ideal_only {
+        vec![("ideal", &ideal)]
+    } else {
+        vec![("vision", &vision), ("ideal", &ideal)]
+    };
     if json {
+        let mut obj = serde_json::json!({
+            "scenarios": n, "seed": seed, "policy": policy.name(),
+            "wall_time_s": secs, "vision_steps": steps,
+            "vision_ms_per_step": 1e3 * vision_s / steps.max(1) as f64,
+        });
+        for (name, st) in &controllers {
+            obj[*name] = serde_json::to_value(st).map_err(anyhow::Error::from)?;
+        }
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
-                "scenarios": n, "seed": seed, "vision": vision, "ideal": ideal,
-                "wall_time_s": secs, "vision_steps": steps,
-            }))
-            .map_err(anyhow::Error::from)?
+            serde_json::to_string_pretty(&obj).map_err(anyhow::Error::from)?
         );
     } else {
-        println!("{n} random scenarios, seed {seed}:");
-        for (name, s) in [("vision", &vision), ("ideal", &ideal)] {
+        println!("{n} random scenarios, seed {seed}, policy {}:", policy.name());
+        for (name, s) in &controllers {
             println!(
                 "  {:<7} success {:>5.1} % ({} of {n}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}",
                 name,
@@ -457,7 +617,7 @@ fn run_random(
         println!(
             "  time {:.1} s ({:.1} ms per vision step incl. rendering, {} steps)",
             secs,
-            1e3 * secs / steps.max(1) as f64,
+            1e3 * vision_s / steps.max(1) as f64,
             steps
         );
     }

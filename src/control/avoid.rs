@@ -3,6 +3,13 @@
 //! drops, navigation resumes. The side is fixed (the thesis turns right "without any
 //! particular reason") or, as an option from the thesis' future work, chosen away from the
 //! more obstructed side using the left and right regions' presence.
+//!
+//! [`AvoidPolicy::FreerSide`] is this project's policy built on the side presences (the
+//! thesis' future work): it turns away from the more obstructed half of the view, commits to
+//! that side until the centre is clear (hysteresis), and afterwards keeps navigation from
+//! steering back into an obstacle that is still in the half of the view it was left in. The
+//! controller ([`super::controller`]) steps the [`Avoider`] once per tick and passes its
+//! navigation steering through [`Avoider::shape_nav`].
 
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +39,20 @@ pub enum AvoidPolicy {
     /// At the start of each episode, turn away from the side with the higher presence (left
     /// vs right region); ties and missing side readings fall back to `AvoidParams::side`.
     AwayFromObstructed,
+    /// Turn away from the more obstructed side (ties: towards the side navigation wants, else
+    /// `side`), keep turning until the centre presence is at or below `release_threshold`,
+    /// then navigate, but never steer towards a side whose presence is above
+    /// `side_guard_threshold`; above `side_escape_threshold` steer away from it. Needs side
+    /// readings; without them it behaves as `Fixed` with hysteresis.
+    FreerSide,
+}
+
+impl AvoidPolicy {
+    /// Whether the policy reads the left and right presences (the perception stage computes
+    /// them only then: they cost extra descriptor work).
+    pub fn needs_sides(self) -> bool {
+        matches!(self, Self::AwayFromObstructed | Self::FreerSide)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +72,40 @@ pub struct AvoidParams {
     /// Speed while avoiding.
     pub speed_mps: f64,
     pub policy: AvoidPolicy,
+    /// `FreerSide`: while navigating, no steering towards a side whose presence is above this.
+    #[serde(default = "default_side_guard")]
+    pub side_guard_threshold: f64,
+    /// `FreerSide`: while navigating, steer away (full lock) from a side whose presence is
+    /// above this: an obstacle at the edge of the view, too close to pass straight.
+    #[serde(default = "default_side_escape")]
+    pub side_escape_threshold: f64,
+    /// Side presences closer than this count as a tie when choosing the side.
+    #[serde(default = "default_side_tie")]
+    pub side_tie_margin: f64,
+}
+
+fn default_side_guard() -> f64 {
+    0.25
+}
+
+fn default_side_escape() -> f64 {
+    0.6
+}
+
+fn default_side_tie() -> f64 {
+    0.05
+}
+
+impl AvoidParams {
+    /// The parameters of [`AvoidPolicy::FreerSide`] as `odbot simulate --policy freer_side`
+    /// and the daemon's default use them: hysteresis down to 0.35, side guard 0.25, escape 0.6.
+    pub fn freer_side() -> Self {
+        Self {
+            release_threshold: 0.35,
+            policy: AvoidPolicy::FreerSide,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for AvoidParams {
@@ -63,6 +118,9 @@ impl Default for AvoidParams {
             steer_deg: 30.0,
             speed_mps: 1.0,
             policy: AvoidPolicy::Fixed,
+            side_guard_threshold: default_side_guard(),
+            side_escape_threshold: default_side_escape(),
+            side_tie_margin: default_side_tie(),
         }
     }
 }
@@ -108,6 +166,17 @@ impl Avoider {
     }
 
     pub fn step(&mut self, params: &AvoidParams, presence: PresenceReading) -> AvoidStep {
+        self.step_nav(params, presence, 0.0)
+    }
+
+    /// [`Avoider::step`] knowing where navigation wants to steer (`nav_steer_deg`, positive =
+    /// right): `FreerSide` breaks side ties towards it, so the detour is the shorter one.
+    pub fn step_nav(
+        &mut self,
+        params: &AvoidParams,
+        presence: PresenceReading,
+        nav_steer_deg: f64,
+    ) -> AvoidStep {
         // A non-finite presence never starts an episode (and ends one): the perception stage
         // guarantees finite values, this is belt and braces.
         let limit = if self.active.is_some() {
@@ -124,7 +193,8 @@ impl Avoider {
             }
             (active, true) => {
                 let started = active.is_none();
-                let side = active.unwrap_or_else(|| choose_side(params, presence));
+                let side =
+                    active.unwrap_or_else(|| choose_side(params, presence, nav_steer_deg));
                 self.active = Some(side);
                 AvoidStep::Avoid {
                     steer_deg: side.sign() * params.steer_deg.abs(),
@@ -137,7 +207,56 @@ impl Avoider {
     }
 }
 
-fn choose_side(params: &AvoidParams, p: PresenceReading) -> Side {
+/// Navigation's steering after avoidance had its say. `FreerSide` only: never towards a side
+/// whose presence is above the guard threshold (straight instead), and away from a side above
+/// the escape threshold. Other policies return `nav_steer_deg` unchanged.
+pub fn shape_nav(params: &AvoidParams, presence: PresenceReading, nav_steer_deg: f64) -> f64 {
+    if params.policy != AvoidPolicy::FreerSide {
+        return nav_steer_deg;
+    }
+    let (Some(l), Some(r)) = (presence.left, presence.right) else {
+        return nav_steer_deg;
+    };
+    let (l, r) = (finite_or_zero(l), finite_or_zero(r));
+    let lock = params.steer_deg.abs();
+    // Escape first: the more obstructed side wins when both are high.
+    if l.max(r) > params.side_escape_threshold {
+        return if l >= r { lock } else { -lock };
+    }
+    let mut steer = nav_steer_deg;
+    if r > params.side_guard_threshold && steer > 0.0 {
+        steer = 0.0;
+    }
+    if l > params.side_guard_threshold && steer < 0.0 {
+        steer = 0.0;
+    }
+    steer
+}
+
+fn finite_or_zero(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        0.0
+    }
+}
+
+fn choose_side(params: &AvoidParams, p: PresenceReading, nav_steer_deg: f64) -> Side {
+    if params.policy == AvoidPolicy::FreerSide {
+        if let (Some(l), Some(r)) = (p.left, p.right) {
+            let (l, r) = (finite_or_zero(l), finite_or_zero(r));
+            if (l - r).abs() > params.side_tie_margin {
+                return if l > r { Side::Right } else { Side::Left };
+            }
+        }
+        return if nav_steer_deg > 0.0 {
+            Side::Right
+        } else if nav_steer_deg < 0.0 {
+            Side::Left
+        } else {
+            params.side
+        };
+    }
     match (params.policy, p.left, p.right) {
         (AvoidPolicy::AwayFromObstructed, Some(l), Some(r)) if l.is_finite() && r.is_finite() => {
             if l > r {

@@ -4,7 +4,7 @@
 //! avoidance, waypoint navigation, manual-command expiry and every failsafe are branches here,
 //! so all of them are tested without threads, clocks or I/O.
 
-use super::avoid::{AvoidParams, AvoidStep, Avoider, PresenceReading};
+use super::avoid::{shape_nav, AvoidParams, AvoidStep, Avoider, PresenceReading};
 use super::geo::Enu;
 use super::mode::{transition, Mode, ModeRequest};
 use super::navigate::{NavParams, NavStep, Navigator};
@@ -450,7 +450,11 @@ impl Controller {
             }
             NavStep::Idle => return MotorCommand::STOP,
         };
-        let command = match self.avoider.step(&self.params.avoid, per.presence) {
+        let command = match self.avoider.step_nav(
+            &self.params.avoid,
+            per.presence,
+            nav_command.steer_deg,
+        ) {
             AvoidStep::Avoid {
                 steer_deg,
                 speed_mps,
@@ -481,13 +485,16 @@ impl Controller {
                     });
                     self.hold_remaining_m = self.params.avoid.hold_after_m;
                 }
+                let steer_deg = if self.hold_remaining_m > 0.0 {
+                    0.0
+                } else {
+                    nav_command.steer_deg
+                };
                 MotorCommand {
                     speed_mps: nav_command.speed_mps,
-                    steer_deg: if self.hold_remaining_m > 0.0 {
-                        0.0
-                    } else {
-                        nav_command.steer_deg
-                    },
+                    // The side-aware policy keeps navigation from steering into an obstacle
+                    // still in view at a side (a no-op for the thesis' policies).
+                    steer_deg: shape_nav(&self.params.avoid, per.presence, steer_deg),
                 }
             }
         };

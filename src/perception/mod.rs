@@ -7,6 +7,7 @@
 //!   mask); the perception stage calls it on every frame.
 //! - [`model`]: the JSON model file (format, checks, provenance) that `odbot train` writes and
 //!   the daemon, `presence` and replay load.
+//! - [`sides`]: presence of the left and right halves of the view, on demand.
 //! - [`train`]: training of the candidate networks and the thesis' selection rule, called by
 //!   `odbot train`.
 
@@ -15,4 +16,5 @@ pub mod features;
 pub mod mlp;
 pub mod model;
 pub mod pipeline;
+pub mod sides;
 pub mod train;

@@ -10,6 +10,8 @@
 use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET};
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::Model;
+use super::sides::{SideExtractor, SidePresence};
+use crate::vision::dcd::DominantColor;
 use crate::vision::RgbImage;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -48,6 +50,15 @@ pub struct Perception {
     estimator: PresenceEstimator,
     refresh: Option<RefreshPolicy>,
     clear_streak: u32,
+    /// Side presences, when enabled ([`Perception::enable_sides`]).
+    sides: Option<SideState>,
+}
+
+/// What the side presences need between frames: the extractor (with the reference's side
+/// descriptors) and the last processed frame's whole-image DCD.
+struct SideState {
+    extractor: SideExtractor,
+    last_whole: Option<DominantColor>,
 }
 
 impl Perception {
@@ -78,7 +89,46 @@ impl Perception {
             estimator: PresenceEstimator::new(net),
             refresh,
             clear_streak: 0,
+            sides: None,
         })
+    }
+
+    /// Makes [`Perception::process_sides`] available. The side reference is taken from the
+    /// next frame that becomes the reference (enable before the first frame); when a
+    /// reference already exists, from the first frame whose sides are processed.
+    pub fn enable_sides(&mut self) {
+        if self.sides.is_none() {
+            self.sides = Some(SideState {
+                extractor: SideExtractor::new(self.features.settings()),
+                last_whole: None,
+            });
+        }
+    }
+
+    pub fn sides_enabled(&self) -> bool {
+        self.sides.is_some()
+    }
+
+    /// Presence of the left and right halves of the frame last given to
+    /// [`Perception::process`] (pass the same frame): two more regions' descriptors, so
+    /// callers ask only when their avoidance policy reads them. `None` when sides are not
+    /// enabled or no frame was processed yet.
+    pub fn process_sides(
+        &mut self,
+        img: &RgbImage,
+    ) -> Option<Result<SidePresence, FeatureError>> {
+        let state = self.sides.as_mut()?;
+        let whole = state.last_whole.as_ref()?;
+        let result = state.extractor.describe(img).and_then(|d| {
+            let [lf, rf] = state.extractor.features_of(&d, whole)?;
+            Ok(SidePresence {
+                left: self.estimator.presence(&lf),
+                right: self.estimator.presence(&rf),
+                left_features: lf,
+                right_features: rf,
+            })
+        });
+        Some(result)
     }
 
     pub fn settings(&self) -> FeatureSettings {
@@ -89,6 +139,10 @@ impl Perception {
     pub fn reset_reference(&mut self) {
         self.features.clear_reference();
         self.clear_streak = 0;
+        if let Some(s) = &mut self.sides {
+            s.extractor.clear_reference();
+            s.last_whole = None;
+        }
     }
 
     /// Features and presence of one frame.
@@ -96,6 +150,9 @@ impl Perception {
         let first = self.features.reference().is_none();
         let described = self.features.describe(img)?;
         let features = self.features.features_of(&described)?;
+        if let Some(s) = &mut self.sides {
+            s.last_whole = Some(described.whole_dcd.clone());
+        }
         let presence = self.estimator.presence(&features);
         let mut new_reference = first;
         if let Some(policy) = self.refresh {
@@ -103,6 +160,7 @@ impl Perception {
                 self.clear_streak += 1;
                 if self.clear_streak >= policy.frames {
                     self.features.set_reference(described);
+                    self.take_side_reference(img)?;
                     self.clear_streak = 0;
                     new_reference = true;
                 }
@@ -110,10 +168,22 @@ impl Perception {
                 self.clear_streak = 0;
             }
         }
+        if first {
+            self.take_side_reference(img)?;
+        }
         Ok(FrameResult {
             features,
             presence,
             new_reference,
         })
+    }
+
+    /// With sides enabled, describes `img`'s side regions as the side reference.
+    fn take_side_reference(&mut self, img: &RgbImage) -> Result<(), FeatureError> {
+        if let Some(s) = &mut self.sides {
+            let d = s.extractor.describe(img)?;
+            s.extractor.set_reference(d);
+        }
+        Ok(())
     }
 }

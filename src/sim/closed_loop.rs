@@ -11,7 +11,7 @@ use super::ideal::{self, IdealRule};
 use super::render::{Camera, Pose, SensorEffects};
 use super::vehicle::{Vehicle, VehicleState};
 use super::world::World;
-use crate::control::avoid::PresenceReading;
+use crate::control::avoid::{PresenceReading, Side};
 use crate::control::{Controller, EventKind, Located, Mode, Perceived, TickInput};
 use crate::perception::pipeline::Perception;
 use crate::rng::Rng;
@@ -38,6 +38,9 @@ pub struct VisionEstimator {
     pub perception: Perception,
     /// Frames whose features could not be computed (counted, presence taken as 0).
     pub errors: usize,
+    /// Whether the left and right presences are computed too (only when the avoidance policy
+    /// reads them: they cost two more regions' descriptors per frame).
+    pub sides: bool,
 }
 
 impl VisionEstimator {
@@ -45,7 +48,17 @@ impl VisionEstimator {
         Self {
             perception,
             errors: 0,
+            sides: false,
         }
+    }
+
+    /// The estimator with the side presences on or off.
+    pub fn with_sides(mut self, sides: bool) -> Self {
+        if sides {
+            self.perception.enable_sides();
+        }
+        self.sides = sides;
+        self
     }
 }
 
@@ -89,17 +102,38 @@ impl Estimator for VisionEstimator {
         _pose: Pose,
         _world: &World,
     ) -> PresenceReading {
-        let centre = match frame.map(|f| self.perception.process(f)) {
-            Some(Ok(r)) => r.presence,
-            _ => {
+        let Some(frame) = frame else {
+            self.errors += 1;
+            return PresenceReading::default();
+        };
+        let centre = match self.perception.process(frame) {
+            Ok(r) => r.presence,
+            Err(_) => {
                 self.errors += 1;
-                0.0
+                return PresenceReading::default();
             }
         };
-        PresenceReading {
-            centre,
-            left: None,
-            right: None,
+        if !self.sides {
+            return PresenceReading {
+                centre,
+                left: None,
+                right: None,
+            };
+        }
+        match self.perception.process_sides(frame) {
+            Some(Ok(s)) => PresenceReading {
+                centre,
+                left: Some(s.left),
+                right: Some(s.right),
+            },
+            _ => {
+                self.errors += 1;
+                PresenceReading {
+                    centre,
+                    left: None,
+                    right: None,
+                }
+            }
         }
     }
 }
@@ -128,10 +162,11 @@ impl Estimator for IdealEstimator {
         world: &World,
     ) -> PresenceReading {
         let cam = &world.renderer.camera;
+        let (left, right) = ideal::side_presence(cam, pose, &world.discs);
         PresenceReading {
             centre: ideal::presence(cam, pose, &world.discs, self.rule),
-            left: None,
-            right: None,
+            left: Some(left),
+            right: Some(right),
         }
     }
 }
@@ -145,6 +180,9 @@ pub struct StepRecord {
     pub y_m: f64,
     pub heading_deg: f64,
     pub presence: f64,
+    /// Left and right presences (NaN when the estimator does not compute them).
+    pub presence_left: f64,
+    pub presence_right: f64,
     pub ideal_thesis: f64,
     pub ideal_visible: f64,
     pub avoiding: bool,
@@ -163,12 +201,33 @@ pub struct RunResult {
     pub path_length_m: f64,
     pub turning_points: Vec<[f64; 2]>,
     pub steps: usize,
+    /// Side of each avoidance episode, in order (extra field).
+    pub turn_sides: Vec<Side>,
+    /// Where and how the run collided (extra field; `null` without a collision).
+    pub collision: Option<Collision>,
     #[serde(skip)]
     pub trace: Vec<StepRecord>,
     #[serde(skip)]
     pub render_ms: f64,
     #[serde(skip)]
     pub estimate_ms: f64,
+}
+
+/// The circumstances of a collision, for diagnosing failures.
+#[derive(Clone, Debug, Serialize)]
+pub struct Collision {
+    /// Index of the obstacle hit, in scenario order.
+    pub obstacle: usize,
+    /// Its signed distance from the straight start-to-target line (positive = right of it).
+    pub obstacle_offset_m: f64,
+    /// Its bearing from the robot's heading at the collision (positive = right).
+    pub bearing_deg: f64,
+    /// Whether an avoidance episode was running on the last tick.
+    pub avoiding: bool,
+    /// Steps since the last avoidance episode ended (`null`: none had ended).
+    pub steps_since_avoidance: Option<usize>,
+    /// Centre presence of the last tick.
+    pub presence: f64,
 }
 
 /// Sensor effects of one frame: noise, auto-iris gain and shake, drawn from the run's RNG.
@@ -214,6 +273,7 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
     let mut gps_rng = Rng::new(s.world.seed ^ 0x6E55);
     let mut iris_phase = 0.0;
     let mut frame_buf = Vec::new();
+    let mut last_end: Option<usize> = None;
     let mut result = RunResult {
         controller: estimator.name().to_string(),
         reached: false,
@@ -222,6 +282,8 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
         path_length_m: 0.0,
         turning_points: Vec::new(),
         steps: 0,
+        turn_sides: Vec::new(),
+        collision: None,
         trace: Vec::new(),
         render_ms: 0.0,
         estimate_ms: 0.0,
@@ -283,7 +345,15 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
         });
         for e in &out.events {
             match e.kind {
-                EventKind::AvoidanceStart => result.turning_points.push([st.x_m, st.y_m]),
+                EventKind::AvoidanceStart => {
+                    result.turning_points.push([st.x_m, st.y_m]);
+                    result.turn_sides.push(if out.command.steer_deg < 0.0 {
+                        Side::Left
+                    } else {
+                        Side::Right
+                    });
+                }
+                EventKind::AvoidanceEnd => last_end = Some(step),
                 EventKind::MissionComplete => result.reached = true,
                 _ => {}
             }
@@ -296,6 +366,8 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
             y_m: st.y_m,
             heading_deg: st.heading_deg,
             presence: presence.centre,
+            presence_left: presence.left.unwrap_or(f64::NAN),
+            presence_right: presence.right.unwrap_or(f64::NAN),
             ideal_thesis: ideal::presence(
                 &world.renderer.camera,
                 pose,
@@ -324,10 +396,50 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
         result.min_clearance_m = result.min_clearance_m.min(clearance);
         if clearance < 0.0 {
             result.collided = true;
+            result.collision = collision_of(world, &vehicle.state, &out, presence, step, last_end);
             break;
         }
     }
     result
+}
+
+fn collision_of(
+    world: &World,
+    st: &VehicleState,
+    out: &crate::control::TickOutput,
+    presence: PresenceReading,
+    step: usize,
+    last_end: Option<usize>,
+) -> Option<Collision> {
+    let (i, d) = world
+        .discs
+        .iter()
+        .enumerate()
+        .min_by(|a, b| {
+            let da = (a.1.x_m - st.x_m).hypot(a.1.y_m - st.y_m) - a.1.diameter_m / 2.0;
+            let db = (b.1.x_m - st.x_m).hypot(b.1.y_m - st.y_m) - b.1.diameter_m / 2.0;
+            da.total_cmp(&db)
+        })?;
+    let s = &world.scenario;
+    let (sx, sy) = (s.robot.x_m, s.robot.y_m);
+    let offset = match world.route.last() {
+        Some(t) => {
+            let (ux, uy) = (t.x_m - sx, t.y_m - sy);
+            let len = ux.hypot(uy).max(1e-9);
+            // Right of the direction of travel: cross product sign for x east, y north.
+            ((d.x_m - sx) * uy - (d.y_m - sy) * ux) / len
+        }
+        None => 0.0,
+    };
+    let bearing = (d.x_m - st.x_m).atan2(d.y_m - st.y_m).to_degrees();
+    Some(Collision {
+        obstacle: i,
+        obstacle_offset_m: offset,
+        bearing_deg: crate::control::geo::angle_diff_deg(st.heading_deg, bearing),
+        avoiding: out.snapshot.avoiding,
+        steps_since_avoidance: last_end.map(|e| step - e),
+        presence: presence.centre,
+    })
 }
 
 /// Distance between the first turning points of two runs, if both have one.

@@ -66,26 +66,40 @@ pub fn presence(camera: &Camera, pose: Pose, obstacles: &[Disc], rule: IdealRule
             .filter(|&(_, _, centre, _)| (c0..c1).contains(&centre))
             .map(|(l, r, _, _)| ((r - l) / centre_w).min(1.0))
             .fold(0.0, f64::max),
-        IdealRule::VisibleWidth => {
-            let mut spans: Vec<(f64, f64)> = obstacles
-                .iter()
-                .filter_map(|d| projection(camera, pose, d))
-                .map(|(l, r, _, _)| (l.max(c0), r.min(c1)))
-                .filter(|(l, r)| r > l)
-                .collect();
-            spans.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let mut covered = 0.0;
-            let mut end = f64::NEG_INFINITY;
-            for (l, r) in spans {
-                let start = l.max(end);
-                if r > start {
-                    covered += r - start;
-                }
-                end = end.max(r);
-            }
-            (covered / centre_w).min(1.0)
-        }
+        IdealRule::VisibleWidth => visible_fraction(camera, pose, obstacles, c0, c1),
     }
+}
+
+/// Share of the image columns `c0..c1` that the union of the obstacles' projections covers.
+fn visible_fraction(camera: &Camera, pose: Pose, obstacles: &[Disc], c0: f64, c1: f64) -> f64 {
+    let mut spans: Vec<(f64, f64)> = obstacles
+        .iter()
+        .filter_map(|d| projection(camera, pose, d))
+        .map(|(l, r, _, _)| (l.max(c0), r.min(c1)))
+        .filter(|(l, r)| r > l)
+        .collect();
+    spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut covered = 0.0;
+    let mut end = f64::NEG_INFINITY;
+    for (l, r) in spans {
+        let start = l.max(end);
+        if r > start {
+            covered += r - start;
+        }
+        end = end.max(r);
+    }
+    (covered / (c1 - c0)).min(1.0)
+}
+
+/// Ideal presence of the left and right halves of the view (the side regions of
+/// [`crate::perception::sides`]): the visible obstacle width in each half over its width.
+pub fn side_presence(camera: &Camera, pose: Pose, obstacles: &[Disc]) -> (f64, f64) {
+    let w = camera.width_px as f64;
+    let half = (w / 2.0).floor();
+    (
+        visible_fraction(camera, pose, obstacles, 0.0, half),
+        visible_fraction(camera, pose, obstacles, half, w),
+    )
 }
 
 #[cfg(test)]

@@ -111,6 +111,7 @@ impl World {
                 steer_deg: c.avoid_steer_deg.min(scenario.vehicle.max_steer_deg),
                 speed_mps: c.cruise_speed_mps,
                 policy: c.avoid_policy,
+                ..AvoidParams::default()
             },
             limits: crate::control::controller::Limits {
                 max_speed_mps: scenario.vehicle.max_speed_mps,
