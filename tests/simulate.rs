@@ -73,7 +73,7 @@ fn csv_trace_has_a_row_per_step_of_every_run() {
         rows.iter().any(|r| r.starts_with("vision,"))
             && rows.iter().any(|r| r.starts_with("ideal,"))
     );
-    assert!(rows.iter().all(|r| r.split(',').count() == 13));
+    assert!(rows.iter().all(|r| r.split(',').count() == 15));
 }
 
 fn bad_scenario(text: &str, expected_key: &str) {

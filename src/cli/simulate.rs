@@ -251,6 +251,15 @@ fn print_summary(
     );
 }
 
+/// A side presence for the CSV: empty when the run did not compute it.
+fn side_cell(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:.5}")
+    } else {
+        String::new()
+    }
+}
+
 fn write_csv(path: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
     let mut f = std::io::BufWriter::new(
         std::fs::File::create(path)
@@ -258,13 +267,13 @@ fn write_csv(path: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
     );
     writeln!(
         f,
-        "controller,step,t_ms,x_m,y_m,heading_deg,presence,ideal_thesis,ideal_visible,avoiding,speed_mps,steer_deg,clearance_m"
+        "controller,step,t_ms,x_m,y_m,heading_deg,presence,ideal_thesis,ideal_visible,avoiding,speed_mps,steer_deg,clearance_m,presence_left,presence_right"
     )?;
     for r in runs {
         for s in &r.trace {
             writeln!(
                 f,
-                "{},{},{},{:.4},{:.4},{:.3},{:.5},{:.5},{:.5},{},{:.3},{:.3},{:.4}",
+                "{},{},{},{:.4},{:.4},{:.3},{:.5},{:.5},{:.5},{},{:.3},{:.3},{:.4},{},{}",
                 r.controller,
                 s.step,
                 s.t_ms,
@@ -277,7 +286,9 @@ fn write_csv(path: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
                 s.avoiding,
                 s.speed_mps,
                 s.steer_deg,
-                s.clearance_m
+                s.clearance_m,
+                side_cell(s.presence_left),
+                side_cell(s.presence_right)
             )?;
         }
     }

@@ -82,6 +82,15 @@ pub struct AvoidParams {
     /// Side presences closer than this count as a tie when choosing the side.
     #[serde(default = "default_side_tie")]
     pub side_tie_margin: f64,
+    /// `FreerSide`: after an obstacle was last seen on a side, navigation may not steer
+    /// towards that side for this distance: it has left the view but may still be beside
+    /// the robot (the camera sees +-22 deg).
+    #[serde(default = "default_side_memory")]
+    pub side_memory_m: f64,
+}
+
+fn default_side_memory() -> f64 {
+    1.5
 }
 
 fn default_side_guard() -> f64 {
@@ -121,6 +130,7 @@ impl Default for AvoidParams {
             side_guard_threshold: default_side_guard(),
             side_escape_threshold: default_side_escape(),
             side_tie_margin: default_side_tie(),
+            side_memory_m: default_side_memory(),
         }
     }
 }
@@ -149,10 +159,15 @@ pub enum AvoidStep {
     Ended,
 }
 
-/// Avoidance state: whether an episode is running and to which side.
+/// Avoidance state: whether an episode is running and to which side, and (`FreerSide`) for
+/// how much further navigation must not steer towards each side.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Avoider {
     active: Option<Side>,
+    /// Distance still to drive before navigation may steer left / right again: an obstacle
+    /// seen on that side has left the view but may still be beside the robot.
+    guard_left_m: f64,
+    guard_right_m: f64,
 }
 
 impl Avoider {
@@ -162,21 +177,27 @@ impl Avoider {
 
     /// Ends any running episode without an event (mode change, e-stop).
     pub fn reset(&mut self) {
-        self.active = None;
+        *self = Self::default();
     }
 
     pub fn step(&mut self, params: &AvoidParams, presence: PresenceReading) -> AvoidStep {
-        self.step_nav(params, presence, 0.0)
+        self.step_nav(params, presence, 0.0, 0.0)
     }
 
     /// [`Avoider::step`] knowing where navigation wants to steer (`nav_steer_deg`, positive =
-    /// right): `FreerSide` breaks side ties towards it, so the detour is the shorter one.
+    /// right) and how far the robot drove since the last tick: `FreerSide` breaks side ties
+    /// towards the navigation side, so the detour is the shorter one, and remembers for
+    /// `side_memory_m` on which side it last saw an obstacle.
     pub fn step_nav(
         &mut self,
         params: &AvoidParams,
         presence: PresenceReading,
         nav_steer_deg: f64,
+        driven_m: f64,
     ) -> AvoidStep {
+        if params.policy == AvoidPolicy::FreerSide {
+            self.observe_sides(params, presence, driven_m);
+        }
         // A non-finite presence never starts an episode (and ends one): the perception stage
         // guarantees finite values, this is belt and braces.
         let limit = if self.active.is_some() {
@@ -207,30 +228,51 @@ impl Avoider {
     }
 }
 
-/// Navigation's steering after avoidance had its say. `FreerSide` only: never towards a side
-/// whose presence is above the guard threshold (straight instead), and away from a side above
-/// the escape threshold. Other policies return `nav_steer_deg` unchanged.
-pub fn shape_nav(params: &AvoidParams, presence: PresenceReading, nav_steer_deg: f64) -> f64 {
-    if params.policy != AvoidPolicy::FreerSide {
-        return nav_steer_deg;
+impl Avoider {
+    fn observe_sides(&mut self, params: &AvoidParams, presence: PresenceReading, driven_m: f64) {
+        let driven_m = finite_or_zero(driven_m).max(0.0);
+        self.guard_left_m = (self.guard_left_m - driven_m).max(0.0);
+        self.guard_right_m = (self.guard_right_m - driven_m).max(0.0);
+        if let (Some(l), Some(r)) = (presence.left, presence.right) {
+            if finite_or_zero(l) > params.side_guard_threshold {
+                self.guard_left_m = params.side_memory_m.max(f64::MIN_POSITIVE);
+            }
+            if finite_or_zero(r) > params.side_guard_threshold {
+                self.guard_right_m = params.side_memory_m.max(f64::MIN_POSITIVE);
+            }
+        }
     }
-    let (Some(l), Some(r)) = (presence.left, presence.right) else {
-        return nav_steer_deg;
-    };
-    let (l, r) = (finite_or_zero(l), finite_or_zero(r));
-    let lock = params.steer_deg.abs();
-    // Escape first: the more obstructed side wins when both are high.
-    if l.max(r) > params.side_escape_threshold {
-        return if l >= r { lock } else { -lock };
+
+    /// Navigation's steering after avoidance had its say. `FreerSide` only: away (full
+    /// lock) from a side whose presence is above the escape threshold; otherwise never
+    /// towards a side where an obstacle was seen (presence above the guard threshold) within
+    /// the last `side_memory_m` (straight instead). Other policies return `nav_steer_deg`.
+    pub fn shape_nav(
+        &self,
+        params: &AvoidParams,
+        presence: PresenceReading,
+        nav_steer_deg: f64,
+    ) -> f64 {
+        if params.policy != AvoidPolicy::FreerSide {
+            return nav_steer_deg;
+        }
+        if let (Some(l), Some(r)) = (presence.left, presence.right) {
+            let (l, r) = (finite_or_zero(l), finite_or_zero(r));
+            // Escape first: the more obstructed side wins when both are high.
+            if l.max(r) > params.side_escape_threshold {
+                let lock = params.steer_deg.abs();
+                return if l >= r { lock } else { -lock };
+            }
+        }
+        let mut steer = nav_steer_deg;
+        if self.guard_right_m > 0.0 && steer > 0.0 {
+            steer = 0.0;
+        }
+        if self.guard_left_m > 0.0 && steer < 0.0 {
+            steer = 0.0;
+        }
+        steer
     }
-    let mut steer = nav_steer_deg;
-    if r > params.side_guard_threshold && steer > 0.0 {
-        steer = 0.0;
-    }
-    if l > params.side_guard_threshold && steer < 0.0 {
-        steer = 0.0;
-    }
-    steer
 }
 
 fn finite_or_zero(v: f64) -> f64 {

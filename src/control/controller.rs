@@ -4,7 +4,7 @@
 //! avoidance, waypoint navigation, manual-command expiry and every failsafe are branches here,
 //! so all of them are tested without threads, clocks or I/O.
 
-use super::avoid::{shape_nav, AvoidParams, AvoidStep, Avoider, PresenceReading};
+use super::avoid::{AvoidParams, AvoidStep, Avoider, PresenceReading};
 use super::geo::Enu;
 use super::mode::{transition, Mode, ModeRequest};
 use super::navigate::{NavParams, NavStep, Navigator};
@@ -419,8 +419,9 @@ impl Controller {
         let nav = self
             .navigator
             .step(&self.params.nav, loc.position, loc.heading_deg);
+        let mut driven_m = 0.0;
         if let Some((t0, v)) = self.last_auto {
-            let driven_m = v.abs() * t_ms.saturating_sub(t0) as f64 / 1000.0;
+            driven_m = v.abs() * t_ms.saturating_sub(t0) as f64 / 1000.0;
             self.hold_remaining_m = (self.hold_remaining_m - driven_m).max(0.0);
         }
         let arrived = match nav {
@@ -454,6 +455,7 @@ impl Controller {
             &self.params.avoid,
             per.presence,
             nav_command.steer_deg,
+            driven_m,
         ) {
             AvoidStep::Avoid {
                 steer_deg,
@@ -494,7 +496,9 @@ impl Controller {
                     speed_mps: nav_command.speed_mps,
                     // The side-aware policy keeps navigation from steering into an obstacle
                     // still in view at a side (a no-op for the thesis' policies).
-                    steer_deg: shape_nav(&self.params.avoid, per.presence, steer_deg),
+                    steer_deg: self
+                        .avoider
+                        .shape_nav(&self.params.avoid, per.presence, steer_deg),
                 }
             }
         };
