@@ -56,6 +56,10 @@ enum Command {
         /// With --random: run only the ideal reference (no rendering; seconds for 200).
         #[arg(long)]
         ideal_only: bool,
+        /// With --random: start at this scenario index (scenario i is the same whatever N,
+        /// so a batch can be split over processes).
+        #[arg(long, default_value_t = 0)]
+        first: usize,
     },
     /// MPEG-7 DCD, HTD, EHD and SCD of the six regions of one image.
     Descriptors {
@@ -175,6 +179,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             policy,
             outcomes,
             ideal_only,
+            first,
         } => odbot::cli::simulate::run(odbot::cli::simulate::SimulateArgs {
             scenario,
             random,
@@ -190,6 +195,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             },
             outcomes,
             ideal_only,
+            first,
         }),
         Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
         Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),

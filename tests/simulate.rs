@@ -122,3 +122,49 @@ fn a_valid_custom_scenario_runs() {
     assert_eq!(v["scenario"], "good");
     assert_eq!(v["runs"].as_array().unwrap().len(), 3);
 }
+
+#[test]
+fn random_outcomes_name_every_scenario_and_the_side_policy_beats_the_thesis_on_the_geometry() {
+    let rate = |policy: &str| {
+        let csv = tmp(&format!("outcomes-{policy}.csv"));
+        let out = odbot(&[
+            "simulate",
+            "--random",
+            "8",
+            "--seed",
+            "1",
+            "--ideal-only",
+            "--json",
+            "--policy",
+            policy,
+            "--outcomes",
+            csv.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["policy"], policy);
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let rows: Vec<&str> = text.lines().skip(1).collect();
+        assert_eq!(rows.len(), 8, "one row per scenario (ideal only)");
+        // A collision is reported with its circumstances, never hidden.
+        let collisions = rows
+            .iter()
+            .filter(|r| r.split(',').nth(4) == Some("true"))
+            .count();
+        assert_eq!(
+            collisions as u64,
+            v["ideal"]["collisions"].as_u64().unwrap()
+        );
+        v["ideal"]["success_rate"].as_f64().unwrap()
+    };
+    let thesis = rate("scenario");
+    let side = rate("freer_side");
+    assert!(
+        side >= 0.99 && side > thesis,
+        "freer_side {side} vs thesis {thesis}"
+    );
+}

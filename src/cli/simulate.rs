@@ -34,6 +34,9 @@ pub struct SimulateArgs {
     pub outcomes: Option<PathBuf>,
     /// `--random`: run only the ideal reference (fast: no rendering).
     pub ideal_only: bool,
+    /// `--random`: start at this scenario index (scenario i is the same whatever N, so a
+    /// batch can be split over processes).
+    pub first: usize,
 }
 
 /// Avoidance policy for the run: the thesis' as the scenario says, with hysteresis and a
@@ -127,6 +130,7 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
                 policy: args.policy,
                 outcomes: args.outcomes.as_deref(),
                 ideal_only: args.ideal_only,
+                first: args.first,
             },
             &model,
         );
@@ -433,6 +437,7 @@ struct RandomArgs<'a> {
     policy: Policy,
     outcomes: Option<&'a Path>,
     ideal_only: bool,
+    first: usize,
 }
 
 /// Signed distance of each obstacle from the straight start-to-target line (positive = right
@@ -500,16 +505,38 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
         seed,
         json,
         policy,
+        first,
         ..
     } = *args;
+    // Rows are written as scenarios finish, so a long batch can be watched and an
+    // interrupted one keeps what it did.
+    let mut outcomes = match args.outcomes {
+        Some(path) => {
+            let mut f = std::fs::File::create(path)
+                .with_context(|| format!("{}: cannot create", path.display()))
+                .map_err(CliError::Runtime)?;
+            writeln!(f, "{OUTCOMES_HEADER}")
+                .map_err(|e| CliError::Runtime(anyhow::Error::from(e)))?;
+            Some((path, f))
+        }
+        None => None,
+    };
+    let mut write_row = |row: String| -> Result<(), CliError> {
+        if let Some((path, f)) = &mut outcomes {
+            writeln!(f, "{row}")
+                .with_context(|| format!("{}: cannot write", path.display()))
+                .map_err(CliError::Runtime)?;
+        }
+        Ok(())
+    };
     let t0 = std::time::Instant::now();
     let mut vision_est: Option<VisionEstimator> = None;
     let (mut vision, mut ideal) = (Stats::default(), Stats::default());
     let mut failures = Vec::new();
-    let mut rows = Vec::new();
     let mut steps = 0usize;
     let mut vision_s = 0.0;
-    for i in 0..n {
+    let count = n.saturating_sub(first);
+    for i in first..n {
         let mut scenario = random::scenario(seed, i);
         apply_policy(&mut scenario, policy);
         let world = World::new(scenario, &format!("random scenario {i}"))
@@ -521,7 +548,7 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
             },
         );
         ideal.add(&id, id.path_length_m);
-        rows.push(outcome_row(i, &world, &id));
+        write_row(outcome_row(i, &world, &id))?;
         let ideal_word = if id.collided {
             "collided"
         } else if id.reached {
@@ -541,8 +568,8 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
         let est = match &mut vision_est {
             Some(e) => e,
             None => {
-                let p = Perception::new(model, None, None)
-                    .map_err(|e| CliError::Input(e.into()))?;
+                let p =
+                    Perception::new(model, None, None).map_err(|e| CliError::Input(e.into()))?;
                 vision_est.insert(vision_for(&world, p))
             }
         };
@@ -551,7 +578,7 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
         vision_s += tv.elapsed().as_secs_f64();
         steps += v.steps;
         vision.add(&v, id.path_length_m);
-        rows.push(outcome_row(i, &world, &v));
+        write_row(outcome_row(i, &world, &v))?;
         if !v.reached || v.collided {
             failures.push(format!(
                 "scenario {i}: vision {} (min clearance {:.2} m); ideal {ideal_word}",
@@ -566,25 +593,16 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
         if !json && (i + 1) % 10 == 0 {
             eprintln!(
                 "  {}/{} scenarios, {:.0} s",
-                i + 1,
-                n,
+                i + 1 - first,
+                count,
                 t0.elapsed().as_secs_f64()
             );
         }
     }
-    vision.finish(n);
-    ideal.finish(n);
+    vision.finish(count);
+    ideal.finish(count);
     let secs = t0.elapsed().as_secs_f64();
     if let Some(path) = args.outcomes {
-        let mut text = String::from(OUTCOMES_HEADER);
-        text.push('\n');
-        for r in &rows {
-            text.push_str(r);
-            text.push('\n');
-        }
-        std::fs::write(path, text)
-            .with_context(|| format!("{}: cannot write", path.display()))
-            .map_err(CliError::Runtime)?;
         eprintln!(
             "odbot simulate: per-scenario outcomes written to {}",
             path.display()
@@ -597,7 +615,7 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
     };
     if json {
         let mut obj = serde_json::json!({
-            "scenarios": n, "seed": seed, "policy": policy.name(),
+            "scenarios": count, "first": first, "seed": seed, "policy": policy.name(),
             "wall_time_s": secs, "vision_steps": steps,
             "vision_ms_per_step": 1e3 * vision_s / steps.max(1) as f64,
         });
@@ -609,10 +627,13 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
             serde_json::to_string_pretty(&obj).map_err(anyhow::Error::from)?
         );
     } else {
-        println!("{n} random scenarios, seed {seed}, policy {}:", policy.name());
+        println!(
+            "{count} random scenarios ({first}..{n}), seed {seed}, policy {}:",
+            policy.name()
+        );
         for (name, s) in &controllers {
             println!(
-                "  {:<7} success {:>5.1} % ({} of {n}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}",
+                "  {:<7} success {:>5.1} % ({} of {count}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}",
                 name,
                 100.0 * s.success_rate,
                 s.successes,

@@ -214,8 +214,7 @@ impl Avoider {
             }
             (active, true) => {
                 let started = active.is_none();
-                let side =
-                    active.unwrap_or_else(|| choose_side(params, presence, nav_steer_deg));
+                let side = active.unwrap_or_else(|| choose_side(params, presence, nav_steer_deg));
                 self.active = Some(side);
                 AvoidStep::Avoid {
                     steer_deg: side.sign() * params.steer_deg.abs(),
@@ -439,5 +438,90 @@ mod tests {
             a.step(&AvoidParams::default(), reading(f64::NAN)),
             AvoidStep::Clear
         );
+    }
+
+    fn sides(c: f64, l: f64, r: f64) -> PresenceReading {
+        PresenceReading {
+            centre: c,
+            left: Some(l),
+            right: Some(r),
+        }
+    }
+
+    #[test]
+    fn freer_side_turns_away_from_the_obstructed_half_and_commits_until_the_centre_clears() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // Obstacle right of centre: the right half sees more of it, turn left.
+        assert!(matches!(
+            a.step_nav(&p, sides(0.7, 0.2, 0.6), 10.0, 0.1),
+            AvoidStep::Avoid { side: Side::Left, steer_deg, started: true, .. } if steer_deg == -30.0
+        ));
+        // Turning left moves it into the right half: the side stays, and the episode runs
+        // on below the start threshold (hysteresis down to 0.35).
+        assert!(matches!(
+            a.step_nav(&p, sides(0.4, 0.0, 0.9), 10.0, 0.1),
+            AvoidStep::Avoid {
+                side: Side::Left,
+                started: false,
+                ..
+            }
+        ));
+        assert_eq!(
+            a.step_nav(&p, sides(0.3, 0.0, 0.3), 10.0, 0.1),
+            AvoidStep::Ended
+        );
+    }
+
+    #[test]
+    fn freer_side_breaks_ties_towards_the_navigation_side() {
+        let p = AvoidParams::freer_side();
+        for (nav, side) in [(-5.0, Side::Left), (5.0, Side::Right), (0.0, p.side)] {
+            let mut a = Avoider::default();
+            assert!(
+                matches!(
+                    a.step_nav(&p, sides(0.8, 0.30, 0.32), nav, 0.1),
+                    AvoidStep::Avoid { side: s, .. } if s == side
+                ),
+                "nav {nav}"
+            );
+        }
+    }
+
+    #[test]
+    fn freer_side_never_steers_back_towards_an_obstacle_it_saw_until_it_drove_past() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // Obstacle in the right half, centre clear: navigation wants right, goes straight.
+        assert_eq!(
+            a.step_nav(&p, sides(0.1, 0.0, 0.4), 20.0, 0.1),
+            AvoidStep::Clear
+        );
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.4), 20.0), 0.0);
+        assert_eq!(
+            a.shape_nav(&p, sides(0.1, 0.0, 0.4), -20.0),
+            -20.0,
+            "away is fine"
+        );
+        // It leaves the view; the guard holds for side_memory_m (1.5 m) of driving.
+        for _ in 0..14 {
+            a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+            assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 0.0);
+        }
+        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 20.0);
+        // Very close at the edge of the view: steer away at full lock.
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.7, 0.0), -20.0), 30.0);
+        // The thesis' policy is left alone.
+        let fixed = AvoidParams::default();
+        assert_eq!(a.shape_nav(&fixed, sides(0.1, 0.9, 0.9), -20.0), -20.0);
+    }
+
+    #[test]
+    fn policies_parse_by_snake_case_name() {
+        let p: AvoidPolicy = serde_json::from_str("\"freer_side\"").unwrap();
+        assert_eq!(p, AvoidPolicy::FreerSide);
+        assert!(p.needs_sides() && !AvoidPolicy::Fixed.needs_sides());
     }
 }

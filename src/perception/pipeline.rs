@@ -113,10 +113,7 @@ impl Perception {
     /// [`Perception::process`] (pass the same frame): two more regions' descriptors, so
     /// callers ask only when their avoidance policy reads them. `None` when sides are not
     /// enabled or no frame was processed yet.
-    pub fn process_sides(
-        &mut self,
-        img: &RgbImage,
-    ) -> Option<Result<SidePresence, FeatureError>> {
+    pub fn process_sides(&mut self, img: &RgbImage) -> Option<Result<SidePresence, FeatureError>> {
         let state = self.sides.as_mut()?;
         let whole = state.last_whole.as_ref()?;
         let result = state.extractor.describe(img).and_then(|d| {
@@ -185,5 +182,69 @@ impl Perception {
             s.extractor.set_reference(d);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::render::{
+        obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
+    };
+    use crate::sim::texture::{default_barrel, GroundColors};
+
+    fn frame(renderer: &Renderer, barrel_x_m: Option<f64>) -> RgbImage {
+        let obstacles: Vec<ObstacleLook> = barrel_x_m
+            .into_iter()
+            .map(|x| ObstacleLook {
+                x_m: x,
+                y_m: 2.5,
+                diameter_m: 0.6,
+                height_m: 0.6,
+                image: obstacle_texture(&default_barrel(5, [40.0, 80.0, 170.0])),
+            })
+            .collect();
+        let mut buf = Vec::new();
+        let effects = SensorEffects {
+            gain: 1.0,
+            noise_sigma: 2.0,
+        };
+        let mut rng = crate::rng::Rng::new(3);
+        renderer.render_into(Pose::default(), &obstacles, effects, &mut rng, &mut buf);
+        RgbImage::new(320, 240, buf).expect("rendered frame")
+    }
+
+    #[test]
+    fn side_presence_is_higher_on_the_side_the_obstacle_stands() {
+        let model = crate::cli::presence::load_model(None).expect("built-in model");
+        let renderer = Renderer::new(
+            Camera::default(),
+            Backdrop::default_with_seed(11, GroundColors::default()),
+        );
+        let mut p = Perception::new(&model, None, None).expect("model");
+        assert!(
+            p.process_sides(&frame(&renderer, None)).is_none(),
+            "off by default"
+        );
+        p.enable_sides();
+        p.process(&frame(&renderer, None)).expect("reference");
+        // 0.55 m to a side at 2.5 m: the barrel (96 px wide) lies in that half of the view,
+        // outside the centre region's middle.
+        for (x, left_side) in [(-0.55, true), (0.55, false)] {
+            let img = frame(&renderer, Some(x));
+            p.process(&img).expect("features");
+            let s = p.process_sides(&img).expect("enabled").expect("features");
+            let (near, far) = if left_side {
+                (s.left, s.right)
+            } else {
+                (s.right, s.left)
+            };
+            assert!(
+                near > far + 0.2,
+                "barrel at x {x}: left {} right {}",
+                s.left,
+                s.right
+            );
+        }
     }
 }

@@ -411,15 +411,11 @@ fn collision_of(
     step: usize,
     last_end: Option<usize>,
 ) -> Option<Collision> {
-    let (i, d) = world
-        .discs
-        .iter()
-        .enumerate()
-        .min_by(|a, b| {
-            let da = (a.1.x_m - st.x_m).hypot(a.1.y_m - st.y_m) - a.1.diameter_m / 2.0;
-            let db = (b.1.x_m - st.x_m).hypot(b.1.y_m - st.y_m) - b.1.diameter_m / 2.0;
-            da.total_cmp(&db)
-        })?;
+    let (i, d) = world.discs.iter().enumerate().min_by(|a, b| {
+        let da = (a.1.x_m - st.x_m).hypot(a.1.y_m - st.y_m) - a.1.diameter_m / 2.0;
+        let db = (b.1.x_m - st.x_m).hypot(b.1.y_m - st.y_m) - b.1.diameter_m / 2.0;
+        da.total_cmp(&db)
+    })?;
     let s = &world.scenario;
     let (sx, sy) = (s.robot.x_m, s.robot.y_m);
     let offset = match world.route.last() {

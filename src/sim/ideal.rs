@@ -196,4 +196,29 @@ mod tests {
         let p = presence(&cam, pose, &[disc(3.0, 0.0)], IdealRule::Thesis);
         assert!((p - 0.5).abs() < 1e-3, "heading east");
     }
+
+    #[test]
+    fn side_presence_splits_the_view_at_its_middle() {
+        let cam = Camera::default();
+        // Straight ahead at 3 m: 80 px centred, 40 px in each 160 px half.
+        let (l, r) = side_presence(&cam, Pose::default(), &[disc(0.0, 3.0)]);
+        assert!(
+            (l - 0.25).abs() < 1e-3 && (r - 0.25).abs() < 1e-3,
+            "{l} {r}"
+        );
+        // Left, at the image edge (centre column 0): half of it in view, all in the left half.
+        let x = -3.0 * 160.0 / 400.0;
+        let (l, r) = side_presence(&cam, Pose::default(), &[disc(x, 3.0)]);
+        assert!((l - 0.25).abs() < 1e-3 && r == 0.0, "{l} {r}");
+        assert_eq!(
+            presence(
+                &cam,
+                Pose::default(),
+                &[disc(x, 3.0)],
+                IdealRule::VisibleWidth
+            ),
+            0.0,
+            "the centre region does not see it"
+        );
+    }
 }
