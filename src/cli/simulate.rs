@@ -131,6 +131,7 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
                 outcomes: args.outcomes.as_deref(),
                 ideal_only: args.ideal_only,
                 first: args.first,
+                csv: args.csv.as_deref(),
             },
             &model,
         );
@@ -438,6 +439,8 @@ struct RandomArgs<'a> {
     outcomes: Option<&'a Path>,
     ideal_only: bool,
     first: usize,
+    /// Per-step traces of every run (controller named `<name>#<scenario>`).
+    csv: Option<&'a Path>,
 }
 
 /// Signed distance of each obstacle from the straight start-to-target line (positive = right
@@ -536,6 +539,7 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
     let mut steps = 0usize;
     let mut vision_s = 0.0;
     let count = n.saturating_sub(first);
+    let mut traces: Vec<RunResult> = Vec::new();
     for i in first..n {
         let mut scenario = random::scenario(seed, i);
         apply_policy(&mut scenario, policy);
@@ -579,6 +583,13 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
         steps += v.steps;
         vision.add(&v, id.path_length_m);
         write_row(outcome_row(i, &world, &v))?;
+        if args.csv.is_some() {
+            for r in [&id, &v] {
+                let mut r = r.clone();
+                r.controller = format!("{}#{i}", r.controller);
+                traces.push(r);
+            }
+        }
         if !v.reached || v.collided {
             failures.push(format!(
                 "scenario {i}: vision {} (min clearance {:.2} m); ideal {ideal_word}",
@@ -602,6 +613,9 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
     vision.finish(count);
     ideal.finish(count);
     let secs = t0.elapsed().as_secs_f64();
+    if let Some(path) = args.csv {
+        write_csv(path, &traces).map_err(CliError::Runtime)?;
+    }
     if let Some(path) = args.outcomes {
         eprintln!(
             "odbot simulate: per-scenario outcomes written to {}",

@@ -79,6 +79,10 @@ pub struct AvoidParams {
     /// above this: an obstacle at the edge of the view, too close to pass straight.
     #[serde(default = "default_side_escape")]
     pub side_escape_threshold: f64,
+    /// `FreerSide`: the escape needs the side's presence this much above the other side's (an
+    /// obstacle straddling both halves is the centre's business).
+    #[serde(default = "default_side_escape_margin")]
+    pub side_escape_margin: f64,
     /// Side presences closer than this count as a tie when choosing the side.
     #[serde(default = "default_side_tie")]
     pub side_tie_margin: f64,
@@ -93,12 +97,17 @@ fn default_side_memory() -> f64 {
     1.5
 }
 
+// Above the vision presence's baseline of the obstacle-free half (0.1-0.3 on rendered scenes).
 fn default_side_guard() -> f64 {
-    0.25
+    0.35
 }
 
 fn default_side_escape() -> f64 {
-    0.6
+    0.5
+}
+
+fn default_side_escape_margin() -> f64 {
+    0.15
 }
 
 fn default_side_tie() -> f64 {
@@ -107,7 +116,7 @@ fn default_side_tie() -> f64 {
 
 impl AvoidParams {
     /// The parameters of [`AvoidPolicy::FreerSide`] as `odbot simulate --policy freer_side`
-    /// and the daemon's default use them: hysteresis down to 0.35, side guard 0.25, escape 0.6.
+    /// and the daemon's default use them: hysteresis down to 0.35, side guard 0.35, escape 0.5.
     pub fn freer_side() -> Self {
         Self {
             release_threshold: 0.35,
@@ -129,6 +138,7 @@ impl Default for AvoidParams {
             policy: AvoidPolicy::Fixed,
             side_guard_threshold: default_side_guard(),
             side_escape_threshold: default_side_escape(),
+            side_escape_margin: default_side_escape_margin(),
             side_tie_margin: default_side_tie(),
             side_memory_m: default_side_memory(),
         }
@@ -258,7 +268,8 @@ impl Avoider {
         if let (Some(l), Some(r)) = (presence.left, presence.right) {
             let (l, r) = (finite_or_zero(l), finite_or_zero(r));
             // Escape first: the more obstructed side wins when both are high.
-            if l.max(r) > params.side_escape_threshold {
+            if l.max(r) > params.side_escape_threshold && (l - r).abs() > params.side_escape_margin
+            {
                 let lock = params.steer_deg.abs();
                 return if l >= r { lock } else { -lock };
             }
