@@ -208,7 +208,7 @@ mod tests {
         );
         // Left, at the image edge (centre column 0): half of it in view (its half-width
         // projects at its distance), all in the left half.
-        let x = -3.0 * 160.0 / 400.0;
+        let x: f64 = -3.0 * 160.0 / 400.0;
         let half_px = 400.0 * 0.3 / x.hypot(3.0);
         let (l, r) = side_presence(&cam, Pose::default(), &[disc(x, 3.0)]);
         assert!((l - half_px / 160.0).abs() < 1e-3 && r == 0.0, "{l} {r}");
