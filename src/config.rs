@@ -226,6 +226,16 @@ pub struct AvoidanceConfig {
     pub steer_deg: f64,
     pub speed_mps: f64,
     pub policy: AvoidPolicy,
+    /// `freer_side`: navigation never steers towards a side whose presence is above this.
+    pub side_guard_threshold: f64,
+    /// `freer_side`: steer away at full lock from a side above this (an obstacle at the edge).
+    pub side_escape_threshold: f64,
+    /// `freer_side`: ... when it is at least this much above the other side.
+    pub side_escape_margin: f64,
+    /// `freer_side`: side presences closer than this are a tie.
+    pub side_tie_margin: f64,
+    /// `freer_side`: a side stays guarded this far after an obstacle was last seen on it.
+    pub side_memory_m: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -378,6 +388,11 @@ impl Default for Config {
                 steer_deg: avoid.steer_deg,
                 speed_mps: avoid.speed_mps,
                 policy: avoid.policy,
+                side_guard_threshold: avoid.side_guard_threshold,
+                side_escape_threshold: avoid.side_escape_threshold,
+                side_escape_margin: avoid.side_escape_margin,
+                side_tie_margin: avoid.side_tie_margin,
+                side_memory_m: avoid.side_memory_m,
             },
             limits: Limits::default(),
             failsafe: FailsafeParams::default(),
@@ -864,6 +879,11 @@ impl Config {
                 steer_deg: a.steer_deg.min(self.limits.max_steer_deg),
                 speed_mps: a.speed_mps,
                 policy: a.policy,
+                side_guard_threshold: a.side_guard_threshold,
+                side_escape_threshold: a.side_escape_threshold,
+                side_escape_margin: a.side_escape_margin,
+                side_tie_margin: a.side_tie_margin,
+                side_memory_m: a.side_memory_m,
             },
             limits: self.limits,
             failsafe: self.failsafe,

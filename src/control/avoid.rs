@@ -3,6 +3,13 @@
 //! drops, navigation resumes. The side is fixed (the thesis turns right "without any
 //! particular reason") or, as an option from the thesis' future work, chosen away from the
 //! more obstructed side using the left and right regions' presence.
+//!
+//! [`AvoidPolicy::FreerSide`] is this project's policy built on the side presences (the
+//! thesis' future work): it turns away from the more obstructed half of the view, commits to
+//! that side until the centre is clear (hysteresis), and afterwards keeps navigation from
+//! steering back into an obstacle that is still in the half of the view it was left in. The
+//! controller ([`super::controller`]) steps the [`Avoider`] once per tick and passes its
+//! navigation steering through [`Avoider::shape_nav`].
 
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +39,20 @@ pub enum AvoidPolicy {
     /// At the start of each episode, turn away from the side with the higher presence (left
     /// vs right region); ties and missing side readings fall back to `AvoidParams::side`.
     AwayFromObstructed,
+    /// Turn away from the more obstructed side (ties: towards the side navigation wants, else
+    /// `side`), keep turning until the centre presence is at or below `release_threshold`,
+    /// then navigate, but never steer towards a side whose presence is above
+    /// `side_guard_threshold`; above `side_escape_threshold` steer away from it. Needs side
+    /// readings; without them it behaves as `Fixed` with hysteresis.
+    FreerSide,
+}
+
+impl AvoidPolicy {
+    /// Whether the policy reads the left and right presences (the perception stage computes
+    /// them only then: they cost extra descriptor work).
+    pub fn needs_sides(self) -> bool {
+        matches!(self, Self::AwayFromObstructed | Self::FreerSide)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +72,58 @@ pub struct AvoidParams {
     /// Speed while avoiding.
     pub speed_mps: f64,
     pub policy: AvoidPolicy,
+    /// `FreerSide`: while navigating, no steering towards a side whose presence is above this.
+    #[serde(default = "default_side_guard")]
+    pub side_guard_threshold: f64,
+    /// `FreerSide`: while navigating, steer away (full lock) from a side whose presence is
+    /// above this: an obstacle at the edge of the view, too close to pass straight.
+    #[serde(default = "default_side_escape")]
+    pub side_escape_threshold: f64,
+    /// `FreerSide`: the escape needs the side's presence this much above the other side's (an
+    /// obstacle straddling both halves is the centre's business).
+    #[serde(default = "default_side_escape_margin")]
+    pub side_escape_margin: f64,
+    /// Side presences closer than this count as a tie when choosing the side.
+    #[serde(default = "default_side_tie")]
+    pub side_tie_margin: f64,
+    /// `FreerSide`: after an obstacle was last seen on a side, navigation may not steer
+    /// towards that side for this distance: it has left the view but may still be beside
+    /// the robot (the camera sees +-22 deg).
+    #[serde(default = "default_side_memory")]
+    pub side_memory_m: f64,
+}
+
+fn default_side_memory() -> f64 {
+    1.5
+}
+
+// Above the vision presence's baseline of the obstacle-free half (0.1-0.3 on rendered scenes).
+fn default_side_guard() -> f64 {
+    0.35
+}
+
+fn default_side_escape() -> f64 {
+    0.5
+}
+
+fn default_side_escape_margin() -> f64 {
+    0.15
+}
+
+fn default_side_tie() -> f64 {
+    0.05
+}
+
+impl AvoidParams {
+    /// The parameters of [`AvoidPolicy::FreerSide`] as `odbot simulate --policy freer_side`
+    /// and the daemon's default use them: hysteresis down to 0.35, side guard 0.35, escape 0.5.
+    pub fn freer_side() -> Self {
+        Self {
+            release_threshold: 0.35,
+            policy: AvoidPolicy::FreerSide,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for AvoidParams {
@@ -63,6 +136,11 @@ impl Default for AvoidParams {
             steer_deg: 30.0,
             speed_mps: 1.0,
             policy: AvoidPolicy::Fixed,
+            side_guard_threshold: default_side_guard(),
+            side_escape_threshold: default_side_escape(),
+            side_escape_margin: default_side_escape_margin(),
+            side_tie_margin: default_side_tie(),
+            side_memory_m: default_side_memory(),
         }
     }
 }
@@ -91,10 +169,15 @@ pub enum AvoidStep {
     Ended,
 }
 
-/// Avoidance state: whether an episode is running and to which side.
+/// Avoidance state: whether an episode is running and to which side, and (`FreerSide`) for
+/// how much further navigation must not steer towards each side.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Avoider {
     active: Option<Side>,
+    /// Distance still to drive before navigation may steer left / right again: an obstacle
+    /// seen on that side has left the view but may still be beside the robot.
+    guard_left_m: f64,
+    guard_right_m: f64,
 }
 
 impl Avoider {
@@ -104,10 +187,27 @@ impl Avoider {
 
     /// Ends any running episode without an event (mode change, e-stop).
     pub fn reset(&mut self) {
-        self.active = None;
+        *self = Self::default();
     }
 
     pub fn step(&mut self, params: &AvoidParams, presence: PresenceReading) -> AvoidStep {
+        self.step_nav(params, presence, 0.0, 0.0)
+    }
+
+    /// [`Avoider::step`] knowing where navigation wants to steer (`nav_steer_deg`, positive =
+    /// right) and how far the robot drove since the last tick: `FreerSide` breaks side ties
+    /// towards the navigation side, so the detour is the shorter one, and remembers for
+    /// `side_memory_m` on which side it last saw an obstacle.
+    pub fn step_nav(
+        &mut self,
+        params: &AvoidParams,
+        presence: PresenceReading,
+        nav_steer_deg: f64,
+        driven_m: f64,
+    ) -> AvoidStep {
+        if params.policy == AvoidPolicy::FreerSide {
+            self.observe_sides(params, presence, driven_m);
+        }
         // A non-finite presence never starts an episode (and ends one): the perception stage
         // guarantees finite values, this is belt and braces.
         let limit = if self.active.is_some() {
@@ -124,7 +224,7 @@ impl Avoider {
             }
             (active, true) => {
                 let started = active.is_none();
-                let side = active.unwrap_or_else(|| choose_side(params, presence));
+                let side = active.unwrap_or_else(|| choose_side(params, presence, nav_steer_deg));
                 self.active = Some(side);
                 AvoidStep::Avoid {
                     steer_deg: side.sign() * params.steer_deg.abs(),
@@ -137,7 +237,78 @@ impl Avoider {
     }
 }
 
-fn choose_side(params: &AvoidParams, p: PresenceReading) -> Side {
+impl Avoider {
+    fn observe_sides(&mut self, params: &AvoidParams, presence: PresenceReading, driven_m: f64) {
+        let driven_m = finite_or_zero(driven_m).max(0.0);
+        self.guard_left_m = (self.guard_left_m - driven_m).max(0.0);
+        self.guard_right_m = (self.guard_right_m - driven_m).max(0.0);
+        if let (Some(l), Some(r)) = (presence.left, presence.right) {
+            if finite_or_zero(l) > params.side_guard_threshold {
+                self.guard_left_m = params.side_memory_m.max(f64::MIN_POSITIVE);
+            }
+            if finite_or_zero(r) > params.side_guard_threshold {
+                self.guard_right_m = params.side_memory_m.max(f64::MIN_POSITIVE);
+            }
+        }
+    }
+
+    /// Navigation's steering after avoidance had its say. `FreerSide` only: away (full
+    /// lock) from a side whose presence is above the escape threshold; otherwise never
+    /// towards a side where an obstacle was seen (presence above the guard threshold) within
+    /// the last `side_memory_m` (straight instead). Other policies return `nav_steer_deg`.
+    pub fn shape_nav(
+        &self,
+        params: &AvoidParams,
+        presence: PresenceReading,
+        nav_steer_deg: f64,
+    ) -> f64 {
+        if params.policy != AvoidPolicy::FreerSide {
+            return nav_steer_deg;
+        }
+        if let (Some(l), Some(r)) = (presence.left, presence.right) {
+            let (l, r) = (finite_or_zero(l), finite_or_zero(r));
+            // Escape first: the more obstructed side wins when both are high.
+            if l.max(r) > params.side_escape_threshold && (l - r).abs() > params.side_escape_margin
+            {
+                let lock = params.steer_deg.abs();
+                return if l >= r { lock } else { -lock };
+            }
+        }
+        let mut steer = nav_steer_deg;
+        if self.guard_right_m > 0.0 && steer > 0.0 {
+            steer = 0.0;
+        }
+        if self.guard_left_m > 0.0 && steer < 0.0 {
+            steer = 0.0;
+        }
+        steer
+    }
+}
+
+fn finite_or_zero(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        0.0
+    }
+}
+
+fn choose_side(params: &AvoidParams, p: PresenceReading, nav_steer_deg: f64) -> Side {
+    if params.policy == AvoidPolicy::FreerSide {
+        if let (Some(l), Some(r)) = (p.left, p.right) {
+            let (l, r) = (finite_or_zero(l), finite_or_zero(r));
+            if (l - r).abs() > params.side_tie_margin {
+                return if l > r { Side::Right } else { Side::Left };
+            }
+        }
+        return if nav_steer_deg > 0.0 {
+            Side::Right
+        } else if nav_steer_deg < 0.0 {
+            Side::Left
+        } else {
+            params.side
+        };
+    }
     match (params.policy, p.left, p.right) {
         (AvoidPolicy::AwayFromObstructed, Some(l), Some(r)) if l.is_finite() && r.is_finite() => {
             if l > r {
@@ -278,5 +449,90 @@ mod tests {
             a.step(&AvoidParams::default(), reading(f64::NAN)),
             AvoidStep::Clear
         );
+    }
+
+    fn sides(c: f64, l: f64, r: f64) -> PresenceReading {
+        PresenceReading {
+            centre: c,
+            left: Some(l),
+            right: Some(r),
+        }
+    }
+
+    #[test]
+    fn freer_side_turns_away_from_the_obstructed_half_and_commits_until_the_centre_clears() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // Obstacle right of centre: the right half sees more of it, turn left.
+        assert!(matches!(
+            a.step_nav(&p, sides(0.7, 0.2, 0.6), 10.0, 0.1),
+            AvoidStep::Avoid { side: Side::Left, steer_deg, started: true, .. } if steer_deg == -30.0
+        ));
+        // Turning left moves it into the right half: the side stays, and the episode runs
+        // on below the start threshold (hysteresis down to 0.35).
+        assert!(matches!(
+            a.step_nav(&p, sides(0.4, 0.0, 0.9), 10.0, 0.1),
+            AvoidStep::Avoid {
+                side: Side::Left,
+                started: false,
+                ..
+            }
+        ));
+        assert_eq!(
+            a.step_nav(&p, sides(0.3, 0.0, 0.3), 10.0, 0.1),
+            AvoidStep::Ended
+        );
+    }
+
+    #[test]
+    fn freer_side_breaks_ties_towards_the_navigation_side() {
+        let p = AvoidParams::freer_side();
+        for (nav, side) in [(-5.0, Side::Left), (5.0, Side::Right), (0.0, p.side)] {
+            let mut a = Avoider::default();
+            assert!(
+                matches!(
+                    a.step_nav(&p, sides(0.8, 0.30, 0.32), nav, 0.1),
+                    AvoidStep::Avoid { side: s, .. } if s == side
+                ),
+                "nav {nav}"
+            );
+        }
+    }
+
+    #[test]
+    fn freer_side_never_steers_back_towards_an_obstacle_it_saw_until_it_drove_past() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // Obstacle in the right half, centre clear: navigation wants right, goes straight.
+        assert_eq!(
+            a.step_nav(&p, sides(0.1, 0.0, 0.4), 20.0, 0.1),
+            AvoidStep::Clear
+        );
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.4), 20.0), 0.0);
+        assert_eq!(
+            a.shape_nav(&p, sides(0.1, 0.0, 0.4), -20.0),
+            -20.0,
+            "away is fine"
+        );
+        // It leaves the view; the guard holds for side_memory_m (1.5 m) of driving.
+        for _ in 0..14 {
+            a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+            assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 0.0);
+        }
+        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 20.0);
+        // Very close at the edge of the view: steer away at full lock.
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.7, 0.0), -20.0), 30.0);
+        // The thesis' policy is left alone.
+        let fixed = AvoidParams::default();
+        assert_eq!(a.shape_nav(&fixed, sides(0.1, 0.9, 0.9), -20.0), -20.0);
+    }
+
+    #[test]
+    fn policies_parse_by_snake_case_name() {
+        let p: AvoidPolicy = serde_json::from_str("\"freer_side\"").unwrap();
+        assert_eq!(p, AvoidPolicy::FreerSide);
+        assert!(p.needs_sides() && !AvoidPolicy::Fixed.needs_sides());
     }
 }

@@ -419,8 +419,9 @@ impl Controller {
         let nav = self
             .navigator
             .step(&self.params.nav, loc.position, loc.heading_deg);
+        let mut driven_m = 0.0;
         if let Some((t0, v)) = self.last_auto {
-            let driven_m = v.abs() * t_ms.saturating_sub(t0) as f64 / 1000.0;
+            driven_m = v.abs() * t_ms.saturating_sub(t0) as f64 / 1000.0;
             self.hold_remaining_m = (self.hold_remaining_m - driven_m).max(0.0);
         }
         let arrived = match nav {
@@ -450,7 +451,12 @@ impl Controller {
             }
             NavStep::Idle => return MotorCommand::STOP,
         };
-        let command = match self.avoider.step(&self.params.avoid, per.presence) {
+        let command = match self.avoider.step_nav(
+            &self.params.avoid,
+            per.presence,
+            nav_command.steer_deg,
+            driven_m,
+        ) {
             AvoidStep::Avoid {
                 steer_deg,
                 speed_mps,
@@ -481,13 +487,18 @@ impl Controller {
                     });
                     self.hold_remaining_m = self.params.avoid.hold_after_m;
                 }
+                let steer_deg = if self.hold_remaining_m > 0.0 {
+                    0.0
+                } else {
+                    nav_command.steer_deg
+                };
                 MotorCommand {
                     speed_mps: nav_command.speed_mps,
-                    steer_deg: if self.hold_remaining_m > 0.0 {
-                        0.0
-                    } else {
-                        nav_command.steer_deg
-                    },
+                    // The side-aware policy keeps navigation from steering into an obstacle
+                    // still in view at a side (a no-op for the thesis' policies).
+                    steer_deg: self
+                        .avoider
+                        .shape_nav(&self.params.avoid, per.presence, steer_deg),
                 }
             }
         };

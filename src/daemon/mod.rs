@@ -394,8 +394,11 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             cancel.clone(),
             handle.clone(),
         );
+        let sides = cfg.avoidance.policy.needs_sides();
         threads.push(spawn_worker("perception", exits_tx.clone(), move || {
-            perceive::run(perception, frame_rx, result_tx, stats, handle, cancel)
+            perceive::run(
+                perception, sides, frame_rx, result_tx, stats, handle, cancel,
+            )
         })?);
     }
 

@@ -19,12 +19,17 @@ use tokio_util::sync::CancellationToken;
 /// Runs until cancelled or the camera is gone.
 pub fn run(
     mut perception: Perception,
+    sides: bool,
     mut frames: watch::Receiver<LatestFrame>,
     results: mpsc::Sender<(Perceived, Instant)>,
     stats: Arc<Stats>,
     handle: Handle,
     cancel: CancellationToken,
 ) {
+    if sides {
+        // The avoidance policy reads the left and right halves: two more regions a frame.
+        perception.enable_sides();
+    }
     loop {
         let changed = handle.block_on(async {
             tokio::select! {
@@ -41,12 +46,20 @@ pub fn run(
         match perception.process(&frame.image) {
             Ok(r) => {
                 Stats::bump(&stats.frames_processed);
+                let (left, right) = match perception.process_sides(&frame.image) {
+                    Some(Ok(s)) => (Some(s.left), Some(s.right)),
+                    Some(Err(e)) => {
+                        tracing::warn!(frame = frame.seq, error = %e, "side presence failed");
+                        (None, None)
+                    }
+                    None => (None, None),
+                };
                 let latency_ms = frame.captured_at.elapsed().as_secs_f64() * 1e3;
                 let p = Perceived {
                     presence: PresenceReading {
                         centre: r.presence,
-                        left: None,
-                        right: None,
+                        left,
+                        right,
                     },
                     frame: frame.seq,
                     captured_ms: frame.captured_ms,

@@ -66,26 +66,40 @@ pub fn presence(camera: &Camera, pose: Pose, obstacles: &[Disc], rule: IdealRule
             .filter(|&(_, _, centre, _)| (c0..c1).contains(&centre))
             .map(|(l, r, _, _)| ((r - l) / centre_w).min(1.0))
             .fold(0.0, f64::max),
-        IdealRule::VisibleWidth => {
-            let mut spans: Vec<(f64, f64)> = obstacles
-                .iter()
-                .filter_map(|d| projection(camera, pose, d))
-                .map(|(l, r, _, _)| (l.max(c0), r.min(c1)))
-                .filter(|(l, r)| r > l)
-                .collect();
-            spans.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let mut covered = 0.0;
-            let mut end = f64::NEG_INFINITY;
-            for (l, r) in spans {
-                let start = l.max(end);
-                if r > start {
-                    covered += r - start;
-                }
-                end = end.max(r);
-            }
-            (covered / centre_w).min(1.0)
-        }
+        IdealRule::VisibleWidth => visible_fraction(camera, pose, obstacles, c0, c1),
     }
+}
+
+/// Share of the image columns `c0..c1` that the union of the obstacles' projections covers.
+fn visible_fraction(camera: &Camera, pose: Pose, obstacles: &[Disc], c0: f64, c1: f64) -> f64 {
+    let mut spans: Vec<(f64, f64)> = obstacles
+        .iter()
+        .filter_map(|d| projection(camera, pose, d))
+        .map(|(l, r, _, _)| (l.max(c0), r.min(c1)))
+        .filter(|(l, r)| r > l)
+        .collect();
+    spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut covered = 0.0;
+    let mut end = f64::NEG_INFINITY;
+    for (l, r) in spans {
+        let start = l.max(end);
+        if r > start {
+            covered += r - start;
+        }
+        end = end.max(r);
+    }
+    (covered / (c1 - c0)).min(1.0)
+}
+
+/// Ideal presence of the left and right halves of the view (the side regions of
+/// [`crate::perception::sides`]): the visible obstacle width in each half over its width.
+pub fn side_presence(camera: &Camera, pose: Pose, obstacles: &[Disc]) -> (f64, f64) {
+    let w = camera.width_px as f64;
+    let half = (w / 2.0).floor();
+    (
+        visible_fraction(camera, pose, obstacles, 0.0, half),
+        visible_fraction(camera, pose, obstacles, half, w),
+    )
 }
 
 #[cfg(test)]
@@ -181,5 +195,32 @@ mod tests {
         };
         let p = presence(&cam, pose, &[disc(3.0, 0.0)], IdealRule::Thesis);
         assert!((p - 0.5).abs() < 1e-3, "heading east");
+    }
+
+    #[test]
+    fn side_presence_splits_the_view_at_its_middle() {
+        let cam = Camera::default();
+        // Straight ahead at 3 m: 80 px centred, 40 px in each 160 px half.
+        let (l, r) = side_presence(&cam, Pose::default(), &[disc(0.0, 3.0)]);
+        assert!(
+            (l - 0.25).abs() < 1e-3 && (r - 0.25).abs() < 1e-3,
+            "{l} {r}"
+        );
+        // Left, at the image edge (centre column 0): half of it in view (its half-width
+        // projects at its distance), all in the left half.
+        let x: f64 = -3.0 * 160.0 / 400.0;
+        let half_px = 400.0 * 0.3 / x.hypot(3.0);
+        let (l, r) = side_presence(&cam, Pose::default(), &[disc(x, 3.0)]);
+        assert!((l - half_px / 160.0).abs() < 1e-3 && r == 0.0, "{l} {r}");
+        assert_eq!(
+            presence(
+                &cam,
+                Pose::default(),
+                &[disc(x, 3.0)],
+                IdealRule::VisibleWidth
+            ),
+            0.0,
+            "the centre region does not see it"
+        );
     }
 }
