@@ -243,7 +243,7 @@ mod tests {
         assert_eq!(nmea_time_ms("GNRMC,235959,A"), Some(86_399_000));
         assert_eq!(
             nmea_time_ms("GPGLL,4916.45,N,12311.12,W,225444,A"),
-            Some(81_284_000)
+            Some(82_484_000)
         );
         assert_eq!(nmea_time_ms("GPGSA,A,3"), None);
         assert_eq!(nmea_time_ms("GPGGA,xx"), None);
