@@ -32,6 +32,38 @@ enum Command {
     },
     /// Prints the built-in default configuration (config/sim.toml) with its comments.
     PrintDefaultConfig,
+    /// Records a hardware-in-the-loop fixture from the live daemon (see README).
+    Record {
+        /// Fixture directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Configuration file (default: the built-in config/sim.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Stop after this many seconds (otherwise at mission end or SIGINT).
+        #[arg(long)]
+        duration_s: Option<f64>,
+        /// Operator script (commands.jsonl lines, t_ms from the start) played during the run.
+        #[arg(long)]
+        commands: Option<PathBuf>,
+        /// One line on what the fixture shows (fixture.toml `description`).
+        #[arg(long, default_value = "")]
+        description: String,
+        /// Override a key: section.key=value (repeatable), applied after the file.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Replays a fixture on a virtual clock and compares with its golden trace (0 equal, 1 different, 2 bad fixture).
+    Replay {
+        /// Fixture directory.
+        dir: PathBuf,
+        /// Write the replayed trace here (`-` = stdout).
+        #[arg(long)]
+        trace: Option<PathBuf>,
+        /// Override a key over the fixture's configuration (repeatable).
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        set: Vec<String>,
+    },
     /// The closed loop in the simulated world: vision pipeline vs the ideal reference.
     Simulate {
         /// Scenario TOML (default: the thesis' Table 6, config/scenarios/table6.toml).
@@ -162,6 +194,24 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
     match command {
         Command::Run { config, set } => odbot::cli::run::run(config.as_deref(), &set),
         Command::PrintDefaultConfig => odbot::cli::run::print_default_config(),
+        Command::Record {
+            out,
+            config,
+            duration_s,
+            commands,
+            description,
+            set,
+        } => odbot::cli::record::run(odbot::cli::record::RecordArgs {
+            out,
+            config,
+            duration_s,
+            sets: set,
+            commands,
+            description,
+        }),
+        Command::Replay { dir, trace, set } => {
+            odbot::cli::replay::run(&dir, trace.as_deref(), &set)
+        }
         Command::Descriptors {
             image,
             json,
@@ -243,7 +293,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // `run` sets up logging from its configuration; every other command logs at info.
-    if !matches!(cli.command, Command::Run { .. }) {
+    if !matches!(cli.command, Command::Run { .. } | Command::Record { .. }) {
         odbot::cli::run::init_logging("info", odbot::config::LogFormat::Text);
     }
     let result = dispatch(cli.command);

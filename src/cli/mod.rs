@@ -4,6 +4,8 @@
 pub mod descriptors;
 pub mod gps;
 pub mod presence;
+pub mod record;
+pub mod replay;
 pub mod run;
 pub mod simulate;
 pub mod synth;

@@ -28,6 +28,7 @@ pub mod latency;
 pub mod motor;
 pub mod perceive;
 pub mod position;
+pub mod replay;
 pub mod sim;
 pub mod stats;
 pub mod systemd;
@@ -235,15 +236,7 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
             CameraBackend::V4l2 => open_v4l2(cfg)?,
         },
     };
-    let model = if cfg.perception.model.as_os_str().is_empty() {
-        Model::from_json(crate::cli::presence::DEFAULT_MODEL_JSON, None)
-            .map_err(|e| setup(format!("built-in model: {e}")))?
-    } else {
-        Model::load(&cfg.perception.model, None)
-            .map_err(|e| setup(format!("perception.model: {e}")))?
-    };
-    let perception =
-        Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))?;
+    let perception = load_perception(cfg)?;
     Ok(Resolved {
         camera,
         sim,
@@ -251,6 +244,36 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
         waypoints,
         perception,
     })
+}
+
+/// The perception stage `perception.model` names (shared with `replay`, so both run the same
+/// model with the same settings).
+pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
+    let setup = DaemonError::Setup;
+    let model = if cfg.perception.model.as_os_str().is_empty() {
+        Model::from_json(crate::cli::presence::DEFAULT_MODEL_JSON, None)
+            .map_err(|e| setup(format!("built-in model: {e}")))?
+    } else {
+        Model::load(&cfg.perception.model, None)
+            .map_err(|e| setup(format!("perception.model: {e}")))?
+    };
+    Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
+}
+
+/// The control core's settings from the config (shared with `replay`).
+pub fn core_settings(cfg: &Config, frame: LocalFrame, waypoints: Vec<Enu>) -> CoreSettings {
+    CoreSettings {
+        control: cfg.control_params(),
+        start_mode: cfg.control.start_mode,
+        frame,
+        waypoints,
+        fix: FixPolicy {
+            max_hdop: cfg.gps.max_hdop,
+            min_fix_quality: cfg.gps.min_fix_quality,
+            course_min_speed_mps: cfg.gps.course_min_speed_mps,
+        },
+        link_loss: cfg.mqtt.on_link_loss,
+    }
 }
 
 fn open_v4l2(cfg: &Config) -> Result<Box<dyn FrameSource>, DaemonError> {
@@ -453,18 +476,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
 
-    let mut core = Core::new(CoreSettings {
-        control: cfg.control_params(),
-        start_mode: cfg.control.start_mode,
-        frame: resolved.frame,
-        waypoints: resolved.waypoints,
-        fix: FixPolicy {
-            max_hdop: cfg.gps.max_hdop,
-            min_fix_quality: cfg.gps.min_fix_quality,
-            course_min_speed_mps: cfg.gps.course_min_speed_mps,
-        },
-        link_loss: cfg.mqtt.on_link_loss,
-    });
+    let mut core = Core::new(core_settings(&cfg, resolved.frame, resolved.waypoints));
 
     if let Err(e) = notifier.ready() {
         tracing::warn!(error = %e, "systemd notify (READY) failed");

@@ -1,0 +1,877 @@
+//! Deterministic replay of a hardware-in-the-loop fixture (`odbot replay`, and the last step
+//! of `odbot record`, which writes the golden trace by replaying what it recorded).
+//!
+//! A fixture (interfaces.md, "Fixtures") is a directory: the video (`frames/`, `video.mjpeg`
+//! or `video.y4m`) with `frames.csv` (`frame,t_ms`: the camera's sequence number and arrival
+//! time of each video entry, in order), `gps.log` (`<t_ms>\t<line>` per NMEA line the control
+//! loop took), the optional `commands.jsonl` (`{"t_ms","topic","payload"}` per operator input),
+//! `fixture.toml` (below) and `expected/trace.jsonl`. This module reads and checks all of it
+//! (a bad fixture is a [`ReplayError::BadFixture`] naming the file and line, never a panic),
+//! feeds it through the same [`Core`] and the same [`Perception`] stage `odbot run` uses, and
+//! compares traces. The CLI (`cli::replay`, `cli::record`) owns arguments and output.
+//!
+//! `fixture.toml` keys: `[fixture]` `format` (1), `start_ms` (epoch ms of the recording's
+//! first control tick: the virtual clock's origin and the phase of the periodic ticks),
+//! `end_ms` (epoch ms of its last tick: replay ticks up to it), `video` (the video's name in
+//! the directory), optional `description`, `recorded_with`, `sets` (the `--set`s given to
+//! `record`, for information) and `fault` (what `hil-fixtures/inject.py` did to it); `[config]`
+//! is the complete configuration of the recording with the mission resolved (origin and
+//! waypoints, so replay needs no simulator). Replay's own `--set`s apply over `[config]`.
+//!
+//! Equivalence with the live loop (`daemon::run`). The live control loop ticks the core (1) at
+//! `control.rate_hz` from its start and (2) at once after each perception result and each
+//! operator input; NMEA lines update the fix without a tick. Replay does the same on a virtual
+//! clock: periodic ticks at `start_ms + round(k * 1000 / rate_hz)`, a tick at the frame's
+//! arrival time after its result (perception runs synchronously with latency 0, so the result
+//! is "at" the frame's time and the perception deadline never trips; a live robot adds its
+//! real latency), a tick at a command's time after it. Inputs at the same millisecond are
+//! taken in the live loop's `biased` select order: commands, then perception results, then
+//! NMEA lines, each in file order, and a periodic tick due at that millisecond comes after
+//! them. Unlike the live perception thread, which skips frames when it falls behind the
+//! camera, replay processes every recorded frame; a corrupt frame is counted and skipped as
+//! the camera thread does (no result, no tick). The live loop ends at mission completion when
+//! `mission.exit_on_complete` is set: so does replay, otherwise at `end_ms`.
+//!
+//! Comparison: discrete fields (`t_ms`, `frame`, `mode`, `avoiding`, `waypoint_index`,
+//! `stop_reason`, and whether a float is present) exactly; floats within one unit of the
+//! rounding the trace applies (presence 1e-4, speed 1e-3 m/s, steer 0.01 deg, lat/lon 1e-8
+//! deg, heading 0.01 deg), so that a last-digit flip from another CPU's floating point does
+//! not fail a fixture while any real change of decision does.
+
+use super::core::{Core, TickReport};
+use super::trace::TraceRecord;
+use super::{core_settings, load_perception, DaemonError, RemoteInput};
+use crate::config::Config;
+use crate::control::avoid::PresenceReading;
+use crate::control::{Enu, LatLon, LocalFrame, Perceived};
+use crate::io::remote::command::{decode, DecodeContext};
+use crate::video::{FrameProblem, VideoError};
+use std::path::{Path, PathBuf};
+
+/// The fixture format version this module writes and reads.
+pub const FIXTURE_FORMAT: i64 = 1;
+
+/// Video names a fixture may use, in the order they are looked for.
+pub const VIDEO_NAMES: [&str; 4] = ["frames", "video.mjpeg", "video.y4m", "video.mjpg"];
+
+/// Why a fixture cannot be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// A missing file, a malformed line, a truncated video (exit status 2).
+    #[error("{}{}: {why}", .file.display(), .line.map(|l| format!(":{l}")).unwrap_or_default())]
+    BadFixture {
+        file: PathBuf,
+        line: Option<usize>,
+        why: String,
+    },
+    /// The fixture's configuration or model cannot be used (exit status 2).
+    #[error("{0}")]
+    Setup(String),
+}
+
+impl ReplayError {
+    fn at(file: &Path, line: Option<usize>, why: impl Into<String>) -> Self {
+        ReplayError::BadFixture {
+            file: file.to_path_buf(),
+            line,
+            why: why.into(),
+        }
+    }
+}
+
+/// One `frames.csv` row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameRow {
+    pub frame: u64,
+    pub t_ms: u64,
+    /// Line in `frames.csv` (for messages).
+    pub line: usize,
+}
+
+/// One `gps.log` line.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GpsRow {
+    pub t_ms: u64,
+    pub line: String,
+}
+
+/// One `commands.jsonl` line: an MQTT command (`cmd/...`), or the link going up or down
+/// (topic `link`, payload `up`/`down`: an odbot extension, what the recorder sees of the
+/// broker connection).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CommandRow {
+    pub t_ms: u64,
+    pub topic: String,
+    /// The payload as the broker delivered it (a JSON string's text, else the JSON text).
+    pub payload: String,
+    pub line: usize,
+}
+
+/// The `[fixture]` table of `fixture.toml`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FixtureMeta {
+    pub format: i64,
+    pub start_ms: u64,
+    pub end_ms: u64,
+    pub video: String,
+    #[serde(default)]
+    pub description: String,
+    #[serde(default)]
+    pub recorded_with: String,
+    #[serde(default)]
+    pub sets: Vec<String>,
+    #[serde(default)]
+    pub fault: String,
+}
+
+/// A fixture read and checked, ready to replay.
+#[derive(Clone, Debug)]
+pub struct Fixture {
+    pub dir: PathBuf,
+    pub meta: FixtureMeta,
+    /// `[config]` with the replay's `--set`s applied.
+    pub config: Config,
+    pub frames: Vec<FrameRow>,
+    pub gps: Vec<GpsRow>,
+    pub commands: Vec<CommandRow>,
+}
+
+impl Fixture {
+    pub fn video_path(&self) -> PathBuf {
+        self.dir.join(&self.meta.video)
+    }
+
+    pub fn golden_path(&self) -> PathBuf {
+        golden_path(&self.dir)
+    }
+
+    /// Virtual duration of the recording.
+    pub fn duration_ms(&self) -> u64 {
+        self.meta.end_ms.saturating_sub(self.meta.start_ms)
+    }
+}
+
+/// `DIR/expected/trace.jsonl`.
+pub fn golden_path(dir: &Path) -> PathBuf {
+    dir.join("expected").join("trace.jsonl")
+}
+
+fn read_text(path: &Path) -> Result<String, ReplayError> {
+    let bytes = std::fs::read(path).map_err(|e| ReplayError::at(path, None, e.to_string()))?;
+    // NMEA logs may carry binary noise: replace, never refuse, as a serial port would.
+    Ok(String::from_utf8_lossy(&bytes).into_owned())
+}
+
+/// Lines with their 1-based numbers, without line ends; blank lines skipped.
+fn lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.split('\n')
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.strip_suffix('\r').unwrap_or(l)))
+        .filter(|(_, l)| !l.trim().is_empty())
+}
+
+/// Reads `fixture.toml`; returns the meta and the `[config]` table as TOML text.
+fn read_meta(dir: &Path) -> Result<(FixtureMeta, String), ReplayError> {
+    let path = dir.join("fixture.toml");
+    let text = read_text(&path)?;
+    let line_of = |e: &toml::de::Error| {
+        e.span()
+            .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1)
+    };
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| ReplayError::at(&path, line_of(&e), e.message().to_string()))?;
+    let meta = table
+        .remove("fixture")
+        .ok_or_else(|| ReplayError::at(&path, None, "no [fixture] table"))?;
+    let meta: FixtureMeta = meta
+        .try_into()
+        .map_err(|e: toml::de::Error| ReplayError::at(&path, None, format!("[fixture]: {e}")))?;
+    if meta.format != FIXTURE_FORMAT {
+        return Err(ReplayError::at(
+            &path,
+            None,
+            format!(
+                "[fixture] format {} (this odbot reads {FIXTURE_FORMAT})",
+                meta.format
+            ),
+        ));
+    }
+    if meta.end_ms < meta.start_ms {
+        return Err(ReplayError::at(
+            &path,
+            None,
+            "[fixture] end_ms is before start_ms",
+        ));
+    }
+    let config = match table.remove("config") {
+        Some(t @ toml::Value::Table(_)) => serde_json::to_value(&t)
+            .map_err(|e| e.to_string())
+            .and_then(|v| toml_text(&v, None))
+            .map_err(|e| ReplayError::at(&path, None, format!("[config]: {e}")))?,
+        Some(_) => return Err(ReplayError::at(&path, None, "[config] is not a table")),
+        None => return Err(ReplayError::at(&path, None, "no [config] table")),
+    };
+    if let Some(k) = table.keys().next() {
+        return Err(ReplayError::at(&path, None, format!("unknown table [{k}]")));
+    }
+    Ok((meta, config))
+}
+
+/// TOML text of a JSON object of sections (`{"camera": {"fps": 5.0}, ...}`), each section's
+/// table under `[prefix.section]` (or `[section]`). The crate's `toml` is built without its
+/// writer, and a configuration is only tables of scalars and arrays, so this is all it takes.
+pub fn toml_text(sections: &serde_json::Value, prefix: Option<&str>) -> Result<String, String> {
+    let obj = sections
+        .as_object()
+        .ok_or_else(|| "not a table of sections".to_string())?;
+    let mut out = String::new();
+    for (name, table) in obj {
+        let keys = table
+            .as_object()
+            .ok_or_else(|| format!("{name} is not a table"))?;
+        match prefix {
+            Some(p) => out.push_str(&format!("[{p}.{name}]\n")),
+            None => out.push_str(&format!("[{name}]\n")),
+        }
+        for (k, v) in keys {
+            out.push_str(&format!("{k} = {}\n", toml_value(v)?));
+        }
+        out.push('\n');
+    }
+    Ok(out)
+}
+
+pub fn toml_value(v: &serde_json::Value) -> Result<String, String> {
+    use serde_json::Value as J;
+    Ok(match v {
+        J::Null => return Err("null has no TOML form".into()),
+        J::Bool(b) => b.to_string(),
+        // Floats keep a decimal point (`5.0`), so they stay floats for the config's f64 keys.
+        J::Number(n) => match (n.as_i64(), n.as_u64(), n.as_f64()) {
+            (Some(i), _, _) => i.to_string(),
+            (None, Some(u), _) => u.to_string(),
+            (None, None, Some(f)) if f.is_finite() => format!("{f:?}"),
+            _ => return Err(format!("number {n} has no TOML form")),
+        },
+        // JSON string escapes are TOML basic-string escapes.
+        J::String(s) => serde_json::to_string(s).map_err(|e| e.to_string())?,
+        J::Array(a) => {
+            let items: Result<Vec<String>, String> = a.iter().map(toml_value).collect();
+            format!("[{}]", items?.join(", "))
+        }
+        J::Object(o) => {
+            let items: Result<Vec<String>, String> = o
+                .iter()
+                .map(|(k, v)| toml_value(v).map(|v| format!("{k} = {v}")))
+                .collect();
+            format!("{{{}}}", items?.join(", "))
+        }
+    })
+}
+
+/// The text of `fixture.toml`: `[fixture]` from `meta`, `[config.*]` from `config`.
+pub fn fixture_toml(meta: &FixtureMeta, config: &Config) -> Result<String, String> {
+    let mut out = String::from(
+        "# odbot hardware-in-the-loop fixture, written by `odbot record`.\n\
+         # Keys: see the module doc of src/daemon/replay.rs and README \"Hardware-in-the-loop fixtures\".\n\
+         [fixture]\n",
+    );
+    let m = serde_json::to_value(meta).map_err(|e| e.to_string())?;
+    for (k, v) in m.as_object().into_iter().flatten() {
+        out.push_str(&format!("{k} = {}\n", toml_value(v)?));
+    }
+    out.push('\n');
+    let c = serde_json::to_value(config).map_err(|e| e.to_string())?;
+    out.push_str(&toml_text(&c, Some("config"))?);
+    Ok(out)
+}
+
+/// Reads a `commands.jsonl` file (a fixture's, or the operator script of `odbot record`).
+pub fn read_commands_file(path: &Path) -> Result<Vec<CommandRow>, ReplayError> {
+    let text = read_text(path)?;
+    parse_commands(path, &text)
+}
+
+fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReplayError> {
+    let path = dir.join("frames.csv");
+    let text = read_text(&path)?;
+    let mut rows = Vec::new();
+    let mut header = false;
+    for (n, l) in lines(&text) {
+        if !header {
+            if l.trim() != "frame,t_ms" {
+                return Err(ReplayError::at(
+                    &path,
+                    Some(n),
+                    format!("expected the header frame,t_ms, got {l:?}"),
+                ));
+            }
+            header = true;
+            continue;
+        }
+        let bad = || {
+            ReplayError::at(
+                &path,
+                Some(n),
+                format!("expected <frame>,<t_ms>, got {l:?}"),
+            )
+        };
+        let (f, t) = l.split_once(',').ok_or_else(bad)?;
+        let frame: u64 = f.trim().parse().map_err(|_| bad())?;
+        let t_ms: u64 = t.trim().parse().map_err(|_| bad())?;
+        if let Some(prev) = rows.last().map(|r: &FrameRow| *r) {
+            if frame <= prev.frame || t_ms < prev.t_ms {
+                return Err(ReplayError::at(
+                    &path,
+                    Some(n),
+                    "frames and times must increase from line to line",
+                ));
+            }
+        }
+        rows.push(FrameRow {
+            frame,
+            t_ms,
+            line: n,
+        });
+    }
+    if !header {
+        return Err(ReplayError::at(&path, None, "empty (no header frame,t_ms)"));
+    }
+    Ok(rows)
+}
+
+fn read_gps(dir: &Path) -> Result<Vec<GpsRow>, ReplayError> {
+    let path = dir.join("gps.log");
+    let text = read_text(&path)?;
+    let mut rows: Vec<GpsRow> = Vec::new();
+    for (n, l) in lines(&text) {
+        let (stamp, body) = super::gps::split_stamp(l);
+        let t_ms = stamp.ok_or_else(|| {
+            ReplayError::at(
+                &path,
+                Some(n),
+                "expected <t_ms><TAB><NMEA line> (no time stamp)",
+            )
+        })?;
+        if rows.last().is_some_and(|r| t_ms < r.t_ms) {
+            return Err(ReplayError::at(&path, Some(n), "time goes backwards"));
+        }
+        rows.push(GpsRow {
+            t_ms,
+            line: body.to_string(),
+        });
+    }
+    Ok(rows)
+}
+
+fn read_commands(dir: &Path) -> Result<Vec<CommandRow>, ReplayError> {
+    let path = dir.join("commands.jsonl");
+    if !path.exists() {
+        return Ok(Vec::new()); // optional
+    }
+    read_commands_file(&path)
+}
+
+fn parse_commands(path: &Path, text: &str) -> Result<Vec<CommandRow>, ReplayError> {
+    let mut rows: Vec<CommandRow> = Vec::new();
+    for (n, l) in lines(text) {
+        let v: serde_json::Value = serde_json::from_str(l)
+            .map_err(|e| ReplayError::at(path, Some(n), format!("not JSON: {e}")))?;
+        let bad = |why: &str| ReplayError::at(path, Some(n), why.to_string());
+        let t_ms = v
+            .get("t_ms")
+            .and_then(|t| t.as_u64())
+            .ok_or_else(|| bad("t_ms missing or not a non-negative integer"))?;
+        let topic = v
+            .get("topic")
+            .and_then(|t| t.as_str())
+            .ok_or_else(|| bad("topic missing or not a string"))?
+            .to_string();
+        let payload = match v.get("payload") {
+            Some(serde_json::Value::String(s)) => s.clone(),
+            Some(other) => other.to_string(),
+            None => return Err(bad("payload missing")),
+        };
+        if !(topic.starts_with("cmd/") || topic == "link") {
+            return Err(bad("topic must be cmd/<name> or link"));
+        }
+        if topic == "link" && payload != "up" && payload != "down" {
+            return Err(bad("a link payload is up or down"));
+        }
+        if rows.last().is_some_and(|r| t_ms < r.t_ms) {
+            return Err(bad("time goes backwards"));
+        }
+        rows.push(CommandRow {
+            t_ms,
+            topic,
+            payload,
+            line: n,
+        });
+    }
+    Ok(rows)
+}
+
+/// Reads and checks a fixture directory; `sets` apply over its `[config]`.
+pub fn load(dir: &Path, sets: &[String]) -> Result<Fixture, ReplayError> {
+    if !dir.is_dir() {
+        return Err(ReplayError::at(dir, None, "not a fixture directory"));
+    }
+    let (meta, config_text) = read_meta(dir)?;
+    let name = format!("{} [config]", dir.join("fixture.toml").display());
+    let config =
+        Config::parse(&config_text, &name, sets).map_err(|e| ReplayError::Setup(e.to_string()))?;
+    let video = dir.join(&meta.video);
+    if !video.exists() {
+        return Err(ReplayError::at(
+            &video,
+            None,
+            "missing (fixture.toml names it)",
+        ));
+    }
+    Ok(Fixture {
+        dir: dir.to_path_buf(),
+        frames: read_frames(dir)?,
+        gps: read_gps(dir)?,
+        commands: read_commands(dir)?,
+        meta,
+        config,
+    })
+}
+
+/// Counts of one replay.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReplayCounts {
+    pub ticks: u64,
+    pub frames: u64,
+    /// Corrupt frames, counted and skipped as the camera thread does.
+    pub bad_frames: u64,
+    pub perception_errors: u64,
+    pub nmea_lines: u64,
+    pub nmea_rejected: u64,
+    pub commands: u64,
+    /// Commands the MQTT decoder refused (the live link answers them with command_rejected;
+    /// they never reach the core).
+    pub commands_rejected: u64,
+}
+
+/// What a replay produced.
+#[derive(Clone, Debug)]
+pub struct Replayed {
+    pub trace: Vec<TraceRecord>,
+    pub counts: ReplayCounts,
+    pub mission_complete: bool,
+}
+
+/// The mission frame of a fixture: its configured origin.
+pub fn mission_frame(cfg: &Config) -> LocalFrame {
+    LocalFrame::new(LatLon::new(cfg.mission.origin_lat, cfg.mission.origin_lon))
+}
+
+/// What the MQTT link would decode commands with, for this configuration.
+pub fn decode_context(cfg: &Config, frame: LocalFrame) -> DecodeContext {
+    let mut ctx = DecodeContext::new(frame, cfg.limits);
+    ctx.default_ttl_ms = cfg.mqtt.manual_ttl_ms;
+    ctx
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Kind {
+    // The order of the live loop's biased select at one millisecond.
+    Command,
+    Frame,
+    Nmea,
+}
+
+/// Runs the fixture through the control core on the virtual clock.
+pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
+    let cfg = &fx.config;
+    let setup = |e: DaemonError| ReplayError::Setup(e.to_string());
+    let mut perception = load_perception(cfg).map_err(setup)?;
+    let frame = mission_frame(cfg);
+    let waypoints: Vec<Enu> = cfg
+        .mission
+        .waypoints
+        .iter()
+        .map(|w| frame.to_enu(w.latlon()))
+        .collect();
+    let ctx = decode_context(cfg, frame);
+    let mut core = Core::new(core_settings(cfg, frame, waypoints));
+    let video_path = fx.video_path();
+    let mut video = crate::video::open(&video_path)
+        .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;
+    let frames_csv = fx.dir.join("frames.csv");
+
+    let mut inputs: Vec<(u64, Kind, usize)> =
+        Vec::with_capacity(fx.frames.len() + fx.gps.len() + fx.commands.len());
+    inputs.extend(
+        fx.commands
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.t_ms, Kind::Command, i)),
+    );
+    inputs.extend(
+        fx.frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| (f.t_ms, Kind::Frame, i)),
+    );
+    inputs.extend(
+        fx.gps
+            .iter()
+            .enumerate()
+            .map(|(i, g)| (g.t_ms, Kind::Nmea, i)),
+    );
+    inputs.sort(); // by time, then select order, then file order
+
+    let period_ms = 1000.0 / cfg.control.rate_hz;
+    let start_ms = fx.meta.start_ms;
+    let end_ms = fx.meta.end_ms;
+    let tick_at = |k: u64| start_ms + (k as f64 * period_ms).round() as u64;
+    let exit_on_complete = cfg.mission.exit_on_complete;
+    let mut k = 0u64;
+    let mut out = Replayed {
+        trace: Vec::new(),
+        counts: ReplayCounts::default(),
+        mission_complete: false,
+    };
+    let take = |r: TickReport, out: &mut Replayed| {
+        out.counts.ticks += 1;
+        out.trace.push(r.trace);
+        r.mission_complete
+    };
+    let mut video_index = 0u64;
+    'inputs: for (t_ms, kind, i) in inputs {
+        if t_ms > end_ms {
+            break;
+        }
+        // Periodic ticks due strictly before this input (at the same ms the input goes first).
+        while tick_at(k) < t_ms {
+            let at = tick_at(k);
+            k += 1;
+            if take(core.tick(at), &mut out) && exit_on_complete {
+                out.mission_complete = true;
+                break 'inputs;
+            }
+        }
+        let ticks_now = match kind {
+            Kind::Nmea => {
+                let g = &fx.gps[i];
+                out.counts.nmea_lines += 1;
+                if let super::position::LineOutcome::Rejected(_) = core.on_nmea(g.t_ms, &g.line) {
+                    out.counts.nmea_rejected += 1;
+                }
+                false
+            }
+            Kind::Command => {
+                let c = &fx.commands[i];
+                out.counts.commands += 1;
+                match command_input(c, &ctx) {
+                    Ok(RemoteInput::Command(cmd)) => {
+                        core.on_command(cmd);
+                        true
+                    }
+                    Ok(RemoteInput::LinkUp) => {
+                        core.on_link(c.t_ms, true);
+                        true
+                    }
+                    Ok(RemoteInput::LinkDown) => {
+                        core.on_link(c.t_ms, false);
+                        true
+                    }
+                    Err(why) => {
+                        out.counts.commands_rejected += 1;
+                        tracing::info!(line = c.line, topic = %c.topic, %why, "replay: command rejected");
+                        false
+                    }
+                }
+            }
+            Kind::Frame => {
+                let row = fx.frames[i];
+                video_index += 1;
+                match video.next() {
+                    None => return Err(ReplayError::at(
+                        &frames_csv,
+                        Some(row.line),
+                        format!(
+                            "frame {} has no picture: {} ends after {} frames (truncated video)",
+                            row.frame,
+                            video_path.display(),
+                            video_index - 1
+                        ),
+                    )),
+                    Some(Err(VideoError::Frame {
+                        problem: p @ FrameProblem::Truncated { .. },
+                        index,
+                        ..
+                    })) => {
+                        return Err(ReplayError::at(
+                            &video_path,
+                            None,
+                            format!(
+                                "frame {index} (frames.csv line {}): {p} (truncated video)",
+                                row.line
+                            ),
+                        ))
+                    }
+                    Some(Err(e)) if e.frame_index().is_some() => {
+                        out.counts.bad_frames += 1;
+                        tracing::warn!(error = %e, "replay: bad frame skipped");
+                        false
+                    }
+                    Some(Err(e)) => {
+                        return Err(ReplayError::at(&video_path, None, e.to_string()));
+                    }
+                    Some(Ok(f)) => match perception.process(&f.image) {
+                        Ok(r) => {
+                            out.counts.frames += 1;
+                            core.on_perceived(Perceived {
+                                presence: PresenceReading {
+                                    centre: r.presence,
+                                    left: None,
+                                    right: None,
+                                },
+                                frame: row.frame,
+                                captured_ms: row.t_ms,
+                                latency_ms: 0.0,
+                            });
+                            true
+                        }
+                        Err(e) => {
+                            out.counts.perception_errors += 1;
+                            tracing::warn!(frame = row.frame, error = %e, "replay: perception failed");
+                            false
+                        }
+                    },
+                }
+            }
+        };
+        if ticks_now && take(core.tick(t_ms), &mut out) && exit_on_complete {
+            out.mission_complete = true;
+            break;
+        }
+    }
+    if !out.mission_complete {
+        while tick_at(k) <= end_ms {
+            let at = tick_at(k);
+            k += 1;
+            if take(core.tick(at), &mut out) && exit_on_complete {
+                out.mission_complete = true;
+                break;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Decodes one `commands.jsonl` row as the MQTT link would.
+pub fn command_input(c: &CommandRow, ctx: &DecodeContext) -> Result<RemoteInput, String> {
+    if c.topic == "link" {
+        return Ok(if c.payload == "up" {
+            RemoteInput::LinkUp
+        } else {
+            RemoteInput::LinkDown
+        });
+    }
+    let suffix = c.topic.strip_prefix("cmd/").unwrap_or(&c.topic);
+    decode(suffix, c.payload.as_bytes(), ctx)
+        .map(RemoteInput::Command)
+        .map_err(|e| e.to_string())
+}
+
+/// Reads a trace file (the golden one).
+pub fn read_trace(path: &Path) -> Result<Vec<TraceRecord>, ReplayError> {
+    let text = read_text(path)?;
+    lines(&text)
+        .map(|(n, l)| {
+            serde_json::from_str::<TraceRecord>(l)
+                .map_err(|e| ReplayError::at(path, Some(n), format!("not a trace record: {e}")))
+        })
+        .collect()
+}
+
+/// The trace as JSONL text.
+pub fn trace_text(trace: &[TraceRecord]) -> String {
+    let mut s = String::new();
+    for r in trace {
+        s.push_str(&r.to_line());
+        s.push('\n');
+    }
+    s
+}
+
+/// The first difference between two traces.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Difference {
+    /// Index of the tick (0-based line of the trace).
+    pub tick: usize,
+    pub t_ms: Option<u64>,
+    pub field: &'static str,
+    pub expected: String,
+    pub actual: String,
+}
+
+impl std::fmt::Display for Difference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "tick {} (line {}{}): {} expected {}, got {}",
+            self.tick,
+            self.tick + 1,
+            self.t_ms.map(|t| format!(", t_ms {t}")).unwrap_or_default(),
+            self.field,
+            self.expected,
+            self.actual
+        )
+    }
+}
+
+/// Float tolerances of the comparison (one unit of the trace's rounding).
+pub const PRESENCE_TOL: f64 = 1e-4;
+pub const SPEED_TOL_MPS: f64 = 1e-3;
+pub const STEER_TOL_DEG: f64 = 0.01;
+pub const LATLON_TOL_DEG: f64 = 1e-8;
+pub const HEADING_TOL_DEG: f64 = 0.01;
+
+fn show<T: std::fmt::Debug>(v: &T) -> String {
+    format!("{v:?}")
+}
+
+/// Compares `actual` with `expected` (see the module doc for the rules).
+pub fn compare(expected: &[TraceRecord], actual: &[TraceRecord]) -> Option<Difference> {
+    // A little slack over the tolerance for the binary representation of decimals.
+    let close = |a: f64, b: f64, tol: f64| (a - b).abs() <= tol * 1.000_001;
+    let opt = |a: Option<f64>, b: Option<f64>, tol: f64| match (a, b) {
+        (Some(a), Some(b)) => close(a, b, tol),
+        (None, None) => true,
+        _ => false,
+    };
+    for (i, (e, a)) in expected.iter().zip(actual).enumerate() {
+        let diff = |field, ev: String, av: String| {
+            Some(Difference {
+                tick: i,
+                t_ms: Some(e.t_ms),
+                field,
+                expected: ev,
+                actual: av,
+            })
+        };
+        if e.t_ms != a.t_ms {
+            return diff("t_ms", show(&e.t_ms), show(&a.t_ms));
+        }
+        if e.frame != a.frame {
+            return diff("frame", show(&e.frame), show(&a.frame));
+        }
+        if e.mode != a.mode {
+            return diff("mode", show(&e.mode), show(&a.mode));
+        }
+        if e.avoiding != a.avoiding {
+            return diff("avoiding", show(&e.avoiding), show(&a.avoiding));
+        }
+        if e.waypoint_index != a.waypoint_index {
+            return diff(
+                "waypoint_index",
+                show(&e.waypoint_index),
+                show(&a.waypoint_index),
+            );
+        }
+        if e.stop_reason != a.stop_reason {
+            return diff("stop_reason", show(&e.stop_reason), show(&a.stop_reason));
+        }
+        if !opt(e.presence, a.presence, PRESENCE_TOL) {
+            return diff("presence", show(&e.presence), show(&a.presence));
+        }
+        if !close(e.speed_mps, a.speed_mps, SPEED_TOL_MPS) {
+            return diff("speed_mps", show(&e.speed_mps), show(&a.speed_mps));
+        }
+        if !close(e.steer_deg, a.steer_deg, STEER_TOL_DEG) {
+            return diff("steer_deg", show(&e.steer_deg), show(&a.steer_deg));
+        }
+        if !opt(e.lat, a.lat, LATLON_TOL_DEG) {
+            return diff("lat", show(&e.lat), show(&a.lat));
+        }
+        if !opt(e.lon, a.lon, LATLON_TOL_DEG) {
+            return diff("lon", show(&e.lon), show(&a.lon));
+        }
+        if !opt(e.heading_deg, a.heading_deg, HEADING_TOL_DEG) {
+            return diff("heading_deg", show(&e.heading_deg), show(&a.heading_deg));
+        }
+    }
+    if expected.len() != actual.len() {
+        let i = expected.len().min(actual.len());
+        return Some(Difference {
+            tick: i,
+            t_ms: expected.get(i).or(actual.get(i)).map(|r| r.t_ms),
+            field: "length",
+            expected: format!("{} ticks", expected.len()),
+            actual: format!("{} ticks", actual.len()),
+        });
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(t_ms: u64) -> TraceRecord {
+        TraceRecord {
+            t_ms,
+            frame: Some(3),
+            presence: Some(0.1234),
+            mode: "auto".into(),
+            avoiding: false,
+            speed_mps: 1.0,
+            steer_deg: 2.5,
+            lat: Some(39.9),
+            lon: Some(32.8),
+            heading_deg: Some(66.73),
+            waypoint_index: Some(0),
+            stop_reason: None,
+        }
+    }
+
+    #[test]
+    fn floats_within_one_rounding_unit_are_equal_and_decisions_are_exact() {
+        let e = vec![record(0), record(50)];
+        let mut a = e.clone();
+        a[1].presence = Some(0.1235);
+        a[1].steer_deg = 2.51;
+        assert_eq!(compare(&e, &a), None);
+        a[1].presence = Some(0.1237);
+        let d = compare(&e, &a).expect("presence differs");
+        assert_eq!((d.tick, d.field), (1, "presence"));
+        let mut a = e.clone();
+        a[0].avoiding = true;
+        assert_eq!(compare(&e, &a).map(|d| d.field), Some("avoiding"));
+        let mut a = e.clone();
+        a[0].presence = None;
+        assert_eq!(compare(&e, &a).map(|d| d.field), Some("presence"));
+        let d = compare(&e, &e[..1]).expect("shorter");
+        assert_eq!((d.tick, d.field), (1, "length"));
+    }
+
+    #[test]
+    fn gps_lines_need_a_stamp_and_commands_valid_json() {
+        let dir = std::env::temp_dir().join(format!("odbot-replay-unit-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        std::fs::write(dir.join("gps.log"), "10\t$GPGGA,x\n$GPRMC,no stamp\n").expect("w");
+        match read_gps(&dir) {
+            Err(ReplayError::BadFixture { line, .. }) => assert_eq!(line, Some(2)),
+            other => panic!("{other:?}"),
+        }
+        std::fs::write(
+            dir.join("commands.jsonl"),
+            "{\"t_ms\":5,\"topic\":\"cmd/estop\",\"payload\":\"engage\"}\n{\"t_ms\":6,\"topic\"\n",
+        )
+        .expect("w");
+        match read_commands(&dir) {
+            Err(e @ ReplayError::BadFixture { .. }) => {
+                assert!(e.to_string().contains("commands.jsonl:2"), "{e}")
+            }
+            other => panic!("{other:?}"),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
