@@ -590,16 +590,18 @@ pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
                 let row = fx.frames[i];
                 video_index += 1;
                 match video.next() {
-                    None => return Err(ReplayError::at(
-                        &frames_csv,
-                        Some(row.line),
-                        format!(
+                    None => {
+                        return Err(ReplayError::at(
+                            &frames_csv,
+                            Some(row.line),
+                            format!(
                             "frame {} has no picture: {} ends after {} frames (truncated video)",
                             row.frame,
                             video_path.display(),
                             video_index - 1
                         ),
-                    )),
+                        ))
+                    }
                     Some(Err(VideoError::Frame {
                         problem: p @ FrameProblem::Truncated { .. },
                         index,

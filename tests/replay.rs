@@ -1,0 +1,276 @@
+//! Hardware-in-the-loop fixtures (`hil-fixtures/`): every fixture replays to its golden trace,
+//! the comparison catches a changed decision, replay is deterministic whatever the thread
+//! counts, a broken fixture is exit status 2 naming the file and line, and replay speed.
+
+use odbot::daemon::replay;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The fixtures the issue asks for.
+const FIXTURES: [&str; 7] = [
+    "table6",
+    "two-obstacles",
+    "gps-dropout",
+    "camera-stall",
+    "estop",
+    "nmea-garbage",
+    "corrupt-frame",
+];
+
+fn fixtures_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("hil-fixtures")
+}
+
+fn odbot() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_odbot"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("odbot-replay-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Copies a fixture (flat files and one level of directories).
+fn copy_fixture(name: &str, to: &Path) {
+    let from = fixtures_dir().join(name);
+    copy_tree(&from, to);
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for e in std::fs::read_dir(from).expect("read fixture") {
+        let e = e.expect("entry");
+        let p = e.path();
+        if p.is_dir() {
+            copy_tree(&p, &to.join(e.file_name()));
+        } else {
+            std::fs::copy(&p, to.join(e.file_name())).expect("copy");
+        }
+    }
+}
+
+fn stderr_of(o: &std::process::Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn every_fixture_replays_to_its_golden_trace_faster_than_real_time() {
+    let mut total_ms = 0u64;
+    let mut total_wall_s = 0.0;
+    for name in FIXTURES {
+        let dir = fixtures_dir().join(name);
+        assert!(
+            dir.join("README.md").exists(),
+            "{name}: a one-line README says what it shows"
+        );
+        let expected = replay::read_trace(&replay::golden_path(&dir)).expect("golden trace");
+        let run = odbot::cli::replay::replay_dir(&dir, &[]).expect("replay");
+        assert_eq!(
+            replay::compare(&expected, &run.replayed.trace),
+            None,
+            "{name}: the replay differs from expected/trace.jsonl"
+        );
+        assert!(!expected.is_empty(), "{name}");
+        eprintln!(
+            "{name}: {} ticks, {:.1} s replayed in {:.2} s ({:.0}x real time)",
+            run.replayed.trace.len(),
+            run.duration_ms as f64 / 1e3,
+            run.wall_s,
+            run.speed_x()
+        );
+        total_ms += run.duration_ms;
+        total_wall_s += run.wall_s;
+    }
+    let speed = total_ms as f64 / 1e3 / total_wall_s;
+    eprintln!(
+        "all fixtures: {:.1} s in {total_wall_s:.2} s = {speed:.0}x real time",
+        total_ms as f64 / 1e3
+    );
+    // The README states the release figure; in a test build on a shared machine ask for a
+    // margin that still fails when replay is no faster than the recording.
+    assert!(speed > 5.0, "replay at {speed:.1}x real time");
+}
+
+#[test]
+fn the_fixtures_show_what_their_names_say() {
+    let trace = |name: &str| {
+        replay::read_trace(&replay::golden_path(&fixtures_dir().join(name))).expect("golden")
+    };
+    let t = trace("table6");
+    assert!(
+        t.iter().any(|r| r.avoiding && r.steer_deg > 0.0),
+        "table6 avoids to the right"
+    );
+    let t = trace("two-obstacles");
+    assert!(t.iter().any(|r| r.avoiding), "two-obstacles avoids");
+    assert!(
+        t.iter().any(|r| r.waypoint_index == Some(1)),
+        "reaches the first waypoint"
+    );
+    let t = trace("gps-dropout");
+    let held = t
+        .iter()
+        .position(|r| r.stop_reason.as_deref() == Some("fix_stale"));
+    let held = held.expect("gps-dropout holds on a stale fix");
+    assert!(
+        t[held..].iter().any(|r| r.speed_mps > 0.0),
+        "gps-dropout drives on after the fix returns"
+    );
+    let t = trace("camera-stall");
+    let last = t.last().expect("ticks");
+    assert_eq!(last.stop_reason.as_deref(), Some("frame_stale"));
+    assert_eq!(last.speed_mps, 0.0);
+    let t = trace("estop");
+    let e = t
+        .iter()
+        .position(|r| r.mode == "estop")
+        .expect("e-stop engaged");
+    assert!(
+        t[e..].iter().all(|r| r.speed_mps == 0.0),
+        "no motion after the e-stop"
+    );
+    assert!(
+        t[e..].iter().any(|r| r.mode == "hold"),
+        "released into hold"
+    );
+    let t = trace("nmea-garbage");
+    assert!(t
+        .iter()
+        .any(|r| r.stop_reason.as_deref() == Some("fix_stale")));
+    assert!(
+        t.iter().rev().take(5).any(|r| r.speed_mps > 0.0),
+        "drives again after the restart"
+    );
+}
+
+#[test]
+fn a_higher_avoidance_threshold_makes_the_table6_trace_differ() {
+    let o = odbot()
+        .args([
+            "replay",
+            "hil-fixtures/table6",
+            "--set",
+            "avoidance.threshold=0.9",
+        ])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("REGENERATE")
+        .output()
+        .expect("run odbot");
+    let err = stderr_of(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("first difference at tick"), "{err}");
+    let o = odbot()
+        .args(["replay", "hil-fixtures/table6"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .env_remove("REGENERATE")
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+}
+
+#[test]
+fn replay_is_deterministic_across_runs_and_thread_counts() {
+    let dir = fixtures_dir().join("table6");
+    // In-process, in parallel threads.
+    let traces: Vec<_> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..3)
+            .map(|_| s.spawn(|| odbot::cli::replay::replay_dir(&dir, &[]).expect("replay")))
+            .collect();
+        hs.into_iter()
+            .map(|h| replay::trace_text(&h.join().expect("thread").replayed.trace))
+            .collect()
+    });
+    assert!(traces.windows(2).all(|w| w[0] == w[1]));
+    // The binary with different rayon and tokio thread counts: the same bytes.
+    let out = temp_dir("determinism");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    let mut files = Vec::new();
+    for (i, threads) in ["1", "2", "7"].iter().enumerate() {
+        let f = out.join(format!("trace-{i}.jsonl"));
+        let o = odbot()
+            .arg("replay")
+            .arg(&dir)
+            .arg("--trace")
+            .arg(&f)
+            .env("RAYON_NUM_THREADS", threads)
+            .env("TOKIO_WORKER_THREADS", threads)
+            .env_remove("REGENERATE")
+            .output()
+            .expect("run odbot");
+        assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+        files.push(std::fs::read_to_string(&f).expect("trace written"));
+    }
+    assert!(files.iter().all(|f| *f == traces[0]));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+fn replay_exit(dir: &Path) -> (Option<i32>, String) {
+    let o = odbot()
+        .arg("replay")
+        .arg(dir)
+        .env_remove("REGENERATE")
+        .output()
+        .expect("run odbot");
+    (o.status.code(), stderr_of(&o))
+}
+
+#[test]
+fn a_broken_fixture_is_exit_2_naming_the_file_and_line() {
+    // A missing file.
+    let d = temp_dir("missing");
+    copy_fixture("corrupt-frame", &d);
+    std::fs::remove_file(d.join("gps.log")).expect("rm");
+    let (code, err) = replay_exit(&d);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("gps.log"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+
+    // A truncated video: the last pictures are gone, frames.csv still lists them.
+    let d = temp_dir("truncated");
+    copy_fixture("corrupt-frame", &d);
+    let mut pics: Vec<_> = std::fs::read_dir(d.join("frames"))
+        .expect("frames")
+        .map(|e| e.expect("e").path())
+        .collect();
+    pics.sort();
+    let rows = std::fs::read_to_string(d.join("frames.csv")).expect("csv");
+    let last_line = rows.lines().count();
+    let last = pics.pop().expect("pictures");
+    std::fs::remove_file(last).expect("rm");
+    let (code, err) = replay_exit(&d);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(&format!("frames.csv:{last_line}")), "{err}");
+    assert!(err.contains("truncated video"), "{err}");
+
+    // A malformed line in gps.log and in commands.jsonl.
+    let d = temp_dir("malformed");
+    copy_fixture("corrupt-frame", &d);
+    let mut gps = std::fs::read_to_string(d.join("gps.log")).expect("gps");
+    let n = gps.lines().count() + 1;
+    gps.push_str("not a stamped line\n");
+    std::fs::write(d.join("gps.log"), gps).expect("w");
+    let (code, err) = replay_exit(&d);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(&format!("gps.log:{n}")), "{err}");
+    copy_fixture("corrupt-frame", &d);
+    std::fs::write(
+        d.join("commands.jsonl"),
+        "{\"t_ms\":1,\"topic\":\"cmd/estop\",\"payload\":\"engage\"}\n{\"t_ms\":2,\"topic\":\n",
+    )
+    .expect("w");
+    let (code, err) = replay_exit(&d);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("commands.jsonl:2"), "{err}");
+    for n in ["missing", "truncated", "malformed"] {
+        let _ = std::fs::remove_dir_all(temp_dir(n));
+    }
+}
+
+#[test]
+fn the_corrupt_frame_is_counted_and_skipped() {
+    let run =
+        odbot::cli::replay::replay_dir(&fixtures_dir().join("corrupt-frame"), &[]).expect("replay");
+    assert_eq!(run.replayed.counts.bad_frames, 1);
+    assert!(run.replayed.counts.frames > 5);
+}
