@@ -126,13 +126,21 @@ fn the_fixtures_show_what_their_names_say() {
         .iter()
         .position(|r| r.mode == "estop")
         .expect("e-stop engaged");
+    let auto = e + t[e..]
+        .iter()
+        .position(|r| r.mode == "auto")
+        .expect("auto again after the release");
     assert!(
-        t[e..].iter().all(|r| r.speed_mps == 0.0),
-        "no motion after the e-stop"
+        t[e..auto].iter().all(|r| r.speed_mps == 0.0),
+        "no motion from the e-stop until auto mode"
     );
     assert!(
-        t[e..].iter().any(|r| r.mode == "hold"),
+        t[e..auto].iter().any(|r| r.mode == "hold"),
         "released into hold"
+    );
+    assert!(
+        t[auto..].iter().any(|r| r.speed_mps > 0.0),
+        "drives on in auto"
     );
     let t = trace("nmea-garbage");
     assert!(t
@@ -226,7 +234,7 @@ fn a_broken_fixture_is_exit_2_naming_the_file_and_line() {
     assert!(err.contains("gps.log"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 
-    // A truncated video: the last pictures are gone, frames.csv still lists them.
+    // A truncated video: the last second of pictures is gone, frames.csv still lists them.
     let d = temp_dir("truncated");
     copy_fixture("corrupt-frame", &d);
     let mut pics: Vec<_> = std::fs::read_dir(d.join("frames"))
@@ -234,13 +242,14 @@ fn a_broken_fixture_is_exit_2_naming_the_file_and_line() {
         .map(|e| e.expect("e").path())
         .collect();
     pics.sort();
-    let rows = std::fs::read_to_string(d.join("frames.csv")).expect("csv");
-    let last_line = rows.lines().count();
-    let last = pics.pop().expect("pictures");
-    std::fs::remove_file(last).expect("rm");
+    let kept = pics.len() - 5;
+    for p in &pics[kept..] {
+        std::fs::remove_file(p).expect("rm");
+    }
     let (code, err) = replay_exit(&d);
     assert_eq!(code, Some(2), "{err}");
-    assert!(err.contains(&format!("frames.csv:{last_line}")), "{err}");
+    // Row `kept` (from 0) is on line kept + 2, after the header.
+    assert!(err.contains(&format!("frames.csv:{}", kept + 2)), "{err}");
     assert!(err.contains("truncated video"), "{err}");
 
     // A malformed line in gps.log and in commands.jsonl.
