@@ -296,7 +296,7 @@ pub fn read_commands_file(path: &Path) -> Result<Vec<CommandRow>, ReplayError> {
 fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReplayError> {
     let path = dir.join("frames.csv");
     let text = read_text(&path)?;
-    let mut rows = Vec::new();
+    let mut rows: Vec<FrameRow> = Vec::new();
     let mut header = false;
     for (n, l) in lines(&text) {
         if !header {
@@ -320,7 +320,7 @@ fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReplayError> {
         let (f, t) = l.split_once(',').ok_or_else(bad)?;
         let frame: u64 = f.trim().parse().map_err(|_| bad())?;
         let t_ms: u64 = t.trim().parse().map_err(|_| bad())?;
-        if let Some(prev) = rows.last().map(|r: &FrameRow| *r) {
+        if let Some(prev) = rows.last().copied() {
             if frame <= prev.frame || t_ms < prev.t_ms {
                 return Err(ReplayError::at(
                     &path,
