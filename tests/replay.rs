@@ -283,3 +283,49 @@ fn the_corrupt_frame_is_counted_and_skipped() {
     assert_eq!(run.replayed.counts.bad_frames, 1);
     assert!(run.replayed.counts.frames > 5);
 }
+
+#[test]
+fn record_writes_the_fixture_layout_and_a_golden_trace_replay_reproduces() {
+    let d = temp_dir("record");
+    let script = temp_dir("record-script");
+    std::fs::create_dir_all(&script).expect("mkdir");
+    let script = script.join("ops.jsonl");
+    std::fs::write(
+        &script,
+        "{\"t_ms\":600,\"topic\":\"cmd/estop\",\"payload\":\"engage\"}\n",
+    )
+    .expect("script");
+    let o = odbot()
+        .arg("record")
+        .arg("--out")
+        .arg(&d)
+        .args(["--duration-s", "1.5", "--set", "camera.fps=5"])
+        .args(["--set", "log.summary_period_s=0"])
+        .arg("--commands")
+        .arg(&script)
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(d.join("frames.csv")).expect("frames.csv");
+    let pictures = std::fs::read_dir(d.join("frames"))
+        .expect("frames/")
+        .count();
+    assert!(pictures >= 3, "{pictures} frames in 1.5 s at 5 fps");
+    assert_eq!(csv.lines().count(), pictures + 1, "one row per picture");
+    let gps = std::fs::read_to_string(d.join("gps.log")).expect("gps.log");
+    assert!(gps.lines().all(|l| l.split_once('\t').is_some()));
+    let cmds = std::fs::read_to_string(d.join("commands.jsonl")).expect("commands.jsonl");
+    assert!(
+        cmds.contains("\"cmd/estop\"") && cmds.contains("\"engage\""),
+        "{cmds}"
+    );
+    let golden = replay::read_trace(&replay::golden_path(&d)).expect("golden");
+    assert!(
+        golden.iter().any(|r| r.mode == "estop"),
+        "the e-stop reached the core"
+    );
+    let (code, err) = replay_exit(&d);
+    assert_eq!(code, Some(0), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+    let _ = std::fs::remove_file(&script);
+}
