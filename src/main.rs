@@ -312,8 +312,23 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
     }
 }
 
+/// Rust ignores SIGPIPE, so printing to a closed pipe (`odbot simulate ... | head`) fails
+/// every `println!` with a panic. The one-shot commands take the Unix default instead: the
+/// process ends quietly when its reader goes away. The daemon keeps SIGPIPE ignored: a
+/// vanished log reader must never kill the robot's controller.
+fn restore_default_sigpipe() {
+    // SAFETY: called first thing in main, before any thread exists; signal(2) with SIG_DFL
+    // has no other precondition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Run { .. } | Command::Record { .. }) {
+        restore_default_sigpipe();
+    }
     // `run` sets up logging from its configuration; every other command logs at info.
     if !matches!(cli.command, Command::Run { .. } | Command::Record { .. }) {
         odbot::cli::run::init_logging("info", odbot::config::LogFormat::Text);

@@ -669,3 +669,31 @@ fn under_systemd_it_notifies_ready_feeds_the_watchdog_and_says_stopping() {
     assert!(msgs.contains(&"STOPPING=1"), "{msgs:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_closed_stdout_ends_a_one_shot_command_quietly_not_with_a_panic() {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .arg("print-default-config")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("odbot");
+    drop(child.stdout.take()); // the reader goes away, as `| head` does
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args([
+            "descriptors",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/config/sample-frame.png"),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .and_then(|mut c| {
+            drop(c.stdout.take());
+            c.wait_with_output()
+        })
+        .expect("odbot");
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
+}
