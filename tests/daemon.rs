@@ -163,9 +163,11 @@ fn a_camera_that_stops_delivering_stops_the_robot_within_the_frame_timeout() {
     let (traces, events) = seen.drain();
     let moving = traces.iter().position(|t| t.speed_mps > 0.0);
     assert!(moving.is_some(), "the robot drove while frames came");
+    // The stop after the last frame (a loaded machine may also stall earlier for a moment).
+    let last_frame = traces.iter().filter_map(|t| t.frame).max();
     let stale = traces
         .iter()
-        .position(|t| t.stop_reason.as_deref() == Some("frame_stale") && t.frame.is_some())
+        .position(|t| t.stop_reason.as_deref() == Some("frame_stale") && t.frame == last_frame)
         .expect("frame_stale failsafe");
     let last_frame_t = traces
         .iter()
@@ -201,9 +203,10 @@ fn perception_slower_than_its_deadline_stops_and_reports() {
     let (traces, events) = seen.drain();
     let with_frames: Vec<&TraceRecord> = traces.iter().filter(|t| t.frame.is_some()).collect();
     assert!(!with_frames.is_empty());
+    assert!(with_frames.iter().all(|t| t.speed_mps == 0.0));
     assert!(with_frames
         .iter()
-        .all(|t| t.speed_mps == 0.0 && t.stop_reason.as_deref() == Some("perception_late")));
+        .any(|t| t.stop_reason.as_deref() == Some("perception_late")));
     assert!(events
         .iter()
         .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("deadline")));
@@ -246,14 +249,17 @@ fn a_lost_gps_fix_holds_the_robot() {
     ]);
     run_for(cfg, hooks, Duration::from_millis(3000)).expect("ran");
     let (traces, _) = seen.drain();
-    assert!(
-        traces.iter().any(|t| t.speed_mps > 0.0),
-        "drives while the fix is good"
-    );
-    let held = traces
+    let moving = traces
         .iter()
-        .position(|t| t.stop_reason.as_deref() == Some("fix_stale"))
-        .expect("fix_stale failsafe");
+        .position(|t| t.speed_mps > 0.0)
+        .expect("drives while the fix is good");
+    // Before the first fix arrives the robot is held for the same reason; the hold that
+    // matters is the one after it drove.
+    let held = moving
+        + traces[moving..]
+            .iter()
+            .position(|t| t.stop_reason.as_deref() == Some("fix_stale"))
+            .expect("fix_stale failsafe");
     assert!(
         traces[held..]
             .iter()

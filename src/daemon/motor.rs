@@ -366,7 +366,14 @@ pub fn run(
             if link.send(sink.as_mut(), timing, &clock, command, &stats, &events) {
                 last_sent = Some(command);
             }
-            next = Instant::now() + period;
+            // On schedule: keep the grid so a late wake-up does not lower the average rate;
+            // after a change (sent early) or a long stall, restart the period from now.
+            let now = Instant::now();
+            next = if due && next + period > now {
+                next + period
+            } else {
+                now + period
+            };
         }
     }
     // The last sentence is a stop: a few tries, in case the link is just reconnecting.
