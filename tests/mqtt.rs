@@ -368,25 +368,7 @@ async fn telemetry_route_and_events_are_published() {
     assert!((14.0..=26.0).contains(&rate_hz), "{rate_hz} Hz");
     assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
     let v = first.unwrap_or_default();
-    for f in [
-        "t_ms",
-        "seq",
-        "mode",
-        "lat",
-        "lon",
-        "fix_quality",
-        "hdop",
-        "heading_deg",
-        "speed_mps",
-        "steer_deg",
-        "presence",
-        "avoiding",
-        "waypoint_index",
-        "waypoint_distance_m",
-        "frame_age_ms",
-        "latency_p50_ms",
-        "latency_p99_ms",
-    ] {
+    for f in support::TELEMETRY_FIELDS {
         assert!(v.get(f).is_some(), "telemetry lacks {f}: {v}");
     }
     assert_eq!(v["mode"], "auto");

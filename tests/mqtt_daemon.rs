@@ -624,25 +624,7 @@ fn telemetry_and_route_carry_real_values() {
         })
         .await
         .expect("telemetry with a fix, a frame and a latency");
-        for key in [
-            "t_ms",
-            "seq",
-            "mode",
-            "lat",
-            "lon",
-            "fix_quality",
-            "hdop",
-            "heading_deg",
-            "speed_mps",
-            "steer_deg",
-            "presence",
-            "avoiding",
-            "waypoint_index",
-            "waypoint_distance_m",
-            "frame_age_ms",
-            "latency_p50_ms",
-            "latency_p99_ms",
-        ] {
+        for key in support::TELEMETRY_FIELDS {
             assert!(t.get(key).is_some(), "telemetry lacks {key}: {t}");
         }
         assert_eq!(t["mode"], "auto");

@@ -109,6 +109,36 @@ pub struct FrameDescriptors {
 /// The feature vector of one frame.
 pub type Features = [f64; 5];
 
+/// The descriptors of one region, borrowed.
+#[derive(Clone, Copy, Debug)]
+pub struct RegionView<'a> {
+    pub dcd: &'a dcd::DominantColor,
+    pub htd: &'a htd::HomogeneousTexture,
+    pub ehd: &'a ehd::EdgeHistogram,
+}
+
+/// Table 5 for one region: DCD against the reference's same region, DCD against the whole
+/// frame, HTD and EHD against the reference's same region, and the amount of edges. The
+/// centre region's vector is the network's input; the side regions use the same rule.
+pub fn region_features(
+    cur: RegionView,
+    reference: RegionView,
+    whole_dcd: &dcd::DominantColor,
+    settings: &FeatureSettings,
+) -> Features {
+    let m = dcd::DcdMatch {
+        variance: settings.dcd_variance,
+        spatial_coherency: false,
+    };
+    [
+        dcd::distance(cur.dcd, reference.dcd, m),
+        dcd::distance(cur.dcd, whole_dcd, m),
+        htd::distance(cur.htd, reference.htd, htd::HtdMatch::default()),
+        ehd::distance(cur.ehd, reference.ehd),
+        cur.ehd.amount(),
+    ]
+}
+
 /// Computes descriptors and features frame after frame, holding the reference frame's
 /// descriptors and the extractors' scratch buffers.
 pub struct FeatureExtractor {
@@ -184,22 +214,20 @@ impl FeatureExtractor {
                 ref_h: reference.height,
             });
         }
-        let m = dcd::DcdMatch {
-            variance: self.settings.dcd_variance,
-            spatial_coherency: false,
-        };
-        let f = [
-            dcd::distance(&d.centre_dcd, &reference.centre_dcd, m),
-            dcd::distance(&d.centre_dcd, &d.whole_dcd, m),
-            htd::distance(
-                &d.centre_htd,
-                &reference.centre_htd,
-                htd::HtdMatch::default(),
-            ),
-            ehd::distance(&d.centre_ehd, &reference.centre_ehd),
-            d.centre_ehd.amount(),
-        ];
-        Ok(f)
+        Ok(region_features(
+            RegionView {
+                dcd: &d.centre_dcd,
+                htd: &d.centre_htd,
+                ehd: &d.centre_ehd,
+            },
+            RegionView {
+                dcd: &reference.centre_dcd,
+                htd: &reference.centre_htd,
+                ehd: &reference.centre_ehd,
+            },
+            &d.whole_dcd,
+            &self.settings,
+        ))
     }
 
     /// Describes a frame and returns its features.

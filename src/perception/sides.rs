@@ -19,7 +19,7 @@
 //! the whole current frame (the frame's whole-image DCD is shared with the centre features),
 //! HTD vs the reference's same region, EHD vs the reference's same region, EHD amount.
 
-use super::features::{FeatureError, FeatureSettings, Features};
+use super::features::{region_features, FeatureError, FeatureSettings, Features, RegionView};
 use crate::vision::{dcd, ehd, htd, Rect, RgbImage};
 
 /// The two side rectangles of a `width` x `height` frame: left half, right half.
@@ -37,6 +37,16 @@ pub struct RegionDescriptors {
     pub dcd: dcd::DominantColor,
     pub htd: htd::HomogeneousTexture,
     pub ehd: ehd::EdgeHistogram,
+}
+
+impl RegionDescriptors {
+    fn view(&self) -> RegionView<'_> {
+        RegionView {
+            dcd: &self.dcd,
+            htd: &self.htd,
+            ehd: &self.ehd,
+        }
+    }
 }
 
 /// The descriptors of both side regions of one frame.
@@ -130,18 +140,8 @@ impl SideExtractor {
                 ref_h: reference.height,
             });
         }
-        let m = dcd::DcdMatch {
-            variance: self.settings.dcd_variance,
-            spatial_coherency: false,
-        };
-        let one = |cur: &RegionDescriptors, refr: &RegionDescriptors| -> Features {
-            [
-                dcd::distance(&cur.dcd, &refr.dcd, m),
-                dcd::distance(&cur.dcd, whole, m),
-                htd::distance(&cur.htd, &refr.htd, htd::HtdMatch::default()),
-                ehd::distance(&cur.ehd, &refr.ehd),
-                cur.ehd.amount(),
-            ]
+        let one = |cur: &RegionDescriptors, refr: &RegionDescriptors| {
+            region_features(cur.view(), refr.view(), whole, &self.settings)
         };
         Ok([
             one(&d.left, &reference.left),
