@@ -21,7 +21,7 @@ one_line table6 "Thesis Table 6 in the simulator: the robot approaches the 0.60 
 
 $B record --out $F/two-obstacles $S --duration-s 25 --set sim.scenario=config/scenarios/two-obstacles.toml \
   --description "Two waypoints, one obstacle on each leg"
-one_line two-obstacles "A two-waypoint mission (config/scenarios/two-obstacles.toml) with a barrel on each leg: the first is avoided to the right, the second (seen after the turn at the first waypoint) stays below the threshold and is passed at about 0.4 m; both waypoints reached."
+one_line two-obstacles "A two-waypoint mission (config/scenarios/two-obstacles.toml) with a barrel on each leg: each is avoided to the right (presence above 0.55 at 0.8 s and at 9.4 s), and both waypoints are reached (mission complete)."
 
 $B record --out $F/estop $S --duration-s 4.0 --commands $F/scripts/estop.jsonl \
   --description "E-stop at 1.5 s, release at 2.5 s (hold), auto again at 3.0 s"

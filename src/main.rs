@@ -60,6 +60,10 @@ enum Command {
         /// Write the replayed trace here (`-` = stdout).
         #[arg(long)]
         trace: Option<PathBuf>,
+        /// Also record what the replay consumed as a new fixture in this directory (its golden
+        /// trace is this replay's).
+        #[arg(long, value_name = "OUT_DIR")]
+        record: Option<PathBuf>,
         /// Override a key over the fixture's configuration (repeatable).
         #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
         set: Vec<String>,
@@ -224,9 +228,12 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             commands,
             description,
         }),
-        Command::Replay { dir, trace, set } => {
-            odbot::cli::replay::run(&dir, trace.as_deref(), &set)
-        }
+        Command::Replay {
+            dir,
+            trace,
+            record,
+            set,
+        } => odbot::cli::replay::run(&dir, trace.as_deref(), record.as_deref(), &set),
         Command::Descriptors {
             image,
             json,

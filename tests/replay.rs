@@ -103,10 +103,30 @@ fn the_fixtures_show_what_their_names_say() {
         "table6 avoids to the right"
     );
     let t = trace("two-obstacles");
-    assert!(t.iter().any(|r| r.avoiding), "two-obstacles avoids");
+    // One avoidance episode (to the right) on each leg, then the mission ends.
+    let episodes_on_leg = |leg: usize| {
+        t.windows(2)
+            .filter(|w| !w[0].avoiding && w[1].avoiding && w[1].waypoint_index == Some(leg))
+            .count()
+    };
+    assert_eq!(
+        episodes_on_leg(0),
+        1,
+        "two-obstacles avoids the first barrel"
+    );
+    assert_eq!(
+        episodes_on_leg(1),
+        1,
+        "two-obstacles avoids the second barrel"
+    );
     assert!(
-        t.iter().any(|r| r.waypoint_index == Some(1)),
-        "reaches the first waypoint"
+        t.iter().all(|r| !r.avoiding || r.steer_deg > 0.0),
+        "always to the right"
+    );
+    assert_eq!(
+        t.last().and_then(|r| r.waypoint_index),
+        Some(2),
+        "both waypoints reached"
     );
     let t = trace("gps-dropout");
     let held = t
@@ -326,6 +346,171 @@ fn record_writes_the_fixture_layout_and_a_golden_trace_replay_reproduces() {
     );
     let (code, err) = replay_exit(&d);
     assert_eq!(code, Some(0), "{err}");
+
+    // Recorded again from the replay: the same inputs at the same times, the same trace.
+    let again = record_from_replay(&d, "record-again");
+    let (code, err) = replay_exit(&again);
+    assert_eq!(
+        code,
+        Some(0),
+        "the re-recording replays to its trace: {err}"
+    );
     let _ = std::fs::remove_dir_all(&d);
+    let _ = std::fs::remove_dir_all(&again);
     let _ = std::fs::remove_file(&script);
+}
+
+/// `odbot replay first --record <temp>` (which also checks `first` against its golden trace);
+/// checks the new fixture against `first` and returns its directory.
+fn record_from_replay(first: &Path, name: &str) -> PathBuf {
+    let again = temp_dir(name);
+    let o = odbot()
+        .arg("replay")
+        .arg(first)
+        .arg("--record")
+        .arg(&again)
+        .env_remove("REGENERATE")
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+    assert_same_recording(first, &again);
+    again
+}
+
+/// `again` (recorded from a replay of `first`) holds the inputs `first` holds, at the same
+/// times, up to the end of the replay, and the same golden trace.
+fn assert_same_recording(first: &Path, again: &Path) {
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap_or_default();
+    assert_eq!(
+        read(first, "expected/trace.jsonl"),
+        read(again, "expected/trace.jsonl"),
+        "the golden traces"
+    );
+    assert!(!read(again, "expected/trace.jsonl").is_empty());
+    let end_ms = replay::load(again, &[]).expect("load").meta.end_ms;
+    let upto = |text: String, t_of: fn(&str) -> Option<u64>| -> Vec<String> {
+        text.lines()
+            .filter(|l| t_of(l).is_some_and(|t| t <= end_ms))
+            .map(str::to_string)
+            .collect()
+    };
+    let csv_t = |l: &str| l.split_once(',').and_then(|(_, t)| t.parse().ok());
+    let gps_t = |l: &str| l.split_once('\t').and_then(|(t, _)| t.parse().ok());
+    let cmd_t = |l: &str| {
+        serde_json::from_str::<serde_json::Value>(l)
+            .ok()?
+            .get("t_ms")?
+            .as_u64()
+    };
+    let frames = upto(read(again, "frames.csv"), csv_t);
+    assert!(frames.len() >= 3, "{} frames re-recorded", frames.len());
+    assert_eq!(upto(read(first, "frames.csv"), csv_t), frames, "frames.csv");
+    assert_eq!(
+        upto(read(first, "gps.log"), gps_t),
+        upto(read(again, "gps.log"), gps_t)
+    );
+    assert_eq!(
+        upto(read(first, "commands.jsonl"), cmd_t),
+        upto(read(again, "commands.jsonl"), cmd_t)
+    );
+    // The pictures: PNG frames are the same pixels, MJPEG the same bytes.
+    let video_of = |d: &Path| replay::load(d, &[]).expect("load").video_path();
+    let (v1, v2) = (video_of(first), video_of(again));
+    assert_eq!(v1.file_name(), v2.file_name(), "the same video format");
+    let pictures = |p: &Path| -> Vec<(Vec<u8>, Option<Vec<u8>>)> {
+        odbot::video::open(p)
+            .expect("video")
+            .keep_jpeg()
+            .take(frames.len())
+            .map(|f| {
+                let f = f.expect("frame");
+                (f.image.data().to_vec(), f.jpeg)
+            })
+            .collect()
+    };
+    assert!(pictures(&v1) == pictures(&v2), "the frames differ");
+}
+
+/// An MJPEG camera's frames (here an MJPEG file, which delivers its JPEG bytes as a V4L2
+/// MJPEG camera does) are recorded byte for byte into `video.mjpeg`, replay from it, and
+/// survive a re-recording from the replay unchanged.
+#[test]
+fn an_mjpeg_camera_is_recorded_byte_for_byte_and_re_recorded_unchanged() {
+    let d = temp_dir("mjpeg-src");
+    std::fs::create_dir_all(&d).expect("mkdir");
+    // The Table 6 fixture's pictures as a webcam would send them: one JPEG each.
+    let jpegs: Vec<Vec<u8>> = odbot::video::open(fixtures_dir().join("table6").join("frames"))
+        .expect("table6 frames")
+        .take(20)
+        .map(|f| {
+            let img = f.expect("frame").image;
+            let mut out = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+                .encode(
+                    img.data(),
+                    img.width() as u32,
+                    img.height() as u32,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .expect("encode");
+            out
+        })
+        .collect();
+    let source = d.join("camera.mjpeg");
+    std::fs::write(&source, jpegs.concat()).expect("write mjpeg");
+
+    let first = temp_dir("mjpeg-rec");
+    let o = odbot()
+        .arg("record")
+        .arg("--out")
+        .arg(&first)
+        .args(["--duration-s", "2.0"])
+        .args(["--set", "camera.backend=file", "--set", "camera.fps=5"])
+        .arg("--set")
+        .arg(format!("camera.path={}", source.display()))
+        .args(["--set", "log.summary_period_s=0"])
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+    let csv = std::fs::read_to_string(first.join("frames.csv")).expect("frames.csv");
+    let seqs: Vec<usize> = csv
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split_once(',')?.0.parse().ok())
+        .collect();
+    assert!(seqs.len() >= 5, "{} frames in 2 s at 5 fps", seqs.len());
+    assert!(!first.join("frames").exists(), "no PNG re-encoding");
+    let recorded = std::fs::read(first.join("video.mjpeg")).expect("video.mjpeg");
+    let expected: Vec<u8> = seqs.iter().flat_map(|&s| jpegs[s].clone()).collect();
+    assert!(recorded == expected, "video.mjpeg is the camera's JPEGs");
+    let (code, err) = replay_exit(&first);
+    assert_eq!(code, Some(0), "{err}");
+
+    let again = record_from_replay(&first, "mjpeg-again");
+    let (code, err) = replay_exit(&again);
+    assert_eq!(code, Some(0), "{err}");
+    for p in [d, first, again] {
+        let _ = std::fs::remove_dir_all(p);
+    }
+}
+
+#[test]
+fn recording_a_replay_over_its_own_fixture_is_refused() {
+    let d = temp_dir("self-record");
+    copy_fixture("estop", &d);
+    let o = odbot()
+        .arg("replay")
+        .arg(&d)
+        .arg("--record")
+        .arg(d.join("."))
+        .env_remove("REGENERATE")
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(stderr_of(&o).contains("fixture being replayed"));
+    assert!(
+        d.join("expected/trace.jsonl").exists(),
+        "nothing was cleared"
+    );
+    let _ = std::fs::remove_dir_all(&d);
 }

@@ -3,10 +3,11 @@
 //! recorder taps of `Hooks` and writes a hardware-in-the-loop fixture (interfaces.md,
 //! "Fixtures"; keys of `fixture.toml` in `daemon::replay`):
 //!
-//! - camera frames as the camera delivered them: the device's MJPEG bytes appended to
-//!   `video.mjpeg` when `CameraFrame::raw` has the MJPG fourcc, otherwise lossless PNG in
-//!   `frames/` (the simulator, files, YUYV devices: the decoded image is the original), and
-//!   `frames.csv` with each frame's sequence number and arrival time;
+//! - camera frames as the camera delivered them: the MJPEG bytes appended to `video.mjpeg`
+//!   when `CameraFrame::raw` has the MJPG fourcc (a V4L2 MJPEG camera, an MJPEG file),
+//!   otherwise lossless PNG in `frames/` (the simulator, lossless files, YUYV devices: the
+//!   decoded image is the original), and `frames.csv` with each frame's sequence number and
+//!   arrival time (the writing is `daemon::recorder`'s, shared with `odbot replay --record`);
 //! - `gps.log`: every NMEA line the control loop took, with its arrival time;
 //! - `commands.jsonl`: every operator input, re-encoded as the MQTT message that carries it;
 //! - `fixture.toml`: the configuration with the mission resolved (origin and waypoints, so
@@ -21,15 +22,14 @@
 
 use super::CliError;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
-use crate::control::{Command, LocalFrame};
+use crate::control::LocalFrame;
 use crate::daemon::camera::CameraFrame;
 use crate::daemon::gps::GpsLine;
+use crate::daemon::recorder::{self, FixtureText, RecordError, RecordedVideo, VideoRecorder};
 use crate::daemon::replay::{self, CommandRow, FixtureMeta, FIXTURE_FORMAT};
 use crate::daemon::trace::TraceRecord;
 use crate::daemon::{self, DaemonError, Hooks, RemoteInput};
-use crate::video::frames_dir::FrameDirWriter;
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -49,8 +49,8 @@ pub struct RecordArgs {
     pub description: String,
 }
 
-fn io_err(path: &Path, e: impl std::fmt::Display) -> CliError {
-    CliError::Runtime(anyhow::anyhow!("{}: {e}", path.display()))
+fn write_failed(e: RecordError) -> CliError {
+    CliError::Runtime(anyhow::anyhow!(e))
 }
 
 fn bad(e: impl std::fmt::Display) -> CliError {
@@ -90,129 +90,31 @@ fn resolve_mission(cfg: &Config) -> Result<(LocalFrame, Vec<crate::config::Waypo
     Ok((frame, waypoints))
 }
 
-/// The MQTT message that carries an operator input (the inverse of the decoder).
-fn encode_input(t_ms: u64, input: &RemoteInput, frame: &LocalFrame) -> serde_json::Value {
-    use serde_json::json;
-    let (topic, payload) = match input {
-        RemoteInput::LinkUp => ("link", json!("up")),
-        RemoteInput::LinkDown => ("link", json!("down")),
-        RemoteInput::Command(c) => match c {
-            Command::EstopEngage => ("cmd/estop", json!("engage")),
-            Command::EstopRelease => ("cmd/estop", json!("release")),
-            Command::SetMode(m) => ("cmd/mode", json!(m.name())),
-            Command::Drive {
-                speed_mps,
-                steer_deg,
-                ttl_ms,
-            } => {
-                let mut o = json!({"speed_mps": speed_mps, "steer_deg": steer_deg});
-                if let (Some(t), Some(map)) = (ttl_ms, o.as_object_mut()) {
-                    map.insert("ttl_ms".into(), json!(t));
-                }
-                ("cmd/drive", o)
-            }
-            Command::Waypoints(w) => (
-                "cmd/waypoints",
-                serde_json::Value::Array(
-                    w.iter()
-                        .map(|p| {
-                            let ll = frame.to_latlon(*p);
-                            json!({"lat": ll.lat_deg, "lon": ll.lon_deg})
-                        })
-                        .collect(),
-                ),
-            ),
-        },
-    };
-    json!({"t_ms": t_ms, "topic": topic, "payload": payload})
-}
-
-/// What the frame writer thread produced.
-struct FramesWritten {
-    video: String,
-    rows: Vec<(u64, u64)>,
-    error: Option<String>,
-}
-
-/// Writes frames as they come (PNG, or the device's MJPEG bytes) until the tap closes.
-fn write_frames(out: PathBuf, rx: std::sync::mpsc::Receiver<Arc<CameraFrame>>) -> FramesWritten {
-    let mut w = FramesWritten {
-        video: "frames".into(),
-        rows: Vec::new(),
-        error: None,
-    };
-    let mut pngs: Option<FrameDirWriter> = None;
-    let mut mjpeg: Option<std::io::BufWriter<std::fs::File>> = None;
+/// Writes frames as they come until the tap closes; drains after an error so the camera
+/// thread never blocks.
+fn write_frames(
+    out: PathBuf,
+    rx: std::sync::mpsc::Receiver<Arc<CameraFrame>>,
+) -> Result<RecordedVideo, RecordError> {
+    let mut rec = VideoRecorder::new(&out);
+    let mut error = None;
     while let Ok(f) = rx.recv() {
-        if w.error.is_some() {
-            continue; // drain, so the camera thread never blocks
+        if error.is_some() {
+            continue;
         }
-        let is_mjpg = f.raw.as_ref().is_some_and(|r| &r.fourcc == b"MJPG");
-        let r = if w.rows.is_empty() && is_mjpg {
-            w.video = "video.mjpeg".into();
-            let path = out.join(&w.video);
-            std::fs::File::create(&path)
-                .map(|file| mjpeg = Some(std::io::BufWriter::new(file)))
-                .map_err(|e| format!("{}: {e}", path.display()))
-        } else {
-            Ok(())
-        };
-        let r = r.and_then(|()| match (&mut mjpeg, f.raw.as_ref()) {
-            (Some(file), Some(raw)) if is_mjpg => file
-                .write_all(&raw.bytes)
-                .map_err(|e| format!("video.mjpeg: {e}")),
-            (Some(_), _) => Err("the camera switched from MJPEG to another format".into()),
-            (None, _) => {
-                if pngs.is_none() {
-                    pngs = Some(
-                        FrameDirWriter::create(&out.join("frames")).map_err(|e| e.to_string())?,
-                    );
-                }
-                match &mut pngs {
-                    Some(p) => p
-                        .write_frame(&f.image)
-                        .map(|_| ())
-                        .map_err(|e| e.to_string()),
-                    None => Err("no frame writer".into()),
-                }
-            }
-        });
-        match r {
-            Ok(()) => w.rows.push((f.seq, f.captured_ms)),
-            Err(e) => w.error = Some(e),
+        let mjpeg = f
+            .raw
+            .as_ref()
+            .filter(|r| &r.fourcc == b"MJPG")
+            .map(|r| r.bytes.as_slice());
+        if let Err(e) = rec.push(f.seq, f.captured_ms, &f.image, mjpeg) {
+            error = Some(e);
         }
     }
-    if let Some(mut m) = mjpeg {
-        if let Err(e) = m.flush() {
-            w.error.get_or_insert(format!("video.mjpeg: {e}"));
-        }
+    match error {
+        Some(e) => Err(e),
+        None => rec.finish(),
     }
-    w
-}
-
-/// Removes what an earlier recording left in `out` (only the fixture's own files).
-fn clear_fixture(out: &Path) -> Result<(), CliError> {
-    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
-    for d in ["frames", "expected"] {
-        let p = out.join(d);
-        if p.exists() {
-            std::fs::remove_dir_all(&p).map_err(|e| io_err(&p, e))?;
-        }
-    }
-    for f in [
-        "frames.csv",
-        "gps.log",
-        "commands.jsonl",
-        "fixture.toml",
-        "video.mjpeg",
-        "video.y4m",
-    ] {
-        let p = out.join(f);
-        if p.exists() {
-            std::fs::remove_file(&p).map_err(|e| io_err(&p, e))?;
-        }
-    }
-    Ok(())
 }
 
 /// Sends the operator script to the daemon at its times (counted from `start`).
@@ -254,7 +156,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             out
         }
     };
-    clear_fixture(&args.out)?;
+    recorder::clear_fixture(&args.out).map_err(write_failed)?;
 
     let (frame_tx, frame_rx) = std::sync::mpsc::sync_channel(FRAME_QUEUE);
     let writer = {
@@ -305,12 +207,10 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         Err(DaemonError::Setup(m)) => return Err(bad(m)),
         Err(DaemonError::Failed(m)) => return Err(CliError::Runtime(anyhow::anyhow!(m))),
     };
-    let frames = writer
+    let video = writer
         .join()
-        .map_err(|_| CliError::Runtime(anyhow::anyhow!("the frame writer panicked")))?;
-    if let Some(e) = frames.error {
-        return Err(CliError::Runtime(anyhow::anyhow!("recording frames: {e}")));
-    }
+        .map_err(|_| CliError::Runtime(anyhow::anyhow!("the frame writer panicked")))?
+        .map_err(|e| CliError::Runtime(anyhow::anyhow!("recording frames: {e}")))?;
     let dropped = daemon::stats::Stats::get(&stats.tap_dropped);
     if dropped > 0 {
         tracing::warn!(
@@ -329,57 +229,38 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         )));
     };
     let (start_ms, end_ms) = (first.t_ms, last.t_ms);
-
-    let mut csv = String::from("frame,t_ms\n");
-    for (seq, t) in &frames.rows {
-        csv.push_str(&format!("{seq},{t}\n"));
-    }
-    let mut gps = String::new();
+    let mut gps = Vec::new();
     while let Ok(l) = gps_rx.try_recv() {
-        gps.push_str(&format!("{}\t{}\n", l.t_ms, l.line));
+        gps.push((l.t_ms, l.line));
     }
-    let mut commands = String::new();
-    while let Ok((t, input)) = remote_tap_rx.try_recv() {
-        commands.push_str(&encode_input(t, &input, &frame).to_string());
-        commands.push('\n');
+    let mut inputs = Vec::new();
+    while let Ok(i) = remote_tap_rx.try_recv() {
+        inputs.push(i);
     }
-
-    let mut fixture_cfg = cfg.clone();
-    fixture_cfg.mission.origin_lat = frame.origin().lat_deg;
-    fixture_cfg.mission.origin_lon = frame.origin().lon_deg;
-    fixture_cfg.mission.waypoints = waypoints;
-    // What replay stands for: the recorded video and NMEA, the mock motor.
-    fixture_cfg.camera.backend = CameraBackend::File;
-    fixture_cfg.camera.path = PathBuf::from(&frames.video);
-    fixture_cfg.gps.backend = GpsBackend::File;
-    fixture_cfg.gps.path = PathBuf::from("gps.log");
-    fixture_cfg.motor.backend = MotorBackend::Mock;
-    fixture_cfg.motor.path = PathBuf::new();
-    fixture_cfg.log.decision_log = PathBuf::new();
-    fixture_cfg.mqtt.enabled = false;
     let meta = FixtureMeta {
         format: FIXTURE_FORMAT,
         start_ms,
         end_ms,
-        video: frames.video.clone(),
+        video: video.name.clone(),
         description: args.description.clone(),
         recorded_with: format!("odbot {}", env!("CARGO_PKG_VERSION")),
         sets: args.sets.clone(),
         fault: String::new(),
     };
-    let toml = replay::fixture_toml(&meta, &fixture_cfg)
-        .map_err(|e| CliError::Runtime(anyhow::anyhow!("fixture.toml: {e}")))?;
+    let config = recorder::fixture_config(&cfg, &frame, waypoints, &video.name);
     let out = &args.out;
-    let write = |name: &str, text: &str| {
-        let p = out.join(name);
-        std::fs::write(&p, text).map_err(|e| io_err(&p, e))
-    };
-    write("frames.csv", &csv)?;
-    write("gps.log", &gps)?;
-    if !commands.is_empty() {
-        write("commands.jsonl", &commands)?;
-    }
-    write("fixture.toml", &toml)?;
+    recorder::write_fixture(
+        out,
+        &FixtureText {
+            video: &video,
+            gps: &gps,
+            inputs: &inputs,
+            frame: &frame,
+            meta: &meta,
+            config: &config,
+        },
+    )
+    .map_err(write_failed)?;
 
     let run = super::replay::replay_dir(out, &[])?;
     super::replay::write_file(
@@ -389,9 +270,9 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
     eprintln!(
         "recorded {}: {} frames, {} NMEA lines, {} operator inputs, {:.1} s ({:?}); golden trace: {} ticks (replayed at {:.0}x real time)",
         out.display(),
-        frames.rows.len(),
-        gps.lines().count(),
-        commands.lines().count(),
+        video.rows.len(),
+        gps.len(),
+        inputs.len(),
         (end_ms - start_ms) as f64 / 1e3,
         report.outcome,
         run.replayed.trace.len(),

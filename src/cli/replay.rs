@@ -1,11 +1,19 @@
-//! `odbot replay DIR [--trace FILE] [--set k=v]...`: replays a hardware-in-the-loop fixture
-//! through the daemon's control core and perception (`daemon::replay`) and compares the
-//! decision trace with `DIR/expected/trace.jsonl`. Exit status 0 equal, 1 different (the
-//! first differing tick and field are printed), 2 bad fixture (file and line named).
-//! `REGENERATE=1` rewrites the golden trace instead of comparing.
+//! `odbot replay DIR [--trace FILE] [--record OUT] [--set k=v]...`: replays a
+//! hardware-in-the-loop fixture through the daemon's control core and perception
+//! (`daemon::replay`) and compares the decision trace with `DIR/expected/trace.jsonl`. Exit
+//! status 0 equal, 1 different (the first differing tick and field are printed), 2 bad
+//! fixture (file and line named). `REGENERATE=1` rewrites the golden trace instead of
+//! comparing.
+//!
+//! `--record OUT` records the replay itself as a new fixture: the frames, NMEA lines and
+//! operator inputs the replay took, with their times, written by the same writer as
+//! `odbot record` (MJPEG bytes unchanged, other frames as PNG), the fixture's configuration
+//! with the replay's `--set`s applied, and this replay's trace as the golden one. Replaying
+//! OUT gives the same trace: the check that a recording holds everything a decision needs.
 
 use super::CliError;
-use crate::daemon::replay::{self, ReplayError, Replayed};
+use crate::daemon::recorder::{self, FixtureText};
+use crate::daemon::replay::{self, Consumed, Fixture, FixtureMeta, ReplayError, Replayed};
 use std::path::Path;
 use std::time::Instant;
 
@@ -26,19 +34,113 @@ impl ReplayRun {
 }
 
 fn input(e: ReplayError) -> CliError {
-    CliError::Input(anyhow::anyhow!(e))
+    match e {
+        ReplayError::Record(_) => CliError::Runtime(anyhow::anyhow!(e)),
+        _ => CliError::Input(anyhow::anyhow!(e)),
+    }
 }
 
 /// Loads and replays `dir` (no comparison).
 pub fn replay_dir(dir: &Path, sets: &[String]) -> Result<ReplayRun, CliError> {
+    replay_and_record(dir, sets, None)
+}
+
+/// Loads and replays `dir`, recording the replay as a fixture in `record` when given.
+pub fn replay_and_record(
+    dir: &Path,
+    sets: &[String],
+    record: Option<&Path>,
+) -> Result<ReplayRun, CliError> {
     let fx = replay::load(dir, sets).map_err(input)?;
+    let mut consumed = match record {
+        Some(out) => {
+            if same_dir(dir, out) {
+                return Err(CliError::Input(anyhow::anyhow!(
+                    "--record {}: that is the fixture being replayed",
+                    out.display()
+                )));
+            }
+            recorder::clear_fixture(out).map_err(|e| input(e.into()))?;
+            Some(Consumed::new(out))
+        }
+        None => None,
+    };
     let t0 = Instant::now();
-    let replayed = replay::replay(&fx).map_err(input)?;
+    let replayed = replay::replay_recording(&fx, consumed.as_mut()).map_err(input)?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    if let (Some(out), Some(c)) = (record, consumed) {
+        write_recording(out, &fx, sets, c, &replayed).map_err(input)?;
+    }
     Ok(ReplayRun {
         replayed,
         duration_ms: fx.duration_ms(),
-        wall_s: t0.elapsed().as_secs_f64(),
+        wall_s,
     })
+}
+
+fn same_dir(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
+}
+
+/// Writes the fixture of `--record`: what the replay consumed, its trace as the golden one.
+fn write_recording(
+    out: &Path,
+    fx: &Fixture,
+    sets: &[String],
+    consumed: Consumed,
+    replayed: &Replayed,
+) -> Result<(), ReplayError> {
+    let video = consumed.video.finish()?;
+    // The periodic ticks keep the original phase (start_ms); a replay that ended at mission
+    // completion ends the new recording at that tick, as the live recorder would.
+    let end_ms = match replayed.trace.last() {
+        Some(t) if replayed.mission_complete => t.t_ms,
+        _ => fx.meta.end_ms,
+    };
+    let mut all_sets = fx.meta.sets.clone();
+    all_sets.extend(sets.iter().cloned());
+    let meta = FixtureMeta {
+        end_ms,
+        video: video.name.clone(),
+        recorded_with: format!(
+            "odbot {} (replay of {})",
+            env!("CARGO_PKG_VERSION"),
+            fx.dir.display()
+        ),
+        sets: all_sets,
+        ..fx.meta.clone()
+    };
+    let frame = replay::mission_frame(&fx.config);
+    let config = recorder::fixture_config(
+        &fx.config,
+        &frame,
+        fx.config.mission.waypoints.clone(),
+        &video.name,
+    );
+    recorder::write_fixture(
+        out,
+        &FixtureText {
+            video: &video,
+            gps: &consumed.gps,
+            inputs: &consumed.inputs,
+            frame: &frame,
+            meta: &meta,
+            config: &config,
+        },
+    )?;
+    let golden = replay::golden_path(out);
+    let text = replay::trace_text(&replayed.trace);
+    std::fs::create_dir_all(out.join("expected"))
+        .and_then(|()| std::fs::write(&golden, text))
+        .map_err(|e| {
+            ReplayError::Record(recorder::RecordError {
+                path: golden.clone(),
+                why: e.to_string(),
+            })
+        })
 }
 
 /// Writes `text` to `path` (`-` = stdout), creating the parent directory.
@@ -61,7 +163,12 @@ pub fn regenerate() -> bool {
     std::env::var("REGENERATE").is_ok_and(|v| !v.is_empty() && v != "0")
 }
 
-pub fn run(dir: &Path, trace: Option<&Path>, sets: &[String]) -> Result<(), CliError> {
+pub fn run(
+    dir: &Path,
+    trace: Option<&Path>,
+    record: Option<&Path>,
+    sets: &[String],
+) -> Result<(), CliError> {
     let golden = replay::golden_path(dir);
     let regen = regenerate();
     // Read the golden trace first: a fixture without one is bad before any work is done.
@@ -70,7 +177,13 @@ pub fn run(dir: &Path, trace: Option<&Path>, sets: &[String]) -> Result<(), CliE
     } else {
         Some(replay::read_trace(&golden).map_err(input)?)
     };
-    let run = replay_dir(dir, sets)?;
+    let run = replay_and_record(dir, sets, record)?;
+    if let Some(out) = record {
+        eprintln!(
+            "recorded the replay as the fixture {} (golden trace: this replay's)",
+            out.display()
+        );
+    }
     let r = &run.replayed;
     let text = replay::trace_text(&r.trace);
     if let Some(path) = trace {

@@ -28,6 +28,7 @@ pub mod latency;
 pub mod motor;
 pub mod perceive;
 pub mod position;
+pub mod recorder;
 pub mod replay;
 pub mod sim;
 pub mod stats;

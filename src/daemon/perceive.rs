@@ -9,12 +9,38 @@ use super::camera::LatestFrame;
 use super::stats::Stats;
 use crate::control::avoid::PresenceReading;
 use crate::control::Perceived;
+use crate::perception::features::FeatureError;
 use crate::perception::pipeline::Perception;
+use crate::vision::RgbImage;
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::runtime::Handle;
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
+
+/// The presence reading of one frame: the centre, and the sides when the stage has them
+/// enabled (a failed side reading is logged and left out; the centre still counts). Shared
+/// with replay, so a fixture is perceived exactly as the live thread perceives.
+pub fn reading(
+    perception: &mut Perception,
+    image: &RgbImage,
+    seq: u64,
+) -> Result<PresenceReading, FeatureError> {
+    let r = perception.process(image)?;
+    let (left, right) = match perception.process_sides(image) {
+        Some(Ok(s)) => (Some(s.left), Some(s.right)),
+        Some(Err(e)) => {
+            tracing::warn!(frame = seq, error = %e, "side presence failed");
+            (None, None)
+        }
+        None => (None, None),
+    };
+    Ok(PresenceReading {
+        centre: r.presence,
+        left,
+        right,
+    })
+}
 
 /// Runs until cancelled or the camera is gone.
 pub fn run(
@@ -43,31 +69,19 @@ pub fn run(
         let Some(frame) = frames.borrow_and_update().clone() else {
             continue;
         };
-        match perception.process(&frame.image) {
-            Ok(r) => {
+        match reading(&mut perception, &frame.image, frame.seq) {
+            Ok(presence) => {
                 Stats::bump(&stats.frames_processed);
-                let (left, right) = match perception.process_sides(&frame.image) {
-                    Some(Ok(s)) => (Some(s.left), Some(s.right)),
-                    Some(Err(e)) => {
-                        tracing::warn!(frame = frame.seq, error = %e, "side presence failed");
-                        (None, None)
-                    }
-                    None => (None, None),
-                };
                 let latency_ms = frame.captured_at.elapsed().as_secs_f64() * 1e3;
                 let p = Perceived {
-                    presence: PresenceReading {
-                        centre: r.presence,
-                        left,
-                        right,
-                    },
+                    presence,
                     frame: frame.seq,
                     captured_ms: frame.captured_ms,
                     latency_ms,
                 };
                 tracing::debug!(
                     frame = frame.seq,
-                    presence = r.presence,
+                    presence = p.presence.centre,
                     latency_ms,
                     "perceived"
                 );

@@ -39,10 +39,10 @@
 //! not fail a fixture while any real change of decision does.
 
 use super::core::{Core, TickReport};
+use super::recorder::{RecordError, VideoRecorder};
 use super::trace::TraceRecord;
 use super::{core_settings, load_perception, DaemonError, RemoteInput};
 use crate::config::Config;
-use crate::control::avoid::PresenceReading;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
 use crate::io::remote::command::{decode, DecodeContext};
 use crate::video::{FrameProblem, VideoError};
@@ -67,6 +67,9 @@ pub enum ReplayError {
     /// The fixture's configuration or model cannot be used (exit status 2).
     #[error("{0}")]
     Setup(String),
+    /// Re-recording the replay (`--record`) failed to write (exit status 1).
+    #[error("recording the replay: {0}")]
+    Record(#[from] RecordError),
 }
 
 impl ReplayError {
@@ -483,11 +486,46 @@ enum Kind {
     Nmea,
 }
 
+/// What a replay consumed, in the order and with the times it took them: the material of a
+/// fixture recorded from the replay (`odbot replay --record`, written by `daemon::recorder`).
+/// A corrupt frame is not recorded (the live recorder never sees one: the camera thread
+/// drops it), so the re-recorded fixture replays to the same trace.
+pub struct Consumed {
+    pub video: VideoRecorder,
+    /// `(arrival ms, line)` of every NMEA line.
+    pub gps: Vec<(u64, String)>,
+    /// `(arrival ms, input)` of every operator input the decoder accepted.
+    pub inputs: Vec<(u64, RemoteInput)>,
+}
+
+impl Consumed {
+    /// Writes the video into `out` (an empty or cleared fixture directory).
+    pub fn new(out: &Path) -> Self {
+        Self {
+            video: VideoRecorder::new(out),
+            gps: Vec::new(),
+            inputs: Vec::new(),
+        }
+    }
+}
+
 /// Runs the fixture through the control core on the virtual clock.
 pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
+    replay_recording(fx, None)
+}
+
+/// [`replay`], handing every input it takes to `record` as well.
+pub fn replay_recording(
+    fx: &Fixture,
+    mut record: Option<&mut Consumed>,
+) -> Result<Replayed, ReplayError> {
     let cfg = &fx.config;
     let setup = |e: DaemonError| ReplayError::Setup(e.to_string());
     let mut perception = load_perception(cfg).map_err(setup)?;
+    if cfg.avoidance.policy.needs_sides() {
+        // As the live perception thread does: the policy reads the left and right halves.
+        perception.enable_sides();
+    }
     let frame = mission_frame(cfg);
     let waypoints: Vec<Enu> = cfg
         .mission
@@ -500,6 +538,9 @@ pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
     let video_path = fx.video_path();
     let mut video = crate::video::open(&video_path)
         .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;
+    if record.is_some() {
+        video = video.keep_jpeg();
+    }
     let frames_csv = fx.dir.join("frames.csv");
 
     let mut inputs: Vec<(u64, Kind, usize)> =
@@ -558,6 +599,9 @@ pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
             Kind::Nmea => {
                 let g = &fx.gps[i];
                 out.counts.nmea_lines += 1;
+                if let Some(r) = record.as_deref_mut() {
+                    r.gps.push((g.t_ms, g.line.clone()));
+                }
                 if let super::position::LineOutcome::Rejected(_) = core.on_nmea(g.t_ms, &g.line) {
                     out.counts.nmea_rejected += 1;
                 }
@@ -566,7 +610,11 @@ pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
             Kind::Command => {
                 let c = &fx.commands[i];
                 out.counts.commands += 1;
-                match command_input(c, &ctx) {
+                let input = command_input(c, &ctx);
+                if let (Some(r), Ok(i)) = (record.as_deref_mut(), &input) {
+                    r.inputs.push((c.t_ms, i.clone()));
+                }
+                match input {
                     Ok(RemoteInput::Command(cmd)) => {
                         core.on_command(cmd);
                         true
@@ -624,27 +672,29 @@ pub fn replay(fx: &Fixture) -> Result<Replayed, ReplayError> {
                     Some(Err(e)) => {
                         return Err(ReplayError::at(&video_path, None, e.to_string()));
                     }
-                    Some(Ok(f)) => match perception.process(&f.image) {
-                        Ok(r) => {
-                            out.counts.frames += 1;
-                            core.on_perceived(Perceived {
-                                presence: PresenceReading {
-                                    centre: r.presence,
-                                    left: None,
-                                    right: None,
-                                },
-                                frame: row.frame,
-                                captured_ms: row.t_ms,
-                                latency_ms: 0.0,
-                            });
-                            true
+                    Some(Ok(f)) => {
+                        if let Some(r) = record.as_deref_mut() {
+                            r.video
+                                .push(row.frame, row.t_ms, &f.image, f.jpeg.as_deref())?;
                         }
-                        Err(e) => {
-                            out.counts.perception_errors += 1;
-                            tracing::warn!(frame = row.frame, error = %e, "replay: perception failed");
-                            false
+                        match super::perceive::reading(&mut perception, &f.image, row.frame) {
+                            Ok(presence) => {
+                                out.counts.frames += 1;
+                                core.on_perceived(Perceived {
+                                    presence,
+                                    frame: row.frame,
+                                    captured_ms: row.t_ms,
+                                    latency_ms: 0.0,
+                                });
+                                true
+                            }
+                            Err(e) => {
+                                out.counts.perception_errors += 1;
+                                tracing::warn!(frame = row.frame, error = %e, "replay: perception failed");
+                                false
+                            }
                         }
-                    },
+                    }
                 }
             }
         };

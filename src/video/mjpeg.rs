@@ -348,6 +348,8 @@ pub struct MjpegReader<R> {
     next_index: u64,
     done: bool,
     scratch: Vec<u8>,
+    /// Copy each frame's stored bytes into [`Frame::jpeg`].
+    pub(crate) keep_jpeg: bool,
 }
 
 impl<R: Read> MjpegReader<R> {
@@ -362,6 +364,7 @@ impl<R: Read> MjpegReader<R> {
             next_index: 0,
             done: false,
             scratch: Vec::new(),
+            keep_jpeg: false,
         }
     }
 
@@ -424,12 +427,14 @@ impl<R: Read> Iterator for MjpegReader<R> {
                     let len = span.len.min(self.buf.len());
                     let decoded =
                         decode_frame(&self.buf[..len], span.dht_insert_at, &mut self.scratch);
+                    let jpeg = self.keep_jpeg.then(|| self.buf[..len].to_vec());
                     self.buf.drain(..len);
                     return Some(match decoded {
                         Ok(image) => Ok(Frame {
                             index,
                             image,
                             pts_ms: None,
+                            jpeg,
                         }),
                         Err(reason) => Err(VideoError::frame(
                             &self.name,

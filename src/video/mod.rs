@@ -53,6 +53,9 @@ pub struct Frame {
     pub image: RgbImage,
     /// Presentation time from the Y4M frame rate (`index / fps`), when the input has one.
     pub pts_ms: Option<f64>,
+    /// The frame's JPEG bytes exactly as the MJPEG input stores them, when the source was
+    /// asked to keep them ([`VideoSource::keep_jpeg`]): what a recorder copies unchanged.
+    pub jpeg: Option<Vec<u8>>,
 }
 
 /// A nominal frame rate as a ratio (the Y4M `F` tag), e.g. 30000:1001.
@@ -277,6 +280,16 @@ impl VideoSource {
             name,
             first_size: None,
         }
+    }
+
+    /// Makes an MJPEG source keep each frame's stored bytes in [`Frame::jpeg`] (a copy per
+    /// frame, so only recorders ask); no effect on other formats, whose decoded image is the
+    /// original.
+    pub fn keep_jpeg(mut self) -> Self {
+        if let Decoder::Mjpeg(r) = &mut self.decoder {
+            r.keep_jpeg = true;
+        }
+        self
     }
 
     pub fn kind(&self) -> VideoKind {

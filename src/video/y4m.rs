@@ -516,6 +516,7 @@ impl<R: Read> Iterator for Y4mReader<R> {
                 index,
                 image,
                 pts_ms: self.header.frame_rate.map(|r| r.pts_ms(index)),
+                jpeg: None,
             })),
             Ok(None) => {
                 self.done = true;

@@ -11,8 +11,9 @@ use crate::vision::RgbImage;
 #[derive(Clone, Debug)]
 pub struct CapturedFrame {
     pub image: RgbImage,
-    /// The bytes exactly as a device delivered them (V4L2 MJPG or YUYV), for the recorder;
-    /// `None` for sources whose decoded image is the original (files, the simulator).
+    /// The bytes exactly as a device delivered them (V4L2 MJPG or YUYV, an MJPEG file's
+    /// JPEG), for the recorder; `None` for sources whose decoded image is the original
+    /// (lossless files, the simulator).
     pub raw: Option<RawFrame>,
 }
 
