@@ -236,6 +236,10 @@ pub struct AvoidanceConfig {
     pub side_tie_margin: f64,
     /// `freer_side`: a side stays guarded this far after an obstacle was last seen on it.
     pub side_memory_m: f64,
+    /// `freer_side`: frames in a row above the guard threshold before a side is guarded.
+    pub side_persist_frames: u32,
+    /// `freer_side`: the longest a side's guard stays armed without a break (0 = no limit).
+    pub side_guard_max_m: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -393,6 +397,8 @@ impl Default for Config {
                 side_escape_margin: avoid.side_escape_margin,
                 side_tie_margin: avoid.side_tie_margin,
                 side_memory_m: avoid.side_memory_m,
+                side_persist_frames: avoid.side_persist_frames,
+                side_guard_max_m: avoid.side_guard_max_m,
             },
             limits: Limits::default(),
             failsafe: FailsafeParams::default(),
@@ -785,6 +791,33 @@ impl Config {
             "avoidance.hold_after_m",
             "must be >= 0".into(),
         );
+        for (key, v) in [
+            ("avoidance.side_guard_threshold", a.side_guard_threshold),
+            ("avoidance.side_escape_threshold", a.side_escape_threshold),
+            ("avoidance.side_escape_margin", a.side_escape_margin),
+            ("avoidance.side_tie_margin", a.side_tie_margin),
+        ] {
+            check(
+                (0.0..=1.0).contains(&v),
+                key,
+                format!("must be in [0, 1], got {v}"),
+            );
+        }
+        for (key, v) in [
+            ("avoidance.side_memory_m", a.side_memory_m),
+            ("avoidance.side_guard_max_m", a.side_guard_max_m),
+        ] {
+            check(
+                v.is_finite() && v >= 0.0,
+                key,
+                format!("must be >= 0, got {v}"),
+            );
+        }
+        check(
+            a.side_persist_frames >= 1,
+            "avoidance.side_persist_frames",
+            "must be at least 1 (frames)".into(),
+        );
         let nav = &self.navigation;
         check(
             nav.heading_deadband_deg.is_finite() && (0.0..90.0).contains(&nav.heading_deadband_deg),
@@ -884,6 +917,8 @@ impl Config {
                 side_escape_margin: a.side_escape_margin,
                 side_tie_margin: a.side_tie_margin,
                 side_memory_m: a.side_memory_m,
+                side_persist_frames: a.side_persist_frames,
+                side_guard_max_m: a.side_guard_max_m,
             },
             limits: self.limits,
             failsafe: self.failsafe,

@@ -91,6 +91,28 @@ pub struct AvoidParams {
     /// the robot (the camera sees +-22 deg).
     #[serde(default = "default_side_memory")]
     pub side_memory_m: f64,
+    /// `FreerSide`: a side counts as obstructed (arming the guard) only when its presence is
+    /// above `side_guard_threshold` in this many consecutive frames: one noisy frame does not
+    /// stop navigation from turning.
+    #[serde(default = "default_side_persist")]
+    pub side_persist_frames: u32,
+    /// `FreerSide`: the longest distance one side's guard may hold navigation off its course
+    /// (navigation wants that side, the guard keeps it straight) without a break; then the
+    /// guard is dropped until that side reads clear again (0 = no limit). An obstacle beside
+    /// the robot is passed within a few metres of driving straight; a guard that holds on far
+    /// beyond that is the network's baseline on that half of the view, and it would keep the
+    /// robot from ever turning towards its target. Turning then brings whatever is there into
+    /// the centre region, which avoidance watches.
+    #[serde(default = "default_side_guard_max")]
+    pub side_guard_max_m: f64,
+}
+
+fn default_side_persist() -> u32 {
+    2
+}
+
+fn default_side_guard_max() -> f64 {
+    3.0
 }
 
 fn default_side_memory() -> f64 {
@@ -141,6 +163,8 @@ impl Default for AvoidParams {
             side_escape_margin: default_side_escape_margin(),
             side_tie_margin: default_side_tie(),
             side_memory_m: default_side_memory(),
+            side_persist_frames: default_side_persist(),
+            side_guard_max_m: default_side_guard_max(),
         }
     }
 }
@@ -169,15 +193,68 @@ pub enum AvoidStep {
     Ended,
 }
 
-/// Avoidance state: whether an episode is running and to which side, and (`FreerSide`) for
-/// how much further navigation must not steer towards each side.
+/// Avoidance state: whether an episode is running and to which side, and (`FreerSide`) the
+/// guard of each side.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Avoider {
     active: Option<Side>,
-    /// Distance still to drive before navigation may steer left / right again: an obstacle
-    /// seen on that side has left the view but may still be beside the robot.
-    guard_left_m: f64,
-    guard_right_m: f64,
+    left: SideGuard,
+    right: SideGuard,
+    /// The frame of the last reading, to count consecutive frames rather than ticks.
+    last_frame: Option<u64>,
+}
+
+/// `FreerSide`'s memory of an obstacle seen on one side.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct SideGuard {
+    /// Distance still to drive before navigation may steer to this side again: an obstacle
+    /// seen there has left the view but may still be beside the robot.
+    remaining_m: f64,
+    /// Consecutive frames with this side's presence above the guard threshold.
+    streak: u32,
+    /// Distance driven with the guard holding navigation off this side, without a break.
+    held_m: f64,
+    /// The guard ran its longest (`side_guard_max_m`); it re-arms after a clear reading.
+    spent: bool,
+}
+
+impl SideGuard {
+    fn armed(&self) -> bool {
+        self.remaining_m > 0.0
+    }
+
+    /// One tick: `reading` is this side's presence when the frame is new; `holding` whether
+    /// navigation wants to steer to this side (so an armed guard is holding it off).
+    fn observe(
+        &mut self,
+        params: &AvoidParams,
+        reading: Option<f64>,
+        holding: bool,
+        driven_m: f64,
+    ) {
+        self.remaining_m = (self.remaining_m - driven_m).max(0.0);
+        if let Some(p) = reading {
+            if finite_or_zero(p) > params.side_guard_threshold {
+                self.streak = self.streak.saturating_add(1);
+            } else {
+                self.streak = 0;
+                self.spent = false;
+            }
+            if self.streak >= params.side_persist_frames.max(1) && !self.spent {
+                self.remaining_m = params.side_memory_m.max(f64::MIN_POSITIVE);
+            }
+        }
+        if self.armed() && holding {
+            self.held_m += driven_m;
+            if params.side_guard_max_m > 0.0 && self.held_m > params.side_guard_max_m {
+                self.remaining_m = 0.0;
+                self.spent = true;
+            }
+        }
+        if !self.armed() || !holding {
+            self.held_m = 0.0;
+        }
+    }
 }
 
 impl Avoider {
@@ -190,24 +267,29 @@ impl Avoider {
         *self = Self::default();
     }
 
+    /// One tick, each call a new frame, without navigation or motion.
     pub fn step(&mut self, params: &AvoidParams, presence: PresenceReading) -> AvoidStep {
-        self.step_nav(params, presence, 0.0, 0.0)
+        let frame = self.last_frame.map_or(0, |f| f.wrapping_add(1));
+        self.step_nav(params, presence, frame, 0.0, 0.0)
     }
 
-    /// [`Avoider::step`] knowing where navigation wants to steer (`nav_steer_deg`, positive =
-    /// right) and how far the robot drove since the last tick: `FreerSide` breaks side ties
-    /// towards the navigation side, so the detour is the shorter one, and remembers for
-    /// `side_memory_m` on which side it last saw an obstacle.
+    /// [`Avoider::step`] for the reading of `frame`, knowing where navigation wants to steer
+    /// (`nav_steer_deg`, positive = right) and how far the robot drove since the last tick:
+    /// `FreerSide` breaks side ties towards the navigation side, so the detour is the shorter
+    /// one, and remembers for `side_memory_m` on which side it last saw an obstacle.
     pub fn step_nav(
         &mut self,
         params: &AvoidParams,
         presence: PresenceReading,
+        frame: u64,
         nav_steer_deg: f64,
         driven_m: f64,
     ) -> AvoidStep {
         if params.policy == AvoidPolicy::FreerSide {
-            self.observe_sides(params, presence, driven_m);
+            let new_frame = self.last_frame != Some(frame);
+            self.observe_sides(params, presence, new_frame, nav_steer_deg, driven_m);
         }
+        self.last_frame = Some(frame);
         // A non-finite presence never starts an episode (and ends one): the perception stage
         // guarantees finite values, this is belt and braces.
         let limit = if self.active.is_some() {
@@ -238,18 +320,25 @@ impl Avoider {
 }
 
 impl Avoider {
-    fn observe_sides(&mut self, params: &AvoidParams, presence: PresenceReading, driven_m: f64) {
+    fn observe_sides(
+        &mut self,
+        params: &AvoidParams,
+        presence: PresenceReading,
+        new_frame: bool,
+        nav_steer_deg: f64,
+        driven_m: f64,
+    ) {
         let driven_m = finite_or_zero(driven_m).max(0.0);
-        self.guard_left_m = (self.guard_left_m - driven_m).max(0.0);
-        self.guard_right_m = (self.guard_right_m - driven_m).max(0.0);
-        if let (Some(l), Some(r)) = (presence.left, presence.right) {
-            if finite_or_zero(l) > params.side_guard_threshold {
-                self.guard_left_m = params.side_memory_m.max(f64::MIN_POSITIVE);
-            }
-            if finite_or_zero(r) > params.side_guard_threshold {
-                self.guard_right_m = params.side_memory_m.max(f64::MIN_POSITIVE);
-            }
-        }
+        let (l, r) = match (presence.left, presence.right) {
+            (Some(l), Some(r)) if new_frame => (Some(l), Some(r)),
+            _ => (None, None),
+        };
+        // During an episode avoidance steers, not navigation: no guard is holding it.
+        let navigating = self.active.is_none();
+        self.left
+            .observe(params, l, navigating && nav_steer_deg < 0.0, driven_m);
+        self.right
+            .observe(params, r, navigating && nav_steer_deg > 0.0, driven_m);
     }
 
     /// Navigation's steering after avoidance had its say. `FreerSide` only: away (full
@@ -275,10 +364,10 @@ impl Avoider {
             }
         }
         let mut steer = nav_steer_deg;
-        if self.guard_right_m > 0.0 && steer > 0.0 {
+        if self.right.armed() && steer > 0.0 {
             steer = 0.0;
         }
-        if self.guard_left_m > 0.0 && steer < 0.0 {
+        if self.left.armed() && steer < 0.0 {
             steer = 0.0;
         }
         steer
@@ -451,6 +540,18 @@ mod tests {
         );
     }
 
+    /// One tick on a new frame (the test's frames count from 0 for each avoider).
+    fn nav(
+        a: &mut Avoider,
+        p: &AvoidParams,
+        r: PresenceReading,
+        nav_steer_deg: f64,
+        driven_m: f64,
+    ) -> AvoidStep {
+        let frame = a.last_frame.map_or(0, |f| f + 1);
+        a.step_nav(p, r, frame, nav_steer_deg, driven_m)
+    }
+
     fn sides(c: f64, l: f64, r: f64) -> PresenceReading {
         PresenceReading {
             centre: c,
@@ -465,13 +566,13 @@ mod tests {
         let mut a = Avoider::default();
         // Obstacle right of centre: the right half sees more of it, turn left.
         assert!(matches!(
-            a.step_nav(&p, sides(0.7, 0.2, 0.6), 10.0, 0.1),
+            nav(&mut a, &p, sides(0.7, 0.2, 0.6), 10.0, 0.1),
             AvoidStep::Avoid { side: Side::Left, steer_deg, started: true, .. } if steer_deg == -30.0
         ));
         // Turning left moves it into the right half: the side stays, and the episode runs
         // on below the start threshold (hysteresis down to 0.35).
         assert!(matches!(
-            a.step_nav(&p, sides(0.4, 0.0, 0.9), 10.0, 0.1),
+            nav(&mut a, &p, sides(0.4, 0.0, 0.9), 10.0, 0.1),
             AvoidStep::Avoid {
                 side: Side::Left,
                 started: false,
@@ -479,7 +580,7 @@ mod tests {
             }
         ));
         assert_eq!(
-            a.step_nav(&p, sides(0.3, 0.0, 0.3), 10.0, 0.1),
+            nav(&mut a, &p, sides(0.3, 0.0, 0.3), 10.0, 0.1),
             AvoidStep::Ended
         );
     }
@@ -487,14 +588,14 @@ mod tests {
     #[test]
     fn freer_side_breaks_ties_towards_the_navigation_side() {
         let p = AvoidParams::freer_side();
-        for (nav, side) in [(-5.0, Side::Left), (5.0, Side::Right), (0.0, p.side)] {
+        for (nav_deg, side) in [(-5.0, Side::Left), (5.0, Side::Right), (0.0, p.side)] {
             let mut a = Avoider::default();
             assert!(
                 matches!(
-                    a.step_nav(&p, sides(0.8, 0.30, 0.32), nav, 0.1),
+                    nav(&mut a, &p, sides(0.8, 0.30, 0.32), nav_deg, 0.1),
                     AvoidStep::Avoid { side: s, .. } if s == side
                 ),
-                "nav {nav}"
+                "nav {nav_deg}"
             );
         }
     }
@@ -503,11 +604,18 @@ mod tests {
     fn freer_side_never_steers_back_towards_an_obstacle_it_saw_until_it_drove_past() {
         let p = AvoidParams::freer_side();
         let mut a = Avoider::default();
-        // Obstacle in the right half, centre clear: navigation wants right, goes straight.
+        // Obstacle in the right half, centre clear: after two frames in a row (one could be
+        // noise) navigation wants right and goes straight.
         assert_eq!(
-            a.step_nav(&p, sides(0.1, 0.0, 0.4), 20.0, 0.1),
+            nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1),
             AvoidStep::Clear
         );
+        assert_eq!(
+            a.shape_nav(&p, sides(0.1, 0.0, 0.4), 20.0),
+            20.0,
+            "one frame"
+        );
+        nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1);
         assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.4), 20.0), 0.0);
         assert_eq!(
             a.shape_nav(&p, sides(0.1, 0.0, 0.4), -20.0),
@@ -516,17 +624,68 @@ mod tests {
         );
         // It leaves the view; the guard holds for side_memory_m (1.5 m) of driving.
         for _ in 0..14 {
-            a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+            nav(&mut a, &p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
             assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 0.0);
         }
-        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
-        a.step_nav(&p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        nav(&mut a, &p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
+        nav(&mut a, &p, sides(0.1, 0.0, 0.0), 20.0, 0.1);
         assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 20.0);
         // Very close at the edge of the view: steer away at full lock.
         assert_eq!(a.shape_nav(&p, sides(0.1, 0.7, 0.0), -20.0), 30.0);
         // The thesis' policy is left alone.
         let fixed = AvoidParams::default();
         assert_eq!(a.shape_nav(&fixed, sides(0.1, 0.9, 0.9), -20.0), -20.0);
+    }
+
+    #[test]
+    fn freer_side_guard_needs_consecutive_frames_not_ticks() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // One high frame between clear ones, ticked many times: never guarded.
+        for (frame, right) in [(0, 0.1), (1, 0.5), (2, 0.1), (3, 0.5), (4, 0.1)] {
+            for _ in 0..5 {
+                a.step_nav(&p, sides(0.1, 0.0, right), frame, 20.0, 0.02);
+                assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 20.0);
+            }
+        }
+        // Two high frames in a row: guarded.
+        a.step_nav(&p, sides(0.1, 0.0, 0.5), 5, 20.0, 0.02);
+        a.step_nav(&p, sides(0.1, 0.0, 0.5), 6, 20.0, 0.02);
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 0.0);
+    }
+
+    #[test]
+    fn freer_side_guard_that_never_ends_is_dropped_after_its_longest_run() {
+        let p = AvoidParams::freer_side();
+        let mut a = Avoider::default();
+        // A right half that reads 0.4 all the way (the network's baseline on this view):
+        // guarded for side_guard_max_m (3 m), then navigation may turn right.
+        let mut driven = 0.0;
+        while a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0) == 0.0 || driven < 0.2 {
+            nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1);
+            driven += 0.1;
+            assert!(driven < 5.0, "the guard never ended");
+        }
+        assert!((3.0..3.4).contains(&driven), "{driven} m");
+        // It stays dropped while the side reads the same...
+        nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1);
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 20.0);
+        // ...and re-arms after a clear reading.
+        nav(&mut a, &p, sides(0.1, 0.0, 0.1), 20.0, 0.1);
+        nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1);
+        nav(&mut a, &p, sides(0.1, 0.0, 0.4), 20.0, 0.1);
+        assert_eq!(a.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0), 0.0);
+        // Only holding counts: an obstacle passed on the right while navigation wants to go
+        // straight or left stays guarded however long it is in view.
+        let mut b = Avoider::default();
+        for _ in 0..60 {
+            nav(&mut b, &p, sides(0.1, 0.0, 0.4), -5.0, 0.1);
+        }
+        assert_eq!(
+            b.shape_nav(&p, sides(0.1, 0.0, 0.0), 20.0),
+            0.0,
+            "after 6 m"
+        );
     }
 
     #[test]

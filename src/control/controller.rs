@@ -454,6 +454,7 @@ impl Controller {
         let command = match self.avoider.step_nav(
             &self.params.avoid,
             per.presence,
+            per.frame,
             nav_command.steer_deg,
             driven_m,
         ) {
