@@ -672,14 +672,17 @@ fn manual_mode_holds_when_the_broker_goes_away() {
         telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
             .await
             .expect("manual mode");
-        // A long ttl: only the link-loss policy can stop this before 5 s.
+        // A long ttl: only the link-loss policy can stop this before 5 s. The wait starts
+        // after what is logged now and looks for this command's speed: the auto mode the
+        // daemon started in may have logged a drive before the switch to manual.
+        let before = d.motor().len();
         op.publish(
             &d.topic("cmd/drive"),
             r#"{"speed_mps":0.4,"steer_deg":0,"ttl_ms":5000}"#,
         )
         .await;
         let (go_i, _) = d
-            .wait_motor(0, Duration::from_secs(2), |c| c.speed_mps > 0.0)
+            .wait_motor(before, Duration::from_secs(2), |c| c.speed_mps == 0.4)
             .await
             .expect("driving by hand");
         let _ = d.drain_events();
@@ -696,7 +699,11 @@ fn manual_mode_holds_when_the_broker_goes_away() {
             "stopped {reaction_ms} ms after the broker died"
         );
         tokio::time::sleep(Duration::from_millis(300)).await;
-        assert!(d.motor()[stop_i..].iter().all(|c| c.speed_mps == 0.0));
+        assert!(
+            d.motor()[stop_i..].iter().all(|c| c.speed_mps == 0.0),
+            "{:?}",
+            &d.motor()[go_i..]
+        );
         let events = d.drain_events();
         assert!(
             events
