@@ -417,49 +417,40 @@ fn assert_same_recording(first: &Path, again: &Path) {
     let video_of = |d: &Path| replay::load(d, &[]).expect("load").video_path();
     let (v1, v2) = (video_of(first), video_of(again));
     assert_eq!(v1.file_name(), v2.file_name(), "the same video format");
-    let pictures = |p: &Path| -> Vec<(Vec<u8>, Option<Vec<u8>>)> {
+    let pictures = |p: &Path| -> Vec<(Vec<u8>, Option<odbot::video::Stored>)> {
         odbot::video::open(p)
             .expect("video")
-            .keep_jpeg()
+            .keep_stored()
             .take(frames.len())
             .map(|f| {
                 let f = f.expect("frame");
-                (f.image.data().to_vec(), f.jpeg)
+                (f.image.data().to_vec(), f.stored)
             })
             .collect()
     };
     assert!(pictures(&v1) == pictures(&v2), "the frames differ");
 }
 
-/// An MJPEG camera's frames (here an MJPEG file, which delivers its JPEG bytes as a V4L2
-/// MJPEG camera does) are recorded byte for byte into `video.mjpeg`, replay from it, and
-/// survive a re-recording from the replay unchanged.
-#[test]
-fn an_mjpeg_camera_is_recorded_byte_for_byte_and_re_recorded_unchanged() {
-    let d = temp_dir("mjpeg-src");
-    std::fs::create_dir_all(&d).expect("mkdir");
-    // The Table 6 fixture's pictures as a webcam would send them: one JPEG each.
-    let jpegs: Vec<Vec<u8>> = odbot::video::open(fixtures_dir().join("table6").join("frames"))
+/// The Table 6 fixture's first 20 pictures, the camera's view for the camera-format tests.
+fn camera_pictures() -> Vec<odbot::vision::RgbImage> {
+    odbot::video::open(fixtures_dir().join("table6").join("frames"))
         .expect("table6 frames")
         .take(20)
-        .map(|f| {
-            let img = f.expect("frame").image;
-            let mut out = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
-                .encode(
-                    img.data(),
-                    img.width() as u32,
-                    img.height() as u32,
-                    image::ExtendedColorType::Rgb8,
-                )
-                .expect("encode");
-            out
-        })
-        .collect();
-    let source = d.join("camera.mjpeg");
-    std::fs::write(&source, jpegs.concat()).expect("write mjpeg");
+        .map(|f| f.expect("frame").image)
+        .collect()
+}
 
-    let first = temp_dir("mjpeg-rec");
+/// Records 2 s with the file camera on `source` (simulated GPS and vehicle), checks that the
+/// fixture's video is `video_name` and that each recorded frame is stored as the camera
+/// delivered frame `seq` (`delivered[seq]`), replays it, records it again from the replay
+/// and checks that the two recordings agree.
+fn record_a_camera_file(
+    source: &Path,
+    tag: &str,
+    video_name: &str,
+    delivered: &[odbot::video::Stored],
+) {
+    let first = temp_dir(&format!("{tag}-rec"));
     let o = odbot()
         .arg("record")
         .arg("--out")
@@ -480,18 +471,89 @@ fn an_mjpeg_camera_is_recorded_byte_for_byte_and_re_recorded_unchanged() {
         .collect();
     assert!(seqs.len() >= 5, "{} frames in 2 s at 5 fps", seqs.len());
     assert!(!first.join("frames").exists(), "no PNG re-encoding");
-    let recorded = std::fs::read(first.join("video.mjpeg")).expect("video.mjpeg");
-    let expected: Vec<u8> = seqs.iter().flat_map(|&s| jpegs[s].clone()).collect();
-    assert!(recorded == expected, "video.mjpeg is the camera's JPEGs");
+    let stored: Vec<odbot::video::Stored> = odbot::video::open(first.join(video_name))
+        .expect("the recorded video")
+        .keep_stored()
+        .map(|f| f.expect("frame").stored.expect("stored"))
+        .collect();
+    let expected: Vec<odbot::video::Stored> = seqs.iter().map(|&s| delivered[s].clone()).collect();
+    assert!(
+        stored == expected,
+        "{video_name} holds the camera's frames as delivered"
+    );
     let (code, err) = replay_exit(&first);
     assert_eq!(code, Some(0), "{err}");
-
-    let again = record_from_replay(&first, "mjpeg-again");
+    let again = record_from_replay(&first, &format!("{tag}-again"));
     let (code, err) = replay_exit(&again);
     assert_eq!(code, Some(0), "{err}");
-    for p in [d, first, again] {
+    for p in [first, again] {
         let _ = std::fs::remove_dir_all(p);
     }
+}
+
+/// An MJPEG camera's frames (here an MJPEG file, which delivers its JPEG bytes as a V4L2
+/// MJPEG camera does) are recorded byte for byte into `video.mjpeg`, replay from it, and
+/// survive a re-recording from the replay unchanged.
+#[test]
+fn an_mjpeg_camera_is_recorded_byte_for_byte_and_re_recorded_unchanged() {
+    let d = temp_dir("mjpeg-src");
+    std::fs::create_dir_all(&d).expect("mkdir");
+    let jpegs: Vec<Vec<u8>> = camera_pictures()
+        .iter()
+        .map(|img| {
+            let mut out = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+                .encode(
+                    img.data(),
+                    img.width() as u32,
+                    img.height() as u32,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .expect("encode");
+            out
+        })
+        .collect();
+    let source = d.join("camera.mjpeg");
+    std::fs::write(&source, jpegs.concat()).expect("write mjpeg");
+    let delivered: Vec<_> = jpegs.into_iter().map(odbot::video::Stored::Jpeg).collect();
+    record_a_camera_file(&source, "mjpeg", "video.mjpeg", &delivered);
+    let _ = std::fs::remove_dir_all(d);
+}
+
+/// A YUYV camera's frames (here a 4:2:2 Y4M file, which delivers its samples as YUYV as a
+/// V4L2 YUYV camera does) are recorded sample for sample into a 4:2:2 `video.y4m`.
+#[test]
+fn a_yuyv_camera_is_recorded_sample_for_sample_and_re_recorded_unchanged() {
+    use odbot::video::y4m::{rgb_to_ycbcr_limited, ColorRange};
+    let d = temp_dir("yuyv-src");
+    std::fs::create_dir_all(&d).expect("mkdir");
+    let pictures = camera_pictures();
+    let (w, h) = (pictures[0].width(), pictures[0].height());
+    let mut y4m = format!("YUV4MPEG2 W{w} H{h} F5:1 Ip A1:1 C422\n").into_bytes();
+    let mut delivered = Vec::new();
+    for img in &pictures {
+        let (mut luma, mut cb, mut cr, mut yuyv) = (vec![], vec![], vec![], vec![]);
+        for y in 0..h {
+            for x in (0..w).step_by(2) {
+                let [y0, b, r] = rgb_to_ycbcr_limited(img.pixel(x, y));
+                let [y1, _, _] = rgb_to_ycbcr_limited(img.pixel(x + 1, y));
+                luma.extend([y0, y1]);
+                cb.push(b);
+                cr.push(r);
+                yuyv.extend([y0, b, y1, r]);
+            }
+        }
+        y4m.extend_from_slice(b"FRAME\n");
+        y4m.extend(luma.into_iter().chain(cb).chain(cr));
+        delivered.push(odbot::video::Stored::Yuyv {
+            bytes: yuyv,
+            range: ColorRange::Limited,
+        });
+    }
+    let source = d.join("camera.y4m");
+    std::fs::write(&source, y4m).expect("write y4m");
+    record_a_camera_file(&source, "yuyv", "video.y4m", &delivered);
+    let _ = std::fs::remove_dir_all(d);
 }
 
 #[test]

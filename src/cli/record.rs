@@ -3,11 +3,11 @@
 //! recorder taps of `Hooks` and writes a hardware-in-the-loop fixture (interfaces.md,
 //! "Fixtures"; keys of `fixture.toml` in `daemon::replay`):
 //!
-//! - camera frames as the camera delivered them: the MJPEG bytes appended to `video.mjpeg`
-//!   when `CameraFrame::raw` has the MJPG fourcc (a V4L2 MJPEG camera, an MJPEG file),
-//!   otherwise lossless PNG in `frames/` (the simulator, lossless files, YUYV devices: the
-//!   decoded image is the original), and `frames.csv` with each frame's sequence number and
-//!   arrival time (the writing is `daemon::recorder`'s, shared with `odbot replay --record`);
+//! - camera frames as the camera delivered them: MJPEG bytes appended to `video.mjpeg` (a
+//!   V4L2 MJPEG camera, an MJPEG file), YUYV samples into a 4:2:2 `video.y4m` (a V4L2 YUYV
+//!   camera, a 4:2:2 Y4M file), otherwise lossless PNG in `frames/` (the simulator, lossless
+//!   files), and `frames.csv` with each frame's sequence number and arrival time (the
+//!   writing is `daemon::recorder`'s, shared with `odbot replay --record`);
 //! - `gps.log`: every NMEA line the control loop took, with its arrival time;
 //! - `commands.jsonl`: every operator input, re-encoded as the MQTT message that carries it;
 //! - `fixture.toml`: the configuration with the mission resolved (origin and waypoints, so
@@ -29,6 +29,7 @@ use crate::daemon::recorder::{self, FixtureText, RecordError, RecordedVideo, Vid
 use crate::daemon::replay::{self, CommandRow, FixtureMeta, FIXTURE_FORMAT};
 use crate::daemon::trace::TraceRecord;
 use crate::daemon::{self, DaemonError, Hooks, RemoteInput};
+use crate::io::camera::Delivered;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -102,12 +103,8 @@ fn write_frames(
         if error.is_some() {
             continue;
         }
-        let mjpeg = f
-            .raw
-            .as_ref()
-            .filter(|r| &r.fourcc == b"MJPG")
-            .map(|r| r.bytes.as_slice());
-        if let Err(e) = rec.push(f.seq, f.captured_ms, &f.image, mjpeg) {
+        let delivered = f.raw.as_ref().map_or(Delivered::Decoded, |r| r.delivered());
+        if let Err(e) = rec.push(f.seq, f.captured_ms, &f.image, delivered) {
             error = Some(e);
         }
     }

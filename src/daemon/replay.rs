@@ -44,6 +44,7 @@ use super::trace::TraceRecord;
 use super::{core_settings, load_perception, DaemonError, RemoteInput};
 use crate::config::Config;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
+use crate::io::camera::Delivered;
 use crate::io::remote::command::{decode, DecodeContext};
 use crate::video::{FrameProblem, VideoError};
 use std::path::{Path, PathBuf};
@@ -539,7 +540,7 @@ pub fn replay_recording(
     let mut video = crate::video::open(&video_path)
         .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;
     if record.is_some() {
-        video = video.keep_jpeg();
+        video = video.keep_stored();
     }
     let frames_csv = fx.dir.join("frames.csv");
 
@@ -674,8 +675,8 @@ pub fn replay_recording(
                     }
                     Some(Ok(f)) => {
                         if let Some(r) = record.as_deref_mut() {
-                            r.video
-                                .push(row.frame, row.t_ms, &f.image, f.jpeg.as_deref())?;
+                            let delivered = Delivered::of_stored(f.stored.as_ref());
+                            r.video.push(row.frame, row.t_ms, &f.image, delivered)?;
                         }
                         match super::perceive::reading(&mut perception, &f.image, row.frame) {
                             Ok(presence) => {

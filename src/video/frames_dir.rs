@@ -75,7 +75,7 @@ impl Iterator for FrameDir {
                 index,
                 image,
                 pts_ms: None,
-                jpeg: None,
+                stored: None,
             }),
             Err(problem) => Err(VideoError::frame(
                 &path.display().to_string(),

@@ -348,7 +348,7 @@ pub struct MjpegReader<R> {
     next_index: u64,
     done: bool,
     scratch: Vec<u8>,
-    /// Copy each frame's stored bytes into [`Frame::jpeg`].
+    /// Copy each frame's stored bytes into [`Frame::stored`].
     pub(crate) keep_jpeg: bool,
 }
 
@@ -427,14 +427,16 @@ impl<R: Read> Iterator for MjpegReader<R> {
                     let len = span.len.min(self.buf.len());
                     let decoded =
                         decode_frame(&self.buf[..len], span.dht_insert_at, &mut self.scratch);
-                    let jpeg = self.keep_jpeg.then(|| self.buf[..len].to_vec());
+                    let stored = self
+                        .keep_jpeg
+                        .then(|| super::Stored::Jpeg(self.buf[..len].to_vec()));
                     self.buf.drain(..len);
                     return Some(match decoded {
                         Ok(image) => Ok(Frame {
                             index,
                             image,
                             pts_ms: None,
-                            jpeg,
+                            stored,
                         }),
                         Err(reason) => Err(VideoError::frame(
                             &self.name,

@@ -53,9 +53,22 @@ pub struct Frame {
     pub image: RgbImage,
     /// Presentation time from the Y4M frame rate (`index / fps`), when the input has one.
     pub pts_ms: Option<f64>,
-    /// The frame's JPEG bytes exactly as the MJPEG input stores them, when the source was
-    /// asked to keep them ([`VideoSource::keep_jpeg`]): what a recorder copies unchanged.
-    pub jpeg: Option<Vec<u8>>,
+    /// The frame as the input stores it, when the source was asked to keep it
+    /// ([`VideoSource::keep_stored`]): what a recorder copies unchanged.
+    pub stored: Option<Stored>,
+}
+
+/// A frame's stored bytes, for recorders.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Stored {
+    /// The JPEG bytes of an MJPEG input, exactly.
+    Jpeg(Vec<u8>),
+    /// A Y4M 4:2:2 frame repacked as YUYV (Y0 Cb Y1 Cr per pixel pair, packed rows): the
+    /// same samples as a YUYV camera's buffer, losslessly.
+    Yuyv {
+        bytes: Vec<u8>,
+        range: y4m::ColorRange,
+    },
 }
 
 /// A nominal frame rate as a ratio (the Y4M `F` tag), e.g. 30000:1001.
@@ -282,12 +295,15 @@ impl VideoSource {
         }
     }
 
-    /// Makes an MJPEG source keep each frame's stored bytes in [`Frame::jpeg`] (a copy per
-    /// frame, so only recorders ask); no effect on other formats, whose decoded image is the
-    /// original.
-    pub fn keep_jpeg(mut self) -> Self {
-        if let Decoder::Mjpeg(r) = &mut self.decoder {
-            r.keep_jpeg = true;
+    /// Makes the source keep each frame's stored bytes in [`Frame::stored`] (a copy per
+    /// frame, so only recorders ask): MJPEG's JPEG bytes and Y4M 4:2:2's samples (as YUYV).
+    /// No effect on other inputs, whose decoded image holds all they store (lossless frames,
+    /// 4:4:4 and grey Y4M) or which no camera delivers (4:2:0 Y4M).
+    pub fn keep_stored(mut self) -> Self {
+        match &mut self.decoder {
+            Decoder::Mjpeg(r) => r.keep_jpeg = true,
+            Decoder::Y4m(r) => r.keep_yuyv = true,
+            Decoder::Dir(_) => {}
         }
         self
     }

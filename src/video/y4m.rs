@@ -383,6 +383,58 @@ fn clamp8(v: i32) -> u8 {
     (v >> FRAC_BITS).clamp(0, 255) as u8
 }
 
+/// The samples of one 4:2:2 frame (planes Y, Cb, Cr) packed as YUYV (Y0 Cb Y1 Cr per pixel
+/// pair, `2 * width` bytes a row). The width of a 4:2:2 frame a camera delivers is even; an
+/// odd one's last pixel takes the last chroma sample of its row, as the decoder does.
+pub fn planes_to_yuyv(header: &Y4mHeader, planes: &[u8]) -> Vec<u8> {
+    let (w, h) = (header.width, header.height);
+    let (cw, _) = header.chroma_size();
+    let (luma, chroma) = planes.split_at((w * h).min(planes.len()));
+    let (cb, cr) = chroma.split_at((cw * h).min(chroma.len()));
+    let mut out = Vec::with_capacity(w.div_ceil(2) * 4 * h);
+    for y in 0..h {
+        for x in (0..w).step_by(2) {
+            let c = y * cw + x / 2;
+            let at = |p: &[u8], i: usize| p.get(i).copied().unwrap_or(0);
+            out.extend_from_slice(&[
+                at(luma, y * w + x),
+                at(cb, c),
+                at(luma, y * w + (x + 1).min(w - 1)),
+                at(cr, c),
+            ]);
+        }
+    }
+    out
+}
+
+/// YUYV rows (`stride` bytes apart, 0 = packed) of a `width` x `height` frame as the planes
+/// of a Y4M 4:2:2 frame: the inverse of [`planes_to_yuyv`] for even widths. `None` when the
+/// width is odd or the bytes are short of the last row.
+pub fn yuyv_to_planes(bytes: &[u8], width: usize, height: usize, stride: usize) -> Option<Vec<u8>> {
+    let row = width * 2;
+    let stride = if stride == 0 { row } else { stride };
+    if width % 2 == 1 || stride < row || height == 0 {
+        return None;
+    }
+    if bytes.len() < stride * (height - 1) + row {
+        return None;
+    }
+    let mut luma = Vec::with_capacity(width * height);
+    let mut cb = Vec::with_capacity(width * height / 2);
+    let mut cr = Vec::with_capacity(width * height / 2);
+    for y in 0..height {
+        let r = &bytes[y * stride..y * stride + row];
+        for q in r.chunks_exact(4) {
+            luma.extend_from_slice(&[q[0], q[2]]);
+            cb.push(q[1]);
+            cr.push(q[3]);
+        }
+    }
+    luma.extend_from_slice(&cb);
+    luma.extend_from_slice(&cr);
+    Some(luma)
+}
+
 /// RGB to BT.601 limited-range YCbCr, rounded to nearest: the inverse of the limited-range
 /// decoder, used by the writer.
 pub fn rgb_to_ycbcr_limited(rgb: [u8; 3]) -> [u8; 3] {
@@ -406,6 +458,8 @@ pub struct Y4mReader<R> {
     planes: Vec<u8>,
     next_index: u64,
     done: bool,
+    /// Keep 4:2:2 frames' samples, as YUYV, in [`Frame::stored`].
+    pub(crate) keep_yuyv: bool,
 }
 
 impl<R: Read> Y4mReader<R> {
@@ -445,6 +499,7 @@ impl<R: Read> Y4mReader<R> {
             planes: Vec::new(),
             next_index: 0,
             done: false,
+            keep_yuyv: false,
         })
     }
 
@@ -516,7 +571,12 @@ impl<R: Read> Iterator for Y4mReader<R> {
                 index,
                 image,
                 pts_ms: self.header.frame_rate.map(|r| r.pts_ms(index)),
-                jpeg: None,
+                stored: (self.keep_yuyv && self.header.chroma == Chroma::C422).then(|| {
+                    super::Stored::Yuyv {
+                        bytes: planes_to_yuyv(&self.header, &self.planes),
+                        range: self.header.range,
+                    }
+                }),
             })),
             Ok(None) => {
                 self.done = true;

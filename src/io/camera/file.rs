@@ -1,11 +1,12 @@
 //! The recorded-file camera: a Y4M, MJPEG or frame-directory video (interfaces.md) played
 //! at `camera.fps`, at the file's own rate, or as fast as it decodes. A corrupt frame is a
 //! [`CameraError::BadFrame`] (counted, skipped), never the end of the run. An MJPEG file's
-//! frames carry their stored JPEG bytes as a `MJPG` [`RawFrame`], as a V4L2 MJPEG camera's
-//! do, so `odbot record` keeps them unchanged.
+//! frames carry their stored JPEG bytes as a `MJPG` [`RawFrame`], and a 4:2:2 Y4M file's
+//! their samples as `YUYV`, as a V4L2 camera's do, so `odbot record` keeps them unchanged.
 
 use super::{CameraError, CapturedFrame, FrameSource, RawFrame};
 use crate::config::Pace;
+use crate::video::y4m::ColorRange;
 use crate::video::{self, VideoError, VideoSource};
 use std::path::{Path, PathBuf};
 
@@ -22,7 +23,7 @@ pub struct FileCamera {
 impl FileCamera {
     /// Opens `path`; `fps` 0 means the file's own rate (30 when it has none).
     pub fn open(path: &Path, fps: f64, pace: Pace, loop_file: bool) -> Result<Self, VideoError> {
-        let video = video::open(path)?.keep_jpeg();
+        let video = video::open(path)?.keep_stored();
         let own = video.frame_rate().map(|r| r.fps()).filter(|f| *f > 0.0);
         let fps = match pace {
             Pace::Fast => None,
@@ -51,9 +52,19 @@ impl FrameSource for FileCamera {
                     self.delivered += 1;
                     return Ok(Some(CapturedFrame {
                         image: frame.image,
-                        raw: frame.jpeg.map(|bytes| RawFrame {
-                            fourcc: *b"MJPG",
-                            bytes,
+                        raw: frame.stored.map(|s| match s {
+                            video::Stored::Jpeg(bytes) => RawFrame {
+                                fourcc: *b"MJPG",
+                                bytes,
+                                stride: 0,
+                                range: ColorRange::Limited,
+                            },
+                            video::Stored::Yuyv { bytes, range } => RawFrame {
+                                fourcc: *b"YUYV",
+                                bytes,
+                                stride: 0,
+                                range,
+                            },
                         }),
                     }));
                 }
@@ -71,7 +82,7 @@ impl FrameSource for FileCamera {
                 }
                 None if self.loop_file && self.delivered > 0 => {
                     self.video = video::open(&self.path)
-                        .map(|v| v.keep_jpeg())
+                        .map(|v| v.keep_stored())
                         .map_err(|e| CameraError::Failed {
                             source_name: self.describe(),
                             reason: e.to_string(),

@@ -22,6 +22,53 @@ pub struct CapturedFrame {
 pub struct RawFrame {
     pub fourcc: [u8; 4],
     pub bytes: Vec<u8>,
+    /// YUYV: bytes from one row's start to the next (0 = packed rows); unused for MJPG.
+    pub stride: usize,
+    /// YUYV: the YCbCr code range the driver reported.
+    pub range: crate::video::y4m::ColorRange,
+}
+
+impl RawFrame {
+    /// What the recorder keeps of it: MJPG bytes unchanged, YUYV samples, else nothing.
+    pub fn delivered(&self) -> Delivered<'_> {
+        match &self.fourcc {
+            b"MJPG" | b"JPEG" => Delivered::Mjpeg(&self.bytes),
+            b"YUYV" => Delivered::Yuyv {
+                bytes: &self.bytes,
+                stride: self.stride,
+                range: self.range,
+            },
+            _ => Delivered::Decoded,
+        }
+    }
+}
+
+/// A frame as its source delivered it, as far as a recorder can keep it: MJPEG bytes, YUYV
+/// samples, or only the decoded image (lossless sources: files, the simulator).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Delivered<'a> {
+    Decoded,
+    Mjpeg(&'a [u8]),
+    Yuyv {
+        bytes: &'a [u8],
+        stride: usize,
+        range: crate::video::y4m::ColorRange,
+    },
+}
+
+impl<'a> Delivered<'a> {
+    /// What a video input stored for a frame (`Frame::stored`).
+    pub fn of_stored(stored: Option<&'a crate::video::Stored>) -> Self {
+        match stored {
+            None => Delivered::Decoded,
+            Some(crate::video::Stored::Jpeg(b)) => Delivered::Mjpeg(b),
+            Some(crate::video::Stored::Yuyv { bytes, range }) => Delivered::Yuyv {
+                bytes,
+                stride: 0,
+                range: *range,
+            },
+        }
+    }
 }
 
 /// Why a source produced no frame.
@@ -76,6 +123,8 @@ impl FrameSource for V4l2Source {
                 raw: Some(RawFrame {
                     fourcc: f.fourcc,
                     bytes: f.raw,
+                    stride: f.layout.stride as usize,
+                    range: f.layout.range,
                 }),
             })),
             Err(e @ (E::Corrupt { .. } | E::Frame { .. })) => Err(CameraError::BadFrame {

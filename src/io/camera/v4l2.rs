@@ -118,6 +118,8 @@ pub struct CapturedFrame {
     pub raw: Vec<u8>,
     /// The V4L2 fourcc of `raw`, e.g. `*b"YUYV"`.
     pub fourcc: [u8; 4],
+    /// The stream's layout (stride and range of YUYV rows, for the recorder).
+    pub layout: FrameLayout,
 }
 
 /// A frame interval in seconds per frame, `num / den` (V4L2's `struct v4l2_fract`).
@@ -907,6 +909,7 @@ mod device {
                 image,
                 raw: raw.to_vec(),
                 fourcc: self.negotiated.fourcc,
+                layout: self.converter.layout(),
             })
         }
     }
