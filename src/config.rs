@@ -15,7 +15,7 @@
 //! file leaves out take the defaults of [`Config::default`], which are the robot's
 //! (`config/odbot.toml`): a file never silently inherits a simulated backend.
 
-use crate::control::avoid::{AvoidParams, AvoidPolicy, Side};
+use crate::control::avoid::AvoidParams;
 use crate::control::controller::{ControlParams, FailsafeParams, Limits};
 use crate::control::navigate::{NavParams, Steering};
 use crate::control::{LatLon, Mode};
@@ -216,31 +216,10 @@ pub struct NavigationConfig {
     pub slowdown_radius_m: f64,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct AvoidanceConfig {
-    pub threshold: f64,
-    pub release_threshold: f64,
-    pub hold_after_m: f64,
-    pub side: Side,
-    pub steer_deg: f64,
-    pub speed_mps: f64,
-    pub policy: AvoidPolicy,
-    /// `freer_side`: navigation never steers towards a side whose presence is above this.
-    pub side_guard_threshold: f64,
-    /// `freer_side`: steer away at full lock from a side above this (an obstacle at the edge).
-    pub side_escape_threshold: f64,
-    /// `freer_side`: ... when it is at least this much above the other side.
-    pub side_escape_margin: f64,
-    /// `freer_side`: side presences closer than this are a tie.
-    pub side_tie_margin: f64,
-    /// `freer_side`: a side stays guarded this far after an obstacle was last seen on it.
-    pub side_memory_m: f64,
-    /// `freer_side`: frames in a row above the guard threshold before a side is guarded.
-    pub side_persist_frames: u32,
-    /// `freer_side`: the longest a side's guard stays armed without a break (0 = no limit).
-    pub side_guard_max_m: f64,
-}
+/// `[avoidance]`: the avoidance parameters themselves (`control::avoid::AvoidParams`, whose
+/// fields document each key); `avoidance.steer_deg` is capped at `limits.max_steer_deg` when
+/// the controller's parameters are made.
+pub type AvoidanceConfig = AvoidParams;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -334,7 +313,6 @@ impl Default for Config {
     /// The robot's defaults (config/odbot.toml documents each).
     fn default() -> Self {
         let nav = NavParams::default();
-        let avoid = AvoidParams::default();
         Self {
             robot: RobotConfig {
                 id: "odbot2".into(),
@@ -384,21 +362,10 @@ impl Default for Config {
                 slowdown_radius_m: nav.slowdown_radius_m,
             },
             avoidance: AvoidanceConfig {
-                threshold: avoid.threshold,
                 // Hysteresis, not the thesis' single threshold (config/odbot.toml says why).
                 release_threshold: 0.35,
                 hold_after_m: 1.0,
-                side: avoid.side,
-                steer_deg: avoid.steer_deg,
-                speed_mps: avoid.speed_mps,
-                policy: avoid.policy,
-                side_guard_threshold: avoid.side_guard_threshold,
-                side_escape_threshold: avoid.side_escape_threshold,
-                side_escape_margin: avoid.side_escape_margin,
-                side_tie_margin: avoid.side_tie_margin,
-                side_memory_m: avoid.side_memory_m,
-                side_persist_frames: avoid.side_persist_frames,
-                side_guard_max_m: avoid.side_guard_max_m,
+                ..AvoidParams::default()
             },
             limits: Limits::default(),
             failsafe: FailsafeParams::default(),
@@ -905,20 +872,8 @@ impl Config {
                 slowdown_radius_m: n.slowdown_radius_m,
             },
             avoid: AvoidParams {
-                threshold: a.threshold,
-                release_threshold: a.release_threshold,
-                hold_after_m: a.hold_after_m,
-                side: a.side,
                 steer_deg: a.steer_deg.min(self.limits.max_steer_deg),
-                speed_mps: a.speed_mps,
-                policy: a.policy,
-                side_guard_threshold: a.side_guard_threshold,
-                side_escape_threshold: a.side_escape_threshold,
-                side_escape_margin: a.side_escape_margin,
-                side_tie_margin: a.side_tie_margin,
-                side_memory_m: a.side_memory_m,
-                side_persist_frames: a.side_persist_frames,
-                side_guard_max_m: a.side_guard_max_m,
+                ..*a
             },
             limits: self.limits,
             failsafe: self.failsafe,

@@ -28,7 +28,7 @@ use crate::daemon::gps::GpsLine;
 use crate::daemon::recorder::{self, FixtureText, RecordError, RecordedVideo, VideoRecorder};
 use crate::daemon::replay::{self, CommandRow, FixtureMeta, FIXTURE_FORMAT};
 use crate::daemon::trace::TraceRecord;
-use crate::daemon::{self, DaemonError, Hooks, RemoteInput};
+use crate::daemon::{self, Hooks, RemoteInput};
 use crate::io::camera::Delivered;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -50,7 +50,8 @@ pub struct RecordArgs {
     pub description: String,
 }
 
-fn write_failed(e: RecordError) -> CliError {
+/// A fixture that could not be written (exit status 1).
+pub(super) fn write_failed(e: RecordError) -> CliError {
     CliError::Runtime(anyhow::anyhow!(e))
 }
 
@@ -179,12 +180,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         remote_tap: Some(remote_tap_tx),
         ..Hooks::default()
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .thread_name("odbot-rt")
-        .build()
-        .map_err(|e| CliError::Runtime(anyhow::anyhow!("tokio runtime: {e}")))?;
+    let runtime = super::run::daemon_runtime()?;
     let duration = args.duration_s.map(Duration::from_secs_f64);
     let result = runtime.block_on(async {
         let start = tokio::time::Instant::now();
@@ -199,11 +195,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         daemon::run(cfg.clone(), hooks).await
     });
     runtime.shutdown_timeout(Duration::from_secs(1));
-    let report = match result {
-        Ok(r) => r,
-        Err(DaemonError::Setup(m)) => return Err(bad(m)),
-        Err(DaemonError::Failed(m)) => return Err(CliError::Runtime(anyhow::anyhow!(m))),
-    };
+    let report = result.map_err(super::run::daemon_error)?;
     let video = writer
         .join()
         .map_err(|_| CliError::Runtime(anyhow::anyhow!("the frame writer panicked")))?

@@ -60,7 +60,7 @@ pub fn replay_and_record(
                     out.display()
                 )));
             }
-            recorder::clear_fixture(out).map_err(|e| input(e.into()))?;
+            recorder::clear_fixture(out).map_err(super::record::write_failed)?;
             Some(Consumed::new(out))
         }
         None => None,
@@ -69,7 +69,7 @@ pub fn replay_and_record(
     let replayed = replay::replay_recording(&fx, consumed.as_mut()).map_err(input)?;
     let wall_s = t0.elapsed().as_secs_f64();
     if let (Some(out), Some(c)) = (record, consumed) {
-        write_recording(out, &fx, sets, c, &replayed).map_err(input)?;
+        write_recording(out, &fx, sets, c, &replayed)?;
     }
     Ok(ReplayRun {
         replayed,
@@ -92,8 +92,11 @@ fn write_recording(
     sets: &[String],
     consumed: Consumed,
     replayed: &Replayed,
-) -> Result<(), ReplayError> {
-    let video = consumed.video.finish()?;
+) -> Result<(), CliError> {
+    let video = consumed
+        .video
+        .finish()
+        .map_err(super::record::write_failed)?;
     // The periodic ticks keep the original phase (start_ms); a replay that ended at mission
     // completion ends the new recording at that tick, as the live recorder would.
     let end_ms = match replayed.trace.last() {
@@ -130,17 +133,12 @@ fn write_recording(
             meta: &meta,
             config: &config,
         },
-    )?;
-    let golden = replay::golden_path(out);
-    let text = replay::trace_text(&replayed.trace);
-    std::fs::create_dir_all(out.join("expected"))
-        .and_then(|()| std::fs::write(&golden, text))
-        .map_err(|e| {
-            ReplayError::Record(recorder::RecordError {
-                path: golden.clone(),
-                why: e.to_string(),
-            })
-        })
+    )
+    .map_err(super::record::write_failed)?;
+    write_file(
+        &replay::golden_path(out),
+        &replay::trace_text(&replayed.trace),
+    )
 }
 
 /// Writes `text` to `path` (`-` = stdout), creating the parent directory.

@@ -33,13 +33,7 @@ pub fn load_config(path: Option<&Path>, sets: &[String]) -> Result<Config, CliEr
 pub fn run(path: Option<&Path>, sets: &[String]) -> Result<(), CliError> {
     let cfg = load_config(path, sets)?;
     init_logging(&cfg.log.level, cfg.log.format);
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        // The reactor only moves messages; the heavy work has its own threads.
-        .worker_threads(2)
-        .enable_all()
-        .thread_name("odbot-rt")
-        .build()
-        .map_err(|e| CliError::Runtime(anyhow::anyhow!("tokio runtime: {e}")))?;
+    let runtime = daemon_runtime()?;
     match runtime.block_on(daemon::run(cfg, Hooks::default())) {
         Ok(r) if r.outcome == Outcome::MissionComplete => {
             tracing::info!("mission complete: exiting");
@@ -49,8 +43,26 @@ pub fn run(path: Option<&Path>, sets: &[String]) -> Result<(), CliError> {
             tracing::info!(reason = ?r.outcome, "stopped");
             Ok(())
         }
-        Err(DaemonError::Setup(m)) => Err(CliError::Input(anyhow::anyhow!(m))),
-        Err(DaemonError::Failed(m)) => Err(CliError::Runtime(anyhow::anyhow!(m))),
+        Err(e) => Err(daemon_error(e)),
+    }
+}
+
+/// The tokio runtime the daemon runs on (`run` and `record`).
+pub fn daemon_runtime() -> Result<tokio::runtime::Runtime, CliError> {
+    tokio::runtime::Builder::new_multi_thread()
+        // The reactor only moves messages; the heavy work has its own threads.
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("odbot-rt")
+        .build()
+        .map_err(|e| CliError::Runtime(anyhow::anyhow!("tokio runtime: {e}")))
+}
+
+/// A daemon error as the CLI reports it: setup problems are exit 2, failures exit 1.
+pub fn daemon_error(e: DaemonError) -> CliError {
+    match e {
+        DaemonError::Setup(m) => CliError::Input(anyhow::anyhow!(m)),
+        DaemonError::Failed(m) => CliError::Runtime(anyhow::anyhow!(m)),
     }
 }
 

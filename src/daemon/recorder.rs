@@ -124,16 +124,18 @@ impl VideoRecorder {
         if let VideoOut::None = self.video {
             self.video = self.open(image, delivered)?;
         }
-        let path = self.out.join(self.video.name());
+        // Paths for messages are made only on an error (this runs for every frame).
+        let name = self.video.name();
+        let out = &self.out;
+        let at = |why: String| err(&out.join(name), why);
         let switched = || {
-            err(
-                &path,
-                format!("frame {seq}: the camera switched to another format or size"),
-            )
+            at(format!(
+                "frame {seq}: the camera switched to another format or size"
+            ))
         };
         match (&mut self.video, delivered) {
             (VideoOut::Mjpeg(file), Delivered::Mjpeg(bytes)) => {
-                file.write_all(bytes).map_err(|e| err(&path, e))?
+                file.write_all(bytes).map_err(|e| at(e.to_string()))?
             }
             (
                 VideoOut::Y4m {
@@ -151,20 +153,16 @@ impl VideoRecorder {
                 if (image.width(), image.height(), r) != (*width, *height, *range) {
                     return Err(switched());
                 }
-                let planes = yuyv_to_planes(bytes, *width, *height, stride).ok_or_else(|| {
-                    err(
-                        &path,
-                        format!("frame {seq}: a short or odd-width YUYV buffer"),
-                    )
-                })?;
+                let planes = yuyv_to_planes(bytes, *width, *height, stride)
+                    .ok_or_else(|| at(format!("frame {seq}: a short or odd-width YUYV buffer")))?;
                 file.write_all(b"FRAME\n")
                     .and_then(|()| file.write_all(&planes))
-                    .map_err(|e| err(&path, e))?
+                    .map_err(|e| at(e.to_string()))?
             }
             (VideoOut::Pngs(pngs), Delivered::Decoded) => {
-                pngs.write_frame(image).map_err(|e| err(&path, e))?;
+                pngs.write_frame(image).map_err(|e| at(e.to_string()))?;
             }
-            (VideoOut::None, _) => return Err(err(&self.out, "no video writer")),
+            (VideoOut::None, _) => return Err(err(out, "no video writer")),
             _ => return Err(switched()),
         }
         self.rows.push((seq, t_ms));

@@ -139,13 +139,33 @@ pub fn region_features(
     ]
 }
 
+/// The three extractors (with their scratch buffers) the Table 5 features read, set up as
+/// the features use them; shared by the centre features and the side regions.
+pub(crate) struct Extractors {
+    pub(crate) dcd: dcd::DcdExtractor,
+    pub(crate) htd: htd::HtdExtractor,
+    pub(crate) ehd: ehd::EhdExtractor,
+}
+
+impl Extractors {
+    pub(crate) fn new(settings: FeatureSettings) -> Self {
+        Self {
+            // The features match DCDs without spatial coherency, so none is computed.
+            dcd: dcd::DcdExtractor::new(dcd::DcdParams {
+                spatial_coherency: false,
+                ..dcd::DcdParams::default()
+            }),
+            htd: htd::HtdExtractor::new(settings.htd_mode),
+            ehd: ehd::EhdExtractor::new(),
+        }
+    }
+}
+
 /// Computes descriptors and features frame after frame, holding the reference frame's
 /// descriptors and the extractors' scratch buffers.
 pub struct FeatureExtractor {
     settings: FeatureSettings,
-    dcd_x: dcd::DcdExtractor,
-    htd_x: htd::HtdExtractor,
-    ehd_x: ehd::EhdExtractor,
+    x: Extractors,
     reference: Option<FrameDescriptors>,
 }
 
@@ -153,13 +173,7 @@ impl FeatureExtractor {
     pub fn new(settings: FeatureSettings) -> Self {
         Self {
             settings,
-            // The features match DCDs without spatial coherency, so none is computed.
-            dcd_x: dcd::DcdExtractor::new(dcd::DcdParams {
-                spatial_coherency: false,
-                ..dcd::DcdParams::default()
-            }),
-            htd_x: htd::HtdExtractor::new(settings.htd_mode),
-            ehd_x: ehd::EhdExtractor::new(),
+            x: Extractors::new(settings),
             reference: None,
         }
     }
@@ -174,16 +188,16 @@ impl FeatureExtractor {
         let (w, h) = (img.width(), img.height());
         let centre_rect = Region::Center.rect(w, h);
         let centre = img.crop(centre_rect);
-        let centre_htd = self.htd_x.extract(&centre)?;
+        let centre_htd = self.x.htd.extract(&centre)?;
         // Both DCDs from one grouping of the frame's colours.
-        let (whole_dcd, centre_dcd) = self.dcd_x.extract_frame(&img.view(), centre_rect);
+        let (whole_dcd, centre_dcd) = self.x.dcd.extract_frame(&img.view(), centre_rect);
         Ok(FrameDescriptors {
             width: w,
             height: h,
             centre_htd,
             centre_dcd,
             whole_dcd,
-            centre_ehd: self.ehd_x.extract(&centre),
+            centre_ehd: self.x.ehd.extract(&centre),
         })
     }
 

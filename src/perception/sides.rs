@@ -19,7 +19,9 @@
 //! the whole current frame (the frame's whole-image DCD is shared with the centre features),
 //! HTD vs the reference's same region, EHD vs the reference's same region, EHD amount.
 
-use super::features::{region_features, FeatureError, FeatureSettings, Features, RegionView};
+use super::features::{
+    region_features, Extractors, FeatureError, FeatureSettings, Features, RegionView,
+};
 use crate::vision::{dcd, ehd, htd, Rect, RgbImage};
 
 /// The two side rectangles of a `width` x `height` frame: left half, right half.
@@ -70,9 +72,7 @@ pub struct SidePresence {
 /// Describes the side regions frame after frame and holds the reference frame's.
 pub struct SideExtractor {
     settings: FeatureSettings,
-    dcd_x: dcd::DcdExtractor,
-    htd_x: htd::HtdExtractor,
-    ehd_x: ehd::EhdExtractor,
+    x: Extractors,
     reference: Option<SideDescriptors>,
 }
 
@@ -80,13 +80,7 @@ impl SideExtractor {
     pub fn new(settings: FeatureSettings) -> Self {
         Self {
             settings,
-            // As for the centre features: DCD matching without spatial coherency.
-            dcd_x: dcd::DcdExtractor::new(dcd::DcdParams {
-                spatial_coherency: false,
-                ..dcd::DcdParams::default()
-            }),
-            htd_x: htd::HtdExtractor::new(settings.htd_mode),
-            ehd_x: ehd::EhdExtractor::new(),
+            x: Extractors::new(settings),
             reference: None,
         }
     }
@@ -94,9 +88,9 @@ impl SideExtractor {
     fn region(&mut self, img: &RgbImage, rect: Rect) -> Result<RegionDescriptors, FeatureError> {
         let view = img.crop(rect);
         Ok(RegionDescriptors {
-            dcd: self.dcd_x.extract(&view),
-            htd: self.htd_x.extract(&view)?,
-            ehd: self.ehd_x.extract(&view),
+            dcd: self.x.dcd.extract(&view),
+            htd: self.x.htd.extract(&view)?,
+            ehd: self.x.ehd.extract(&view),
         })
     }
 

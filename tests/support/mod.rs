@@ -260,22 +260,4 @@ impl Drop for Mosquitto {
 }
 
 /// The fields every `telemetry` message carries (interfaces.md, the MQTT table).
-pub const TELEMETRY_FIELDS: [&str; 17] = [
-    "t_ms",
-    "seq",
-    "mode",
-    "lat",
-    "lon",
-    "fix_quality",
-    "hdop",
-    "heading_deg",
-    "speed_mps",
-    "steer_deg",
-    "presence",
-    "avoiding",
-    "waypoint_index",
-    "waypoint_distance_m",
-    "frame_age_ms",
-    "latency_p50_ms",
-    "latency_p99_ms",
-];
+pub const TELEMETRY_FIELDS: [&str; 17] = odbot::io::remote::telemetry::FIELDS;

@@ -95,6 +95,27 @@ impl Telemetry {
     }
 }
 
+/// The fields every `telemetry` message carries (interfaces.md, the MQTT table).
+pub const FIELDS: [&str; 17] = [
+    "t_ms",
+    "seq",
+    "mode",
+    "lat",
+    "lon",
+    "fix_quality",
+    "hdop",
+    "heading_deg",
+    "speed_mps",
+    "steer_deg",
+    "presence",
+    "avoiding",
+    "waypoint_index",
+    "waypoint_distance_m",
+    "frame_age_ms",
+    "latency_p50_ms",
+    "latency_p99_ms",
+];
+
 /// A `telemetry` message: the snapshot plus `seq`, the link's publish counter (from 1, one per
 /// telemetry message the link tried to publish while connected), so an operator sees gaps.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -266,30 +287,11 @@ mod tests {
             .to_json(),
         )
         .unwrap_or_default();
-        let fields = [
-            "t_ms",
-            "seq",
-            "mode",
-            "lat",
-            "lon",
-            "fix_quality",
-            "hdop",
-            "heading_deg",
-            "speed_mps",
-            "steer_deg",
-            "presence",
-            "avoiding",
-            "waypoint_index",
-            "waypoint_distance_m",
-            "frame_age_ms",
-            "latency_p50_ms",
-            "latency_p99_ms",
-        ];
         let obj = v.as_object().cloned().unwrap_or_default();
-        for f in fields {
+        for f in FIELDS {
             assert!(obj.contains_key(f), "missing {f}: {v}");
         }
-        assert_eq!(obj.len(), fields.len(), "no extra fields: {v}");
+        assert_eq!(obj.len(), FIELDS.len(), "no extra fields: {v}");
         assert_eq!(v["seq"], 7);
         assert_eq!(v["mode"], "auto");
         assert_eq!(v["lat"], 52.5);
