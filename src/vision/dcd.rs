@@ -163,19 +163,20 @@ const VAR_RECH: f32 = 90.0;
 const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
-/// Sets of the 2-way L*u*v* cache (2^15 sets, 64K colours, 1 MiB).
-const CACHE_BITS: u32 = 15;
+/// Sets of the 4-way L*u*v* cache (2^14 sets, 64K colours, 1 MiB).
+const CACHE_BITS: u32 = 14;
+/// Ways per set: the simulator scene's 24K colours spread over 16K sets; with 2 ways a
+/// seventh of them landed in sets that overflow and (first in, first out) missed again every
+/// frame, with 4 ways a twentieth do (measured: 3453 and 1251 misses per frame).
+const CACHE_WAYS: usize = 4;
 
 /// f32 L*u*v* component to the grid, rounding half away from zero (exact for |v| >= 2^-9).
 #[inline]
 fn to_grid(v: f32) -> i64 {
-    // v·2^32 keeps v's 24 significant bits, so adding 0.5 is exact and `as` truncates.
+    // v·2^32 keeps v's 24 significant bits, so adding ±0.5 is exact and `as` truncates
+    // towards zero; no branch, as the signs of u* and v* are anyone's guess.
     let x = v as f64 * GRID;
-    if x >= 0.0 {
-        (x + 0.5) as i64
-    } else {
-        -((-x + 0.5) as i64)
-    }
+    (x + 0.5f64.copysign(x)) as i64
 }
 
 #[inline]
@@ -894,18 +895,18 @@ pub struct DcdExtractor {
     cache_touch: u32,
 }
 
-/// One set of the L*u*v* cache: two colours (Morton codes, most recent first) and their
-/// exact `rgb_to_luv` values; 32 bytes, two sets per cache line.
+/// One set of the L*u*v* cache: four colours (Morton codes, newest first) and their exact
+/// `rgb_to_luv` values; 64 bytes, one cache line.
 #[derive(Clone, Copy)]
-#[repr(align(32))]
+#[repr(align(64))]
 struct CacheSet {
-    tag: [u32; 2],
-    luv: [[f32; 3]; 2],
+    tag: [u32; CACHE_WAYS],
+    luv: [[f32; 3]; CACHE_WAYS],
 }
 
 const CACHE_EMPTY: CacheSet = CacheSet {
-    tag: [u32::MAX; 2],
-    luv: [[0.0; 3]; 2],
+    tag: [u32::MAX; CACHE_WAYS],
+    luv: [[0.0; 3]; CACHE_WAYS],
 };
 
 #[inline]
@@ -1040,15 +1041,16 @@ impl DcdExtractor {
             self.cache_touch = self.cache_touch.wrapping_add(touch);
             for &c in chunk {
                 let set = &mut self.cache[cache_set(c)];
-                let luv = if set.tag[0] == c {
-                    set.luv[0]
-                } else if set.tag[1] == c {
-                    set.luv[1]
-                } else {
-                    let luv = rgb_to_luv(unmorton(c));
-                    set.tag = [c, set.tag[0]];
-                    set.luv = [luv, set.luv[0]];
-                    luv
+                let luv = match set.tag.iter().position(|&t| t == c) {
+                    Some(w) => set.luv[w],
+                    None => {
+                        let luv = rgb_to_luv(unmorton(c));
+                        set.tag.copy_within(..CACHE_WAYS - 1, 1);
+                        set.luv.copy_within(..CACHE_WAYS - 1, 1);
+                        set.tag[0] = c;
+                        set.luv[0] = luv;
+                        luv
+                    }
                 };
                 let xi = luv.map(to_grid);
                 pts.x.push(xi.map(|v| v as f64));
@@ -1105,23 +1107,45 @@ impl DcdExtractor {
             self.keys[h_hi[b] as usize] = k;
             h_hi[b] += 1;
         }
-        // Runs of equal colours; the centre's pixels sort last in each run.
-        self.pts.clear();
-        self.inside.clear();
+        // Runs of equal colours, without a branch per pixel: a run's first pixel records the
+        // colour, its position and the running count of centre pixels in slot `runs` (any
+        // other pixel writes the same into the spare last slot), and the counts are the
+        // differences of consecutive records.
         let keys = &self.keys;
-        let mut i = 0;
-        while i < n {
-            let code = keys[i] >> 1;
-            let s = i;
-            let mut inside = 0;
-            while i < n && keys[i] >> 1 == code {
-                inside += keys[i] & 1;
-                i += 1;
-            }
-            self.pts.code.push(code);
-            self.pts.n.push((i - s) as u32);
-            self.inside.push(inside);
+        self.pts.clear();
+        self.pts.code.resize(n + 2, 0);
+        self.pts.n.resize(n + 2, 0);
+        self.inside.clear();
+        self.inside.resize(n + 2, 0);
+        let spare = n + 1;
+        let (codes, starts, cums) = (
+            &mut self.pts.code[..],
+            &mut self.pts.n[..],
+            &mut self.inside[..],
+        );
+        let mut prev = u32::MAX;
+        let mut runs = 0usize;
+        let mut cum = 0u32;
+        for (i, &k) in keys.iter().enumerate() {
+            let code = k >> 1;
+            let first = code != prev;
+            let slot = if first { runs } else { spare };
+            runs += first as usize;
+            codes[slot] = code;
+            starts[slot] = i as u32;
+            cums[slot] = cum;
+            cum += k & 1;
+            prev = code;
         }
+        starts[runs] = n as u32;
+        cums[runs] = cum;
+        for j in 0..runs {
+            starts[j] = starts[j + 1] - starts[j];
+            cums[j] = cums[j + 1] - cums[j];
+        }
+        self.pts.code.truncate(runs);
+        self.pts.n.truncate(runs);
+        self.inside.truncate(runs);
         self.convert_colours();
         self.pts_c.clear();
         if rect.is_some() {
