@@ -37,19 +37,25 @@
 //!   way.
 //!
 //! Fast path (same bits as the per-pixel reference in the tests, proven by proptest):
-//! - identical colours are grouped by an LSD radix sort of the Morton code of RGB, so the
-//!   clustering runs on weighted distinct colours in Morton order; their L*u*v* is cached
-//!   across calls (2-way set-associative, exact `rgb_to_luv` values). [`DcdExtractor::
-//!   extract_frame`] sorts the whole frame once with an "inside the centre" bit in the key and
-//!   so gets the colours of the frame and of its centre from one sort and one conversion;
+//! - identical colours are grouped by an LSD radix sort of their packed RGB, and runs of
+//!   equal keys are found without a branch per pixel; the distinct colours' L*u*v* comes
+//!   from a cache (4-way set-associative, exact `rgb_to_luv` values) kept across calls.
+//!   [`DcdExtractor::extract_frame`] sorts the whole frame once with an "inside the centre"
+//!   bit in the key and so gets the colours of the frame and of its centre from one sort and
+//!   one conversion;
+//! - the distinct colours are then put in the Morton order of their L*u*v* (8 bits per
+//!   component on one scale), so that the filtering tree below, which splits on bits of that
+//!   order, has compact L*u*v* boxes: a third of the work of the RGB order on the rendered
+//!   scene;
 //! - cluster sums are exact integers (first and second moments per component), so
 //!   distortion, split variances and final variances are O(K) and independent of the order
 //!   in which pixels are added: sums over tree nodes equal the per-pixel sums bit for bit;
 //! - every assignment pass is the "filtering" k-means of Kanungo et al. (2002): a binary tree
-//!   over the Morton order (one RGB bit plane per split, leaves of up to 32 colours) keeps
-//!   each node's L*u*v* box and exact moments; the candidate centroids are pushed down and a
-//!   candidate is pruned where another is nearer for the whole box (linear corner test with a
-//!   margin above the f64 rounding), a node left with one candidate contributes its moments
+//!   over that order (one bit of the L*u*v* Morton code per split, leaves of up to 64
+//!   colours) keeps each node's L*u*v* box and exact moments; the candidate centroids are
+//!   pushed down and a candidate is pruned where another is nearer for the whole box (linear
+//!   corner test with a margin above the f64 rounding), a node left with one candidate
+//!   contributes its moments
 //!   in O(1), and leaf colours are evaluated exactly (same `dist2`, strict `<`, lowest index
 //!   on ties) over the remaining candidates, which are the only ones that can win. No
 //!   per-pixel assignment is kept: nothing downstream needs it.
@@ -163,11 +169,14 @@ const VAR_RECH: f32 = 90.0;
 const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
-/// Sets of the 4-way L*u*v* cache (2^14 sets, 64K colours, 1 MiB).
-const CACHE_BITS: u32 = 14;
-/// Ways per set: the simulator scene's 24K colours spread over 16K sets; with 2 ways a
-/// seventh of them landed in sets that overflow and (first in, first out) missed again every
-/// frame, with 4 ways a twentieth do (measured: 3453 and 1251 misses per frame).
+/// Sets of the 4-way L*u*v* cache (2^16 sets, 256K colours, 4 MiB). A noisy camera shows
+/// many more colours over a few frames than in one: the thesis' video C has 41K per frame
+/// and misses 15.2K of them per frame with 1 MiB, 4.0K with 2 MiB and 0.9K with 4 MiB (a
+/// lookup that goes past L2 still costs less than `rgb_to_luv`).
+const CACHE_BITS: u32 = 16;
+/// Ways per set: with 2 ways the colours of sets that overflow miss again every frame (first
+/// in, first out); on the simulator's scene (24K colours, 1 MiB) 4 ways miss 1251 colours per
+/// frame where 2 ways miss 3453.
 const CACHE_WAYS: usize = 4;
 
 /// f32 L*u*v* component to the grid, rounding half away from zero (exact for |v| >= 2^-9).
@@ -177,6 +186,27 @@ fn to_grid(v: f32) -> i64 {
     // towards zero; no branch, as the signs of u* and v* are anyone's guess.
     let x = v as f64 * GRID;
     (x + 0.5f64.copysign(x)) as i64
+}
+
+/// The origin and the common scale (cells per L*u*v* unit) of the 8-bit L*u*v* quantisation
+/// that orders the colours for the filtering tree: the bounds of the colours of a 17^3 grid
+/// over the RGB cube, one scale for all three components so that the cells are cubes.
+fn luv_key_scale() -> ([f32; 3], f32) {
+    static SCALE: std::sync::OnceLock<([f32; 3], f32)> = std::sync::OnceLock::new();
+    *SCALE.get_or_init(|| {
+        let level = |i: usize| (i * 16).min(255) as u8;
+        let mut lo = [f32::MAX; 3];
+        let mut hi = [f32::MIN; 3];
+        for i in 0..17 * 17 * 17 {
+            let c = rgb_to_luv([level(i / 289), level(i / 17 % 17), level(i % 17)]);
+            for q in 0..3 {
+                lo[q] = lo[q].min(c[q]);
+                hi[q] = hi[q].max(c[q]);
+            }
+        }
+        let extent = (0..3).map(|q| hi[q] - lo[q]).fold(1.0, f32::max);
+        (lo, 256.0 / extent)
+    })
 }
 
 #[inline]
@@ -542,7 +572,7 @@ fn quantise(raw: &DcdRaw) -> DominantColor {
 // ---------------------------------------------------------------------------------------------
 // Fast extractor
 
-/// Spreads the 8 bits of `v` to every third bit (Morton code helper).
+/// Spreads the 8 bits of `v` to every third bit (Morton code helper, for the L*u*v* order).
 const fn spread3(v: u32) -> u32 {
     let mut x = v & 0xff;
     x = (x | (x << 8)) & 0x0000_f00f;
@@ -551,29 +581,24 @@ const fn spread3(v: u32) -> u32 {
     x
 }
 
-const fn compact3(v: u32) -> u32 {
-    let mut x = v & 0x0024_9249;
-    x = (x | (x >> 2)) & 0x000c_30c3;
-    x = (x | (x >> 4)) & 0x0000_f00f;
-    x = (x | (x >> 8)) & 0x0000_00ff;
-    x
-}
-
 #[inline]
 fn morton(r: u8, g: u8, b: u8, t: &[u32; 256]) -> u32 {
     (t[r as usize] << 2) | (t[g as usize] << 1) | t[b as usize]
 }
 
+/// The key that groups identical colours: RGB packed into 24 bits.
 #[inline]
-fn unmorton(m: u32) -> [u8; 3] {
-    [
-        compact3(m >> 2) as u8,
-        compact3(m >> 1) as u8,
-        compact3(m) as u8,
-    ]
+fn packed(r: u8, g: u8, b: u8) -> u32 {
+    ((r as u32) << 16) | ((g as u32) << 8) | b as u32
 }
 
-/// Distinct colours of a region in Morton order of their RGB, with their pixel counts.
+#[inline]
+fn unpacked(c: u32) -> [u8; 3] {
+    [(c >> 16) as u8, (c >> 8) as u8, c as u8]
+}
+
+/// Distinct colours of a region in the Morton order of their L*u*v* (the `code`), with their
+/// pixel counts.
 #[derive(Default)]
 struct Points {
     code: Vec<u32>,
@@ -611,8 +636,9 @@ impl Points {
 }
 
 /// Colours per leaf of the filtering tree: exact colour tests at a leaf are cheaper than
-/// box tests further down (measured: 32 beats 4, 8 and 16 on the rendered scene and pinknoise).
-const LEAF: usize = 32;
+/// box tests further down (measured in the L*u*v* order: 64 beats 16, 32, 48, 96 and 128 on
+/// the rendered scene, by 5 % over 32).
+const LEAF: usize = 64;
 /// Absolute margin (grid² units, 2^40 = 6e-8 L*u*v*²) of the box dominance test. Every
 /// coordinate, centroid or colour, lies below 2^41 grid units, so a squared distance is below
 /// 3·2^84 and its f64 evaluation (and so the comparison the reference makes) is off by less
@@ -630,9 +656,9 @@ struct Geo {
     kids: [u32; 2],
 }
 
-/// The filtering tree (Kanungo et al. 2002) over the Morton-sorted colours of a region.
+/// The filtering tree (Kanungo et al. 2002) over the sorted colours of a region.
 ///
-/// Each node is a binary split of the Morton code (so of one RGB bit plane) and keeps the
+/// Each node is a binary split of the code (one bit of the L*u*v* Morton code) and keeps the
 /// L*u*v* bounding box and the exact moments of its colours. A pass pushes the candidate
 /// centroids down the tree, pruning at every node the candidates that are farther than
 /// another from every point of the box (the dominance test, with a margin above the f64
@@ -659,7 +685,8 @@ impl Tree {
         }
     }
 
-    /// Node `at` over colours `s..e`, whose codes agree above `bit`.
+    /// Node `at` over colours `s..e`, whose codes agree above `bit`; a leaf once at most
+    /// `LEAF` colours are left.
     fn build_node(&mut self, p: &Points, at: usize, s: usize, e: usize, mut bit: i32) {
         let mut split = None;
         if e - s > LEAF {
@@ -674,6 +701,9 @@ impl Tree {
                 }
                 bit -= 1;
             }
+            // Colours with equal codes (one L*u*v* key cell) split in the middle: a leaf must
+            // stay within `LEAF`, and any partition is exact.
+            split = split.or(Some(s + (e - s) / 2));
         }
         let Some(mid) = split else {
             let mut lo = [f64::MAX; 3];
@@ -887,15 +917,24 @@ pub struct DcdExtractor {
     /// Colours of the view (or of the whole frame) and of the frame's centre.
     pts: Points,
     pts_c: Points,
+    /// Colours of the frame in packed-RGB order (the grouping's output): code, pixel count,
+    /// pixels inside the centre, L*u*v*.
+    rgb_code: Vec<u32>,
+    rgb_n: Vec<u32>,
+    rgb_inside: Vec<u32>,
+    luv: Vec<[f32; 3]>,
+    /// Scratch of [`Self::order_by_luv`].
+    luv_keys: Vec<u64>,
+    luv_keys_b: Vec<u64>,
+    /// Place in `pts` of each colour of `rgb_code` (spatial coherency only).
+    rank: Vec<u32>,
     tree: Tree,
-    /// Pixels inside the rectangle, per colour of `pts` (scratch of `group_counts`).
-    inside: Vec<u32>,
     cache: Vec<CacheSet>,
     /// Sink of the cache pre-reads, so that they are not optimised away.
     cache_touch: u32,
 }
 
-/// One set of the L*u*v* cache: four colours (Morton codes, newest first) and their exact
+/// One set of the L*u*v* cache: four colours (packed RGB, newest first) and their exact
 /// `rgb_to_luv` values; 64 bytes, one cache line.
 #[derive(Clone, Copy)]
 #[repr(align(64))]
@@ -947,8 +986,14 @@ impl DcdExtractor {
             pt_mask: Vec::new(),
             pts: Points::default(),
             pts_c: Points::default(),
+            rgb_code: Vec::new(),
+            rgb_n: Vec::new(),
+            rgb_inside: Vec::new(),
+            luv: Vec::new(),
+            luv_keys: Vec::new(),
+            luv_keys_b: Vec::new(),
+            rank: Vec::new(),
             tree: Tree::default(),
-            inside: Vec::new(),
             cache: vec![CACHE_EMPTY; 1 << CACHE_BITS],
             cache_touch: 0,
         }
@@ -1024,16 +1069,19 @@ impl DcdExtractor {
         cluster(&mut run, npx, self.params.max_colors)
     }
 
-    /// Fills `pts.x` from `pts.code` through the cache. The cache sets of a batch of colours
-    /// are read first, in a loop without branches, so that their (mostly L2) misses overlap;
-    /// the lookups then read the sets again (now in L1), as a miss may have changed a set
-    /// shared by two colours of the batch.
+    /// Fills `luv` with the L*u*v* of `codes` through the cache. The cache sets of a batch of
+    /// colours are read first, in a loop without branches, so that their (mostly L2) misses
+    /// overlap; the lookups then read the sets again (now in L1), as a miss may have changed
+    /// a set shared by two colours of the batch.
+    /// It also fills `luv_keys` for [`Self::order_by_luv`].
     fn convert_colours(&mut self) {
         const BATCH: usize = 32;
-        let pts = &mut self.pts;
-        pts.x.clear();
-        pts.xi.clear();
-        for chunk in pts.code.chunks(BATCH) {
+        let codes = &self.rgb_code;
+        self.luv.clear();
+        self.luv_keys.clear();
+        let t = &self.morton;
+        let (lo, scale) = luv_key_scale();
+        for chunk in codes.chunks(BATCH) {
             let mut touch = 0u32;
             for &c in chunk {
                 touch = touch.wrapping_add(self.cache[cache_set(c)].tag[0]);
@@ -1044,7 +1092,7 @@ impl DcdExtractor {
                 let luv = match set.tag.iter().position(|&t| t == c) {
                     Some(w) => set.luv[w],
                     None => {
-                        let luv = rgb_to_luv(unmorton(c));
+                        let luv = rgb_to_luv(unpacked(c));
                         set.tag.copy_within(..CACHE_WAYS - 1, 1);
                         set.luv.copy_within(..CACHE_WAYS - 1, 1);
                         set.tag[0] = c;
@@ -1052,15 +1100,18 @@ impl DcdExtractor {
                         luv
                     }
                 };
-                let xi = luv.map(to_grid);
-                pts.x.push(xi.map(|v| v as f64));
-                pts.xi.push(xi);
+                // Saturating casts: colours outside the sampled gamut take the edge cells.
+                let q = |k: usize| ((luv[k] - lo[k]) * scale) as u8;
+                let key = morton(q(0), q(1), q(2), t);
+                self.luv_keys
+                    .push(((key as u64) << 32) | self.luv.len() as u64);
+                self.luv.push(luv);
             }
         }
     }
 
     /// Groups identical colours of `view` (and counts those inside `rect`, into `pts_c`):
-    /// an LSD radix sort (13 + 12 bits) of the keys `morton << 1 | inside`.
+    /// an LSD radix sort (13 + 12 bits) of the keys `packed RGB << 1 | inside`.
     fn group_counts(&mut self, view: &RgbView, rect: Option<Rect>) {
         let n = view.len();
         // The rectangle clipped as `RgbView::crop` clips it.
@@ -1081,14 +1132,13 @@ impl DcdExtractor {
         self.keys_b.resize(n, 0);
         let mut h_lo = [0u32; 1 << RADIX_LO];
         let mut h_hi = [0u32; 1 << (25 - RADIX_LO)];
-        let t = &self.morton;
         let mut i = 0;
         for y in 0..view.height() {
             let row = view.row(y);
             let inside_row = y >= y0 && y < y1;
             for (x, p) in row.chunks_exact(3).enumerate() {
                 let inside = inside_row && x >= x0 && x < x1;
-                let k = (morton(p[0], p[1], p[2], t) << 1) | inside as u32;
+                let k = (packed(p[0], p[1], p[2]) << 1) | inside as u32;
                 self.keys[i] = k;
                 h_lo[(k & ((1 << RADIX_LO) - 1)) as usize] += 1;
                 h_hi[(k >> RADIX_LO) as usize] += 1;
@@ -1108,20 +1158,18 @@ impl DcdExtractor {
             h_hi[b] += 1;
         }
         // Runs of equal colours, without a branch per pixel: a run's first pixel records the
-        // colour, its position and the running count of centre pixels in slot `runs` (any
+        // colour, its position and the running count of centre pixels in slot `j` (any
         // other pixel writes the same into the spare last slot), and the counts are the
         // differences of consecutive records.
         let keys = &self.keys;
-        self.pts.clear();
-        self.pts.code.resize(n + 2, 0);
-        self.pts.n.resize(n + 2, 0);
-        self.inside.clear();
-        self.inside.resize(n + 2, 0);
+        self.rgb_code.resize(n + 2, 0);
+        self.rgb_n.resize(n + 2, 0);
+        self.rgb_inside.resize(n + 2, 0);
         let spare = n + 1;
         let (codes, starts, cums) = (
-            &mut self.pts.code[..],
-            &mut self.pts.n[..],
-            &mut self.inside[..],
+            &mut self.rgb_code[..],
+            &mut self.rgb_n[..],
+            &mut self.rgb_inside[..],
         );
         let mut prev = u32::MAX;
         let mut runs = 0usize;
@@ -1143,36 +1191,70 @@ impl DcdExtractor {
             starts[j] = starts[j + 1] - starts[j];
             cums[j] = cums[j + 1] - cums[j];
         }
-        self.pts.code.truncate(runs);
-        self.pts.n.truncate(runs);
-        self.inside.truncate(runs);
+        self.rgb_code.truncate(runs);
+        self.rgb_n.truncate(runs);
+        self.rgb_inside.truncate(runs);
         self.convert_colours();
+        self.order_by_luv(rect.is_some());
+    }
+
+    /// Makes `pts` (and with `centre` also `pts_c`) from the colours grouped in
+    /// RGB order (`rgb_*`, `luv`, `luv_keys`), in the Morton order of their L*u*v*; that
+    /// order becomes their `code`. The filtering tree splits on code bits, so its nodes are
+    /// compact L*u*v* boxes instead of the images of RGB cubes, which are long and thin in
+    /// L*u*v*, and it prunes far more (on the simulator's scene a third fewer node tests and
+    /// colour evaluations). The order changes no result: the sums are exact.
+    fn order_by_luv(&mut self, centre: bool) {
+        let n = self.luv_keys.len();
+        // LSD radix sort of the (key << 32 | index) pairs, 2 x 12 bits.
+        self.luv_keys_b.resize(n, 0);
+        let mut h = [[0u32; 1 << 12]; 2];
+        for &k in &self.luv_keys {
+            h[0][(k >> 32) as usize & 0xfff] += 1;
+            h[1][(k >> 44) as usize & 0xfff] += 1;
+        }
+        prefix_sums(&mut h[0]);
+        prefix_sums(&mut h[1]);
+        for &k in &self.luv_keys {
+            let b = (k >> 32) as usize & 0xfff;
+            self.luv_keys_b[h[0][b] as usize] = k;
+            h[0][b] += 1;
+        }
+        for &k in &self.luv_keys_b {
+            let b = (k >> 44) as usize & 0xfff;
+            self.luv_keys[h[1][b] as usize] = k;
+            h[1][b] += 1;
+        }
+        let pts = &mut self.pts;
+        pts.code.resize(n, 0);
+        pts.x.resize(n, [0.0; 3]);
+        pts.xi.resize(n, [0; 3]);
+        pts.n.resize(n, 0);
         self.pts_c.clear();
-        if rect.is_some() {
-            for g in 0..self.pts.len() {
-                if self.inside[g] > 0 {
-                    self.pts_c.push(
-                        self.pts.code[g],
-                        self.pts.x[g],
-                        self.pts.xi[g],
-                        self.inside[g],
-                    );
-                }
+        for (o, &k) in self.luv_keys.iter().enumerate() {
+            let i = k as u32 as usize;
+            let g = self.luv[i].map(to_grid);
+            let (code, x) = ((k >> 32) as u32, g.map(|v| v as f64));
+            pts.code[o] = code;
+            pts.x[o] = x;
+            pts.xi[o] = g;
+            pts.n[o] = self.rgb_n[i];
+            if centre && self.rgb_inside[i] > 0 {
+                self.pts_c.push(code, x, g, self.rgb_inside[i]);
             }
         }
     }
 
     /// Groups identical colours and records each pixel's colour (for the spatial coherency):
-    /// an LSD radix sort (2 x 12 bits) of the pixel indices by Morton code.
+    /// an LSD radix sort (2 x 12 bits) of the pixel indices by packed RGB.
     fn group_indexed(&mut self, view: &RgbView) {
         let n = view.len();
         self.keys.clear();
         for y in 0..view.height() {
-            let t = &self.morton;
             self.keys.extend(
                 view.row(y)
                     .chunks_exact(3)
-                    .map(|p| morton(p[0], p[1], p[2], t)),
+                    .map(|p| packed(p[0], p[1], p[2])),
             );
         }
         self.order_a.resize(n, 0);
@@ -1186,20 +1268,30 @@ impl DcdExtractor {
             &mut self.order_b,
             &mut self.hist,
         );
-        self.pts.clear();
+        self.rgb_code.clear();
+        self.rgb_n.clear();
         let mut last = u32::MAX;
         for &i in &self.order_b {
             let k = self.keys[i as usize];
             if k != last {
                 last = k;
-                self.pts.code.push(k);
-                self.pts.n.push(0);
+                self.rgb_code.push(k);
+                self.rgb_n.push(0);
             }
-            let g = self.pts.len() - 1;
-            self.pts.n[g] += 1;
+            let g = self.rgb_code.len() - 1;
+            self.rgb_n[g] += 1;
             self.gid[i as usize] = g as u32;
         }
         self.convert_colours();
+        self.order_by_luv(false);
+        // `gid` now names each pixel's colour by its place in `pts`.
+        self.rank.resize(self.luv_keys.len(), 0);
+        for (new, &k) in self.luv_keys.iter().enumerate() {
+            self.rank[k as u32 as usize] = new as u32;
+        }
+        for g in &mut self.gid[..n] {
+            *g = self.rank[*g as usize];
+        }
     }
 
     /// LG spatial coherency. A pixel counts for the first centroid (in order) it lies within
@@ -1803,6 +1895,55 @@ mod tests {
                 assert_eq!(b, naive_raw(&centre, &params));
             }
         }
+    }
+
+    #[test]
+    fn colours_sharing_a_key_still_split_into_leaves() {
+        // Distinct colours can share a cell of the tree's 8-bit L*u*v* key, and the tree
+        // must then split them by position to keep its leaves within `LEAF`. The extreme
+        // case: every colour of the scene with the same code.
+        let img = rendered_scene();
+        let npx = img.width() * img.height();
+        let mut ex = DcdExtractor::new(DcdParams {
+            spatial_coherency: false,
+            ..DcdParams::default()
+        });
+        let keyed = ex.extract_raw(&img.view());
+        ex.pts.code.fill(0);
+        let one_cell = ex.cluster_points(false, npx).raw(npx, 0);
+        let leaves: Vec<&Geo> = ex.tree.geo.iter().filter(|g| g.kids[0] == 0).collect();
+        assert!(leaves.len() > ex.pts.len() / LEAF);
+        assert!(leaves.iter().all(|g| g.end - g.start <= LEAF as u32));
+        assert_eq!(one_cell, keyed, "the tree's shape changes no result");
+    }
+
+    #[test]
+    fn luv_order_prunes_more_than_the_rgb_order() {
+        // What the L*u*v* order is for: the same clustering with the tree built over the
+        // colours in packed-RGB order (the grouping's own order) does more work.
+        let img = rendered_scene();
+        let params = DcdParams {
+            spatial_coherency: false,
+            ..DcdParams::default()
+        };
+        let mut ex = DcdExtractor::new(params);
+        let fast = ex.extract_raw(&img.view());
+        let luv_work = ex.work().evals;
+        // The grouping's colours in packed-RGB order, with their RGB codes.
+        let mut p = Points::default();
+        for ((&code, luv), &n) in ex.rgb_code.iter().zip(&ex.luv).zip(&ex.rgb_n) {
+            let g = luv.map(to_grid);
+            p.push(code, g.map(|v| v as f64), g, n);
+        }
+        ex.pts = p;
+        let npx = img.width() * img.height();
+        let slow = ex.cluster_points(false, npx).raw(npx, 0);
+        let rgb_work = ex.work().evals;
+        assert_eq!(slow, fast, "the order changes no result");
+        assert!(
+            (luv_work as f64) < 0.5 * rgb_work as f64,
+            "work in L*u*v* order {luv_work}, in RGB order {rgb_work}"
+        );
     }
 
     #[test]
