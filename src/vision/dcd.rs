@@ -55,10 +55,9 @@
 //!   colours) keeps each node's L*u*v* box and exact moments; the candidate centroids are
 //!   pushed down and a candidate is pruned where another is nearer for the whole box (linear
 //!   corner test with a margin above the f64 rounding), a node left with one candidate
-//!   contributes its moments
-//!   in O(1), and leaf colours are evaluated exactly (same `dist2`, strict `<`, lowest index
-//!   on ties) over the remaining candidates, which are the only ones that can win. No
-//!   per-pixel assignment is kept: nothing downstream needs it.
+//!   contributes its moments in O(1), and leaf colours are evaluated exactly (same `dist2`,
+//!   strict `<`, lowest index on ties) over the remaining candidates, which are the only ones
+//!   that can win. No per-pixel assignment is kept: nothing downstream needs it.
 //! - spatial coherency is computed only when asked for ([`DcdParams::spatial_coherency`]);
 //!   its colour tests reuse the tree's leaf boxes (a leaf entirely inside or outside the
 //!   √255 ball needs no per-colour test). Without it the result is the same except for the
@@ -1069,7 +1068,7 @@ impl DcdExtractor {
         cluster(&mut run, npx, self.params.max_colors)
     }
 
-    /// Fills `luv` with the L*u*v* of `codes` through the cache. The cache sets of a batch of
+    /// Fills `luv` with the L*u*v* of `rgb_code` through the cache. The cache sets of a batch of
     /// colours are read first, in a loop without branches, so that their (mostly L2) misses
     /// overlap; the lookups then read the sets again (now in L1), as a miss may have changed
     /// a set shared by two colours of the batch.
@@ -1145,20 +1144,15 @@ impl DcdExtractor {
                 i += 1;
             }
         }
-        prefix_sums(&mut h_lo);
-        prefix_sums(&mut h_hi);
-        for &k in &self.keys {
-            let b = (k & ((1 << RADIX_LO) - 1)) as usize;
-            self.keys_b[h_lo[b] as usize] = k;
-            h_lo[b] += 1;
-        }
-        for &k in &self.keys_b {
-            let b = (k >> RADIX_LO) as usize;
-            self.keys[h_hi[b] as usize] = k;
-            h_hi[b] += 1;
-        }
+        radix_scatter2(
+            &mut self.keys,
+            &mut self.keys_b,
+            [&mut h_lo, &mut h_hi],
+            |k| (k & ((1 << RADIX_LO) - 1)) as usize,
+            |k| (k >> RADIX_LO) as usize,
+        );
         // Runs of equal colours, without a branch per pixel: a run's first pixel records the
-        // colour, its position and the running count of centre pixels in slot `j` (any
+        // colour, its position and the running count of centre pixels in slot `runs` (any
         // other pixel writes the same into the spare last slot), and the counts are the
         // differences of consecutive records.
         let keys = &self.keys;
@@ -1207,24 +1201,21 @@ impl DcdExtractor {
     fn order_by_luv(&mut self, centre: bool) {
         let n = self.luv_keys.len();
         // LSD radix sort of the (key << 32 | index) pairs, 2 x 12 bits.
+        let lo = |k: u64| (k >> 32) as usize & 0xfff;
+        let hi = |k: u64| (k >> 44) as usize & 0xfff;
         self.luv_keys_b.resize(n, 0);
-        let mut h = [[0u32; 1 << 12]; 2];
+        let (mut h_lo, mut h_hi) = ([0u32; 1 << 12], [0u32; 1 << 12]);
         for &k in &self.luv_keys {
-            h[0][(k >> 32) as usize & 0xfff] += 1;
-            h[1][(k >> 44) as usize & 0xfff] += 1;
+            h_lo[lo(k)] += 1;
+            h_hi[hi(k)] += 1;
         }
-        prefix_sums(&mut h[0]);
-        prefix_sums(&mut h[1]);
-        for &k in &self.luv_keys {
-            let b = (k >> 32) as usize & 0xfff;
-            self.luv_keys_b[h[0][b] as usize] = k;
-            h[0][b] += 1;
-        }
-        for &k in &self.luv_keys_b {
-            let b = (k >> 44) as usize & 0xfff;
-            self.luv_keys[h[1][b] as usize] = k;
-            h[1][b] += 1;
-        }
+        radix_scatter2(
+            &mut self.luv_keys,
+            &mut self.luv_keys_b,
+            [&mut h_lo, &mut h_hi],
+            lo,
+            hi,
+        );
         let pts = &mut self.pts;
         pts.code.resize(n, 0);
         pts.x.resize(n, [0.0; 3]);
@@ -1356,6 +1347,32 @@ fn prefix_sums(h: &mut [u32]) {
         acc += c;
     }
 }
+/// The two scatters of a two-digit LSD radix sort, given the counts of both digits (which
+/// callers gather in a loop of their own, along with the keys): `keys` ends sorted, `scratch`
+/// (as long as `keys`) holds the order by the low digit.
+#[inline]
+fn radix_scatter2<T: Copy>(
+    keys: &mut [T],
+    scratch: &mut [T],
+    counts: [&mut [u32]; 2],
+    lo: impl Fn(T) -> usize,
+    hi: impl Fn(T) -> usize,
+) {
+    let [h_lo, h_hi] = counts;
+    prefix_sums(h_lo);
+    prefix_sums(h_hi);
+    for &k in keys.iter() {
+        let b = lo(k);
+        scratch[h_lo[b] as usize] = k;
+        h_lo[b] += 1;
+    }
+    for &k in scratch.iter() {
+        let b = hi(k);
+        keys[h_hi[b] as usize] = k;
+        h_hi[b] += 1;
+    }
+}
+
 /// One stable counting pass on 12 bits of the keys.
 fn counting_pass(
     keys: &[u32],
