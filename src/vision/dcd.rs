@@ -258,15 +258,16 @@ struct Moments {
 }
 
 impl Moments {
-    /// Adds `m` copies of `x`; `m·x` fits i64 (m < 2^22 pixels, |x| < 2^41), so each
-    /// product is a single widening multiply.
+    /// Adds `m` copies of `x`. The products are taken in i128: `m·x` alone overflows i64 once
+    /// one colour covers 2^22 pixels (|x| < 2^41; a flat 2048x2048 image), and with m < 2^28
+    /// (images are at most 16384x16384) every sum of moments stays below 2^110.
     #[inline]
     fn add(&mut self, m: u64, x: [i64; 3]) {
         self.n += m;
         for k in 0..3 {
-            let mx = m as i64 * x[k];
-            self.s1[k] += mx as i128;
-            self.s2[k] += mx as i128 * x[k] as i128;
+            let mx = m as i128 * x[k] as i128;
+            self.s1[k] += mx;
+            self.s2[k] += mx * x[k] as i128;
         }
     }
     #[inline]
@@ -281,9 +282,9 @@ impl Moments {
     fn sub(&mut self, m: u64, x: [i64; 3]) {
         self.n -= m;
         for k in 0..3 {
-            let mx = m as i64 * x[k];
-            self.s1[k] -= mx as i128;
-            self.s2[k] -= mx as i128 * x[k] as i128;
+            let mx = m as i128 * x[k] as i128;
+            self.s1[k] -= mx;
+            self.s2[k] -= mx * x[k] as i128;
         }
     }
     /// Exact Σ (x_k - c_k)² per component, grid² units.
@@ -596,41 +597,23 @@ fn unpacked(c: u32) -> [u8; 3] {
     [(c >> 16) as u8, (c >> 8) as u8, c as u8]
 }
 
-/// Distinct colours of a region in the Morton order of their L*u*v* (the `code`), with their
-/// pixel counts.
-#[derive(Default)]
-struct Points {
-    code: Vec<u32>,
-    /// Grid coordinates as f64 (exact integers below 2^41).
-    x: Vec<[f64; 3]>,
-    /// The same coordinates as integers (for the moments; saves the float conversions).
-    xi: Vec<[i64; 3]>,
-    n: Vec<u32>,
+/// One distinct colour of a region: its grid coordinates, its pixel count and its place in
+/// the Morton order of the L*u*v* (the `code`); 32 bytes, so that the tree's leaves read
+/// their colours in whole cache lines.
+#[derive(Clone, Copy, Default, Debug)]
+#[repr(C, align(32))]
+struct Point {
+    /// Grid coordinates (below 2^41 in magnitude, so exact as f64 as well).
+    x: [i64; 3],
+    n: u32,
+    code: u32,
 }
 
-impl Points {
-    fn clear(&mut self) {
-        self.code.clear();
-        self.x.clear();
-        self.xi.clear();
-        self.n.clear();
-    }
-
+impl Point {
+    /// The coordinates for distances.
     #[inline]
-    fn push(&mut self, code: u32, x: [f64; 3], xi: [i64; 3], n: u32) {
-        self.code.push(code);
-        self.x.push(x);
-        self.xi.push(xi);
-        self.n.push(n);
-    }
-
-    #[inline]
-    fn xi(&self, g: usize) -> [i64; 3] {
-        self.xi[g]
-    }
-
-    fn len(&self) -> usize {
-        self.n.len()
+    fn xf(&self) -> [f64; 3] {
+        as_f64(self.x)
     }
 }
 
@@ -673,11 +656,11 @@ struct Tree {
 }
 
 impl Tree {
-    fn build(&mut self, p: &Points) {
+    fn build(&mut self, p: &[Point]) {
         self.geo.clear();
         self.mom.clear();
         self.evals = 0;
-        if !p.n.is_empty() {
+        if !p.is_empty() {
             self.geo.push(Geo::default());
             self.mom.push(Moments::default());
             self.build_node(p, 0, 0, p.len(), 23);
@@ -686,16 +669,16 @@ impl Tree {
 
     /// Node `at` over colours `s..e`, whose codes agree above `bit`; a leaf once at most
     /// `LEAF` colours are left.
-    fn build_node(&mut self, p: &Points, at: usize, s: usize, e: usize, mut bit: i32) {
+    fn build_node(&mut self, p: &[Point], at: usize, s: usize, e: usize, mut bit: i32) {
         let mut split = None;
         if e - s > LEAF {
-            let codes = &p.code[s..e];
+            let pts = &p[s..e];
             while bit >= 0 {
                 let mask = 1u32 << bit;
-                if codes[0] & mask != codes[codes.len() - 1] & mask {
+                if pts[0].code & mask != pts[pts.len() - 1].code & mask {
                     // The codes share the bits above `bit` and are sorted: the ones with
                     // `bit` set are a suffix.
-                    split = Some(s + codes.partition_point(|c| c & mask == 0));
+                    split = Some(s + pts.partition_point(|q| q.code & mask == 0));
                     break;
                 }
                 bit -= 1;
@@ -708,13 +691,13 @@ impl Tree {
             let mut lo = [f64::MAX; 3];
             let mut hi = [f64::MIN; 3];
             let mut m = Moments::default();
-            for g in s..e {
-                let x = p.x[g];
+            for q in &p[s..e] {
+                let x = q.xf();
                 for k in 0..3 {
                     lo[k] = lo[k].min(x[k]);
                     hi[k] = hi[k].max(x[k]);
                 }
-                m.add(p.n[g] as u64, p.xi(g));
+                m.add(q.n as u64, q.x);
             }
             self.geo[at] = Geo {
                 lo,
@@ -767,7 +750,7 @@ fn box_gap2(g: &Geo, z: [f64; 3], a: [f64; 3]) -> f64 {
 /// The filtering tree at work on one region's colours.
 struct Run<'a> {
     t: &'a mut Tree,
-    p: &'a Points,
+    p: &'a [Point],
 }
 
 impl Run<'_> {
@@ -834,45 +817,46 @@ impl Run<'_> {
             // candidates are strictly farther).
             // The colours' moments are exact integers, so the leaf's total can go to the
             // candidate that wins most colours and the others be moved out one by one.
-            let (s, e) = (g.start as usize, g.end as usize);
+            let leaf = &pts[g.start as usize..g.end as usize];
             let mut win = [0u8; LEAF];
             let mut hits = [0u32; DCNMAX];
-            for p in s..e {
-                let x = pts.x[p];
-                let mut mm = mask;
-                let mut a = mm.trailing_zeros() as usize;
-                mm &= mm - 1;
+            let first = mask.trailing_zeros() as usize;
+            let rest = mask & (mask - 1);
+            for (w, q) in win.iter_mut().zip(leaf) {
+                let x = q.xf();
+                let mut mm = rest;
+                let mut a = first;
                 let mut da = dist2(x, cf[a]);
                 while mm != 0 {
                     let j = mm.trailing_zeros() as usize;
                     mm &= mm - 1;
                     let d = dist2(x, cf[j]);
-                    if d < da {
-                        da = d;
-                        a = j;
-                    }
+                    // A select rather than a branch: which centroid wins is a coin toss.
+                    let nearer = d < da;
+                    da = if nearer { d } else { da };
+                    a = if nearer { j } else { a };
                 }
-                evals += mask.count_ones() as usize;
-                win[p - s] = a as u8;
+                *w = a as u8;
                 hits[a] += 1;
             }
+            evals += mask.count_ones() as usize * leaf.len();
             let mut major = 0;
             for j in 1..DCNMAX {
                 if hits[j] > hits[major] {
                     major = j;
                 }
             }
-            if (hits[major] as usize) * 2 <= e - s {
-                for p in s..e {
-                    cl.m[win[p - s] as usize].add(pts.n[p] as u64, pts.xi(p));
+            if (hits[major] as usize) * 2 <= leaf.len() {
+                for (q, &w) in leaf.iter().zip(&win) {
+                    cl.m[w as usize].add(q.n as u64, q.x);
                 }
             } else {
                 cl.m[major].merge(&mom[ni]);
-                for p in s..e {
-                    let a = win[p - s] as usize;
+                for (q, &w) in leaf.iter().zip(&win) {
+                    let a = w as usize;
                     if a != major {
-                        cl.m[a].add(pts.n[p] as u64, pts.xi(p));
-                        cl.m[major].sub(pts.n[p] as u64, pts.xi(p));
+                        cl.m[a].add(q.n as u64, q.x);
+                        cl.m[major].sub(q.n as u64, q.x);
                     }
                 }
             }
@@ -914,14 +898,17 @@ pub struct DcdExtractor {
     px_mask: Vec<u8>,
     pt_mask: Vec<u8>,
     /// Colours of the view (or of the whole frame) and of the frame's centre.
-    pts: Points,
-    pts_c: Points,
+    pts: Vec<Point>,
+    pts_c: Vec<Point>,
     /// Colours of the frame in packed-RGB order (the grouping's output): code, pixel count,
     /// pixels inside the centre, L*u*v*.
     rgb_code: Vec<u32>,
     rgb_n: Vec<u32>,
     rgb_inside: Vec<u32>,
-    luv: Vec<[f32; 3]>,
+    /// How many of the `rgb_*` entries are colours (the rest is scratch).
+    n_rgb: usize,
+    /// The same colours' L*u*v* and pixel counts.
+    grouped: Vec<Grouped>,
     /// Scratch of [`Self::order_by_luv`].
     luv_keys: Vec<u64>,
     luv_keys_b: Vec<u64>,
@@ -929,8 +916,15 @@ pub struct DcdExtractor {
     rank: Vec<u32>,
     tree: Tree,
     cache: Vec<CacheSet>,
-    /// Sink of the cache pre-reads, so that they are not optimised away.
-    cache_touch: u32,
+}
+
+/// A distinct colour of the grouping, in packed-RGB order: its exact L*u*v* and its pixel
+/// count; 16 bytes, so that [`DcdExtractor::order_by_luv`] gathers each with one read.
+#[derive(Clone, Copy)]
+#[repr(C, align(16))]
+struct Grouped {
+    luv: [f32; 3],
+    n: u32,
 }
 
 /// One set of the L*u*v* cache: four colours (packed RGB, newest first) and their exact
@@ -946,6 +940,24 @@ const CACHE_EMPTY: CacheSet = CacheSet {
     tag: [u32::MAX; CACHE_WAYS],
     luv: [[0.0; 3]; CACHE_WAYS],
 };
+
+/// How many colours ahead [`DcdExtractor::convert_colours`] asks for cache sets: enough
+/// lookups in flight to cover a miss to memory while the colours before are converted.
+const PREFETCH_AHEAD: usize = 16;
+
+/// Asks the CPU to bring `r`'s cache line closer; only a hint, it changes no value.
+#[inline(always)]
+fn prefetch<T>(r: &T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE (and so `prefetcht0`) is part of the x86_64 baseline, and a prefetch
+    // neither reads the value nor faults; `r` is a live reference anyway.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>((r as *const T).cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = r;
+}
 
 #[inline]
 fn cache_set(code: u32) -> usize {
@@ -983,18 +995,18 @@ impl DcdExtractor {
             gid: Vec::new(),
             px_mask: Vec::new(),
             pt_mask: Vec::new(),
-            pts: Points::default(),
-            pts_c: Points::default(),
+            pts: Vec::new(),
+            pts_c: Vec::new(),
             rgb_code: Vec::new(),
             rgb_n: Vec::new(),
             rgb_inside: Vec::new(),
-            luv: Vec::new(),
+            n_rgb: 0,
+            grouped: Vec::new(),
             luv_keys: Vec::new(),
             luv_keys_b: Vec::new(),
             rank: Vec::new(),
             tree: Tree::default(),
             cache: vec![CACHE_EMPTY; 1 << CACHE_BITS],
-            cache_touch: 0,
         }
     }
 
@@ -1068,44 +1080,38 @@ impl DcdExtractor {
         cluster(&mut run, npx, self.params.max_colors)
     }
 
-    /// Fills `luv` with the L*u*v* of `rgb_code` through the cache. The cache sets of a batch of
-    /// colours are read first, in a loop without branches, so that their (mostly L2) misses
-    /// overlap; the lookups then read the sets again (now in L1), as a miss may have changed
-    /// a set shared by two colours of the batch.
-    /// It also fills `luv_keys` for [`Self::order_by_luv`].
+    /// Fills `grouped` with the L*u*v* and pixel counts of `rgb_code` and `rgb_n`, the L*u*v*
+    /// through the cache, and `luv_keys` for [`Self::order_by_luv`]. The cache set of the
+    /// colour `PREFETCH_AHEAD` places on is prefetched, so that the (hashed, so scattered)
+    /// set reads overlap instead of waiting for memory one by one.
     fn convert_colours(&mut self) {
-        const BATCH: usize = 32;
-        let codes = &self.rgb_code;
-        self.luv.clear();
+        let (codes, counts) = (&self.rgb_code[..self.n_rgb], &self.rgb_n[..self.n_rgb]);
+        self.grouped.clear();
         self.luv_keys.clear();
         let t = &self.morton;
         let (lo, scale) = luv_key_scale();
-        for chunk in codes.chunks(BATCH) {
-            let mut touch = 0u32;
-            for &c in chunk {
-                touch = touch.wrapping_add(self.cache[cache_set(c)].tag[0]);
+        for (i, (&c, &n)) in codes.iter().zip(counts).enumerate() {
+            if let Some(&ahead) = codes.get(i + PREFETCH_AHEAD) {
+                prefetch(&self.cache[cache_set(ahead)]);
             }
-            self.cache_touch = self.cache_touch.wrapping_add(touch);
-            for &c in chunk {
-                let set = &mut self.cache[cache_set(c)];
-                let luv = match set.tag.iter().position(|&t| t == c) {
-                    Some(w) => set.luv[w],
-                    None => {
-                        let luv = rgb_to_luv(unpacked(c));
-                        set.tag.copy_within(..CACHE_WAYS - 1, 1);
-                        set.luv.copy_within(..CACHE_WAYS - 1, 1);
-                        set.tag[0] = c;
-                        set.luv[0] = luv;
-                        luv
-                    }
-                };
-                // Saturating casts: colours outside the sampled gamut take the edge cells.
-                let q = |k: usize| ((luv[k] - lo[k]) * scale) as u8;
-                let key = morton(q(0), q(1), q(2), t);
-                self.luv_keys
-                    .push(((key as u64) << 32) | self.luv.len() as u64);
-                self.luv.push(luv);
-            }
+            let set = &mut self.cache[cache_set(c)];
+            let luv = match set.tag.iter().position(|&t| t == c) {
+                Some(w) => set.luv[w],
+                None => {
+                    let luv = rgb_to_luv(unpacked(c));
+                    set.tag.copy_within(..CACHE_WAYS - 1, 1);
+                    set.luv.copy_within(..CACHE_WAYS - 1, 1);
+                    set.tag[0] = c;
+                    set.luv[0] = luv;
+                    luv
+                }
+            };
+            // Saturating casts: colours outside the sampled gamut take the edge cells.
+            let q = |k: usize| ((luv[k] - lo[k]) * scale) as u8;
+            let key = morton(q(0), q(1), q(2), t);
+            self.luv_keys
+                .push(((key as u64) << 32) | self.grouped.len() as u64);
+            self.grouped.push(Grouped { luv, n });
         }
     }
 
@@ -1131,17 +1137,19 @@ impl DcdExtractor {
         self.keys_b.resize(n, 0);
         let mut h_lo = [0u32; 1 << RADIX_LO];
         let mut h_hi = [0u32; 1 << (25 - RADIX_LO)];
-        let mut i = 0;
-        for y in 0..view.height() {
+        let w = view.width();
+        for (y, keys) in self.keys.chunks_exact_mut(w.max(1)).enumerate() {
             let row = view.row(y);
-            let inside_row = y >= y0 && y < y1;
-            for (x, p) in row.chunks_exact(3).enumerate() {
-                let inside = inside_row && x >= x0 && x < x1;
-                let k = (packed(p[0], p[1], p[2]) << 1) | inside as u32;
-                self.keys[i] = k;
-                h_lo[(k & ((1 << RADIX_LO) - 1)) as usize] += 1;
-                h_hi[(k >> RADIX_LO) as usize] += 1;
-                i += 1;
+            // The row in three segments, the middle one inside the rectangle (empty outside
+            // its rows), so that the inside bit costs nothing per pixel.
+            let (a, b) = if y >= y0 && y < y1 { (x0, x1) } else { (w, w) };
+            for (span, inside) in [(0..a, 0), (a..b, 1), (b..w, 0)] {
+                let px = &row[3 * span.start..3 * span.end];
+                for (k, p) in keys[span].iter_mut().zip(px.chunks_exact(3)) {
+                    *k = (packed(p[0], p[1], p[2]) << 1) | inside;
+                    h_lo[(*k & ((1 << RADIX_LO) - 1)) as usize] += 1;
+                    h_hi[(*k >> RADIX_LO) as usize] += 1;
+                }
             }
         }
         radix_scatter2(
@@ -1156,9 +1164,12 @@ impl DcdExtractor {
         // other pixel writes the same into the spare last slot), and the counts are the
         // differences of consecutive records.
         let keys = &self.keys;
-        self.rgb_code.resize(n + 2, 0);
-        self.rgb_n.resize(n + 2, 0);
-        self.rgb_inside.resize(n + 2, 0);
+        // Scratch that only grows: re-zeroing it every frame would cost more than the runs.
+        if self.rgb_code.len() < n + 2 {
+            self.rgb_code.resize(n + 2, 0);
+            self.rgb_n.resize(n + 2, 0);
+            self.rgb_inside.resize(n + 2, 0);
+        }
         let spare = n + 1;
         let (codes, starts, cums) = (
             &mut self.rgb_code[..],
@@ -1185,9 +1196,7 @@ impl DcdExtractor {
             starts[j] = starts[j + 1] - starts[j];
             cums[j] = cums[j + 1] - cums[j];
         }
-        self.rgb_code.truncate(runs);
-        self.rgb_n.truncate(runs);
-        self.rgb_inside.truncate(runs);
+        self.n_rgb = runs;
         self.convert_colours();
         self.order_by_luv(rect.is_some());
     }
@@ -1216,22 +1225,28 @@ impl DcdExtractor {
             lo,
             hi,
         );
-        let pts = &mut self.pts;
-        pts.code.resize(n, 0);
-        pts.x.resize(n, [0.0; 3]);
-        pts.xi.resize(n, [0; 3]);
-        pts.n.resize(n, 0);
+        self.pts.resize(n, Point::default());
         self.pts_c.clear();
-        for (o, &k) in self.luv_keys.iter().enumerate() {
+        let (grouped, inside, pts_c) = (&self.grouped, &self.rgb_inside, &mut self.pts_c);
+        let keys = &self.luv_keys;
+        for (o, (p, &k)) in self.pts.iter_mut().zip(keys).enumerate() {
+            // The reads below jump around the RGB order: ask for them early.
+            if let Some(&ahead) = keys.get(o + PREFETCH_AHEAD) {
+                let i = ahead as u32 as usize;
+                prefetch(&grouped[i]);
+                if centre {
+                    prefetch(&inside[i]);
+                }
+            }
             let i = k as u32 as usize;
-            let g = self.luv[i].map(to_grid);
-            let (code, x) = ((k >> 32) as u32, g.map(|v| v as f64));
-            pts.code[o] = code;
-            pts.x[o] = x;
-            pts.xi[o] = g;
-            pts.n[o] = self.rgb_n[i];
-            if centre && self.rgb_inside[i] > 0 {
-                self.pts_c.push(code, x, g, self.rgb_inside[i]);
+            let c = grouped[i];
+            *p = Point {
+                x: c.luv.map(to_grid),
+                n: c.n,
+                code: (k >> 32) as u32,
+            };
+            if centre && inside[i] > 0 {
+                pts_c.push(Point { n: inside[i], ..*p });
             }
         }
     }
@@ -1273,6 +1288,7 @@ impl DcdExtractor {
             self.rgb_n[g] += 1;
             self.gid[i as usize] = g as u32;
         }
+        self.n_rgb = self.rgb_code.len();
         self.convert_colours();
         self.order_by_luv(false);
         // `gid` now names each pixel's colour by its place in `pts`.
@@ -1322,7 +1338,7 @@ impl DcdExtractor {
                     continue;
                 }
                 for p in s..e {
-                    if within_allow(dist2(pts.x[p], *c)) {
+                    if within_allow(dist2(pts[p].xf(), *c)) {
                         self.pt_mask[p] |= bit;
                     }
                 }
@@ -1926,7 +1942,7 @@ mod tests {
             ..DcdParams::default()
         });
         let keyed = ex.extract_raw(&img.view());
-        ex.pts.code.fill(0);
+        ex.pts.iter_mut().for_each(|p| p.code = 0);
         let one_cell = ex.cluster_points(false, npx).raw(npx, 0);
         let leaves: Vec<&Geo> = ex.tree.geo.iter().filter(|g| g.kids[0] == 0).collect();
         assert!(leaves.len() > ex.pts.len() / LEAF);
@@ -1947,12 +1963,13 @@ mod tests {
         let fast = ex.extract_raw(&img.view());
         let luv_work = ex.work().evals;
         // The grouping's colours in packed-RGB order, with their RGB codes.
-        let mut p = Points::default();
-        for ((&code, luv), &n) in ex.rgb_code.iter().zip(&ex.luv).zip(&ex.rgb_n) {
-            let g = luv.map(to_grid);
-            p.push(code, g.map(|v| v as f64), g, n);
-        }
-        ex.pts = p;
+        ex.pts = (ex.rgb_code.iter().zip(&ex.grouped))
+            .map(|(&code, c)| Point {
+                x: c.luv.map(to_grid),
+                n: c.n,
+                code,
+            })
+            .collect();
         let npx = img.width() * img.height();
         let slow = ex.cluster_points(false, npx).raw(npx, 0);
         let rgb_work = ex.work().evals;
@@ -1961,6 +1978,42 @@ mod tests {
             (luv_work as f64) < 0.5 * rgb_work as f64,
             "work in L*u*v* order {luv_work}, in RGB order {rgb_work}"
         );
+    }
+
+    #[test]
+    fn colours_covering_millions_of_pixels_keep_exact_moments() {
+        // A flat 16384x16384 image (the largest the decoder accepts) is 2^28 pixels of one
+        // colour; 2^26 pixels times a grid coordinate already needs more than 64 bits.
+        let red = rgb_to_luv([255, 0, 0]).map(to_grid);
+        let blue = rgb_to_luv([0, 0, 255]).map(to_grid);
+        let mut ex = DcdExtractor::new(DcdParams {
+            spatial_coherency: false,
+            ..DcdParams::default()
+        });
+        ex.pts = vec![
+            Point {
+                x: red,
+                n: 3 << 26,
+                code: 0,
+            },
+            Point {
+                x: blue,
+                n: 1 << 26,
+                code: 1,
+            },
+        ];
+        let npx = 1 << 28;
+        let raw = ex.cluster_points(false, npx).raw(npx, 0);
+        let mut found: Vec<(u64, [f32; 3])> = raw.counts.iter().copied().zip(raw.luv).collect();
+        found.sort_by_key(|f| f.0);
+        assert_eq!(
+            found,
+            vec![
+                (1 << 26, blue.map(from_grid)),
+                (3 << 26, red.map(from_grid))
+            ]
+        );
+        assert!(raw.variances.iter().flatten().all(|&v| v == 0.0));
     }
 
     #[test]
