@@ -258,9 +258,9 @@ struct Moments {
 }
 
 impl Moments {
-    /// Adds `m` copies of `x`. The products are taken in i128: `m·x` alone overflows i64 once
-    /// one colour covers 2^22 pixels (|x| < 2^41; a flat 2048x2048 image), and with m < 2^28
-    /// (images are at most 16384x16384) every sum of moments stays below 2^110.
+    /// Adds `m` copies of `x`. The products are taken in i128: with |x| < 2^41, `m·x` can
+    /// overflow i64 once one colour covers 2^22 pixels (a flat 2048x2048 image), while with
+    /// m < 2^28 (images are at most 16384x16384) every sum of moments stays below 2^110.
     #[inline]
     fn add(&mut self, m: u64, x: [i64; 3]) {
         self.n += m;
