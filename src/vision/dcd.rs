@@ -610,6 +610,16 @@ struct Point {
 }
 
 impl Point {
+    /// A grouped colour on the grid, with its place `code` in the tree's order.
+    #[inline]
+    fn on_grid(c: &Grouped, code: u32) -> Self {
+        Self {
+            x: c.luv.map(to_grid),
+            n: c.n,
+            code,
+        }
+    }
+
     /// The coordinates for distances.
     #[inline]
     fn xf(&self) -> [f64; 3] {
@@ -1239,12 +1249,7 @@ impl DcdExtractor {
                 }
             }
             let i = k as u32 as usize;
-            let c = grouped[i];
-            *p = Point {
-                x: c.luv.map(to_grid),
-                n: c.n,
-                code: (k >> 32) as u32,
-            };
+            *p = Point::on_grid(&grouped[i], (k >> 32) as u32);
             if centre && inside[i] > 0 {
                 pts_c.push(Point { n: inside[i], ..*p });
             }
@@ -1963,12 +1968,8 @@ mod tests {
         let fast = ex.extract_raw(&img.view());
         let luv_work = ex.work().evals;
         // The grouping's colours in packed-RGB order, with their RGB codes.
-        ex.pts = (ex.rgb_code.iter().zip(&ex.grouped))
-            .map(|(&code, c)| Point {
-                x: c.luv.map(to_grid),
-                n: c.n,
-                code,
-            })
+        ex.pts = (ex.rgb_code[..ex.n_rgb].iter().zip(&ex.grouped))
+            .map(|(&code, c)| Point::on_grid(c, code))
             .collect();
         let npx = img.width() * img.height();
         let slow = ex.cluster_points(false, npx).raw(npx, 0);
