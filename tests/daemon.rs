@@ -11,7 +11,7 @@ use odbot::io::camera::{CameraError, CapturedFrame, FrameSource};
 use odbot::vision::RgbImage;
 use serialport::SerialPort;
 use std::io::Read;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 use tokio::sync::{broadcast, mpsc};
 use tokio_util::sync::CancellationToken;
@@ -27,6 +27,19 @@ fn runtime() -> tokio::runtime::Runtime {
         .enable_all()
         .build()
         .expect("runtime")
+}
+
+/// Held by the daemons that keep perception busy in real time (the Table 6 run, the systemd
+/// child) and by the tests that measure wall-clock rates and reaction times, so a rate is never measured while the two cores are
+/// taken by another test's daemon: on a slow CI machine that starved the motor thread to
+/// 44 sentences in 2 s at 25 Hz.
+static CPU_BOUND: Mutex<()> = Mutex::new(());
+
+fn cpu_bound() -> MutexGuard<'static, ()> {
+    // A failed test poisons the lock; the others still run.
+    CPU_BOUND
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// Collects traces and events while a daemon runs.
@@ -64,6 +77,7 @@ impl Observed {
 
 #[test]
 fn the_sim_config_drives_table6_to_the_target_avoiding_the_obstacle() {
+    let _cpu = cpu_bound();
     let (hooks, mut seen) = Observed::hooks();
     let cfg = config(&["log.summary_period_s=0"]);
     let t0 = Instant::now();
@@ -149,6 +163,7 @@ fn run_for(cfg: Config, mut hooks: Hooks, d: Duration) -> Result<daemon::Report,
 
 #[test]
 fn a_camera_that_stops_delivering_stops_the_robot_within_the_frame_timeout() {
+    let _cpu = cpu_bound();
     let (mut hooks, mut seen) = Observed::hooks();
     hooks.camera = Some(Box::new(ScriptedCamera {
         frames: 0,
@@ -337,6 +352,7 @@ fn parse_drive(line: &str) -> (i64, i64, u32) {
 
 #[test]
 fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
+    let _cpu = cpu_bound();
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let slave_path = slave.name().expect("slave name");
     let (cmd_tx, cmd_rx) = mpsc::channel(16);
@@ -607,6 +623,7 @@ fn sigterm_commands_a_stop_and_exits_0() {
 
 #[test]
 fn under_systemd_it_notifies_ready_feeds_the_watchdog_and_says_stopping() {
+    let _cpu = cpu_bound();
     use std::os::unix::net::UnixDatagram;
     let dir = std::env::temp_dir().join(format!("odbot-notify-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
