@@ -751,7 +751,10 @@ fn box_gap2(g: &Geo, z: [f64; 3], a: [f64; 3]) -> f64 {
     let mut f = 0.0;
     for q in 0..3 {
         let u = z[q] - a[q];
-        let v = if u > 0.0 { g.hi[q] } else { g.lo[q] };
+        // The corner by a bit select, not a branch: its direction is a coin toss per node.
+        let towards_hi = ((u > 0.0) as u64).wrapping_neg();
+        let v =
+            f64::from_bits((g.hi[q].to_bits() & towards_hi) | (g.lo[q].to_bits() & !towards_hi));
         f += u * (z[q] + a[q] - 2.0 * v);
     }
     f
@@ -862,12 +865,18 @@ impl Run<'_> {
                 }
             } else {
                 cl.m[major].merge(&mom[ni]);
-                for (q, &w) in leaf.iter().zip(&win) {
-                    let a = w as usize;
-                    if a != major {
-                        cl.m[a].add(q.n as u64, q.x);
-                        cl.m[major].sub(q.n as u64, q.x);
-                    }
+                // The colours that went elsewhere, listed without a branch per colour (which
+                // would be mispredicted at each of them), then moved one by one.
+                let mut moved = [0u8; LEAF];
+                let mut n_moved = 0;
+                for (i, &w) in win[..leaf.len()].iter().enumerate() {
+                    moved[n_moved] = i as u8;
+                    n_moved += (w as usize != major) as usize;
+                }
+                for &i in &moved[..n_moved] {
+                    let q = &leaf[i as usize];
+                    cl.m[win[i as usize] as usize].add(q.n as u64, q.x);
+                    cl.m[major].sub(q.n as u64, q.x);
                 }
             }
         }
@@ -909,7 +918,9 @@ pub struct DcdExtractor {
     pt_mask: Vec<u8>,
     /// Colours of the view (or of the whole frame) and of the frame's centre.
     pts: Vec<Point>,
+    /// Grow-only: the first `n_c` are the centre's colours.
     pts_c: Vec<Point>,
+    n_c: usize,
     /// Colours of the frame in packed-RGB order (the grouping's output): code, pixel count,
     /// pixels inside the centre, L*u*v*.
     rgb_code: Vec<u32>,
@@ -1007,6 +1018,7 @@ impl DcdExtractor {
             pt_mask: Vec::new(),
             pts: Vec::new(),
             pts_c: Vec::new(),
+            n_c: 0,
             rgb_code: Vec::new(),
             rgb_n: Vec::new(),
             rgb_inside: Vec::new(),
@@ -1081,7 +1093,11 @@ impl DcdExtractor {
     }
 
     fn cluster_points(&mut self, centre: bool, npx: usize) -> Clusters {
-        let pts = if centre { &self.pts_c } else { &self.pts };
+        let pts = if centre {
+            &self.pts_c[..self.n_c]
+        } else {
+            &self.pts[..]
+        };
         self.tree.build(pts);
         let mut run = Run {
             t: &mut self.tree,
@@ -1105,8 +1121,14 @@ impl DcdExtractor {
                 prefetch(&self.cache[cache_set(ahead)]);
             }
             let set = &mut self.cache[cache_set(c)];
-            let luv = match set.tag.iter().position(|&t| t == c) {
-                Some(w) => set.luv[w],
+            // The way that holds `c`, by selects: which way hits is anyone's guess, and a
+            // search loop would mispredict its exit at most colours.
+            let mut way = CACHE_WAYS;
+            for w in (0..CACHE_WAYS).rev() {
+                way = if set.tag[w] == c { w } else { way };
+            }
+            let luv = match set.luv.get(way) {
+                Some(&luv) => luv,
                 None => {
                     let luv = rgb_to_luv(unpacked(c));
                     set.tag.copy_within(..CACHE_WAYS - 1, 1);
@@ -1236,7 +1258,13 @@ impl DcdExtractor {
             hi,
         );
         self.pts.resize(n, Point::default());
-        self.pts_c.clear();
+        // Room for all colours, of which the first `n_c` end up the centre's: about half of
+        // them have centre pixels, in no pattern, so each is written and kept by its count
+        // instead of by a (mispredicted) branch. Grow-only, as zeroing it would cost more.
+        if centre && self.pts_c.len() < n {
+            self.pts_c.resize(n, Point::default());
+        }
+        let mut n_c = 0;
         let (grouped, inside, pts_c) = (&self.grouped, &self.rgb_inside, &mut self.pts_c);
         let keys = &self.luv_keys;
         for (o, (p, &k)) in self.pts.iter_mut().zip(keys).enumerate() {
@@ -1250,10 +1278,12 @@ impl DcdExtractor {
             }
             let i = k as u32 as usize;
             *p = Point::on_grid(&grouped[i], (k >> 32) as u32);
-            if centre && inside[i] > 0 {
-                pts_c.push(Point { n: inside[i], ..*p });
+            if centre {
+                pts_c[n_c] = Point { n: inside[i], ..*p };
+                n_c += (inside[i] > 0) as usize;
             }
         }
+        self.n_c = n_c;
     }
 
     /// Groups identical colours and records each pixel's colour (for the spatial coherency):
