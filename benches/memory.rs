@@ -1,9 +1,9 @@
 //! The machine, not the code: load latency by working-set size (a pointer chase over one
 //! random cycle, so every load waits for the one before and no prefetcher can guess it) and a
-//! chain of dependent integer steps (shift, xor, multiply) as the compute control. The DCD's per-frame data
-//! (about 4.7 MB) lives beyond the 1 MiB L2 of the development machine, so how fast the
-//! shared last level answers decides its time; run this beside the descriptor benches to
-//! read their numbers.
+//! chain of dependent integer steps (shift, xor, multiply) as the compute control. The DCD's
+//! per-frame data (about 4.7 MB) lives beyond the 1 MiB L2 of the development machine, so how
+//! fast the shared last level answers decides its time; run this beside the descriptor
+//! benches to read their numbers.
 //!
 //! Each iteration makes 1000 dependent steps: the time per iteration in microseconds is the
 //! time per step in nanoseconds.
