@@ -4,8 +4,8 @@
 //! (perception of one frame with and without them, and the step and run with them).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use odbot::cli::presence::load_model;
 use odbot::control::{Controller, Located, Mode, Perceived, TickInput};
+use odbot::perception::model::Model;
 use odbot::perception::pipeline::Perception;
 use odbot::rng::Rng;
 use odbot::sim::closed_loop::{self, VisionEstimator};
@@ -36,7 +36,7 @@ fn step_bench(c: &mut Criterion, name: &str, sides: bool) {
     if sides {
         world.control.avoid = odbot::control::avoid::AvoidParams::freer_side();
     }
-    let model = load_model(None).expect("built-in model");
+    let model = Model::builtin().expect("built-in model");
     let mut perception = Perception::new(&model, None, None).expect("model matches");
     if sides {
         perception.enable_sides();
@@ -113,7 +113,7 @@ fn step_bench(c: &mut Criterion, name: &str, sides: bool) {
 
 /// Perception of the reference camera frame: centre only, and centre plus both sides.
 fn perception_cost(c: &mut Criterion) {
-    let model = load_model(None).expect("built-in model");
+    let model = Model::builtin().expect("built-in model");
     let frame = odbot::sim::render::reference_camera_frame();
     let mut g = c.benchmark_group("perception");
     let mut centre = Perception::new(&model, None, None).expect("model");
@@ -134,7 +134,7 @@ fn perception_cost(c: &mut Criterion) {
 
 fn table6_run(c: &mut Criterion) {
     let world = table6();
-    let model = load_model(None).expect("built-in model");
+    let model = Model::builtin().expect("built-in model");
     let mut g = c.benchmark_group("closed_loop");
     g.sample_size(10);
     g.bench_function("table6_vision_run", |b| {

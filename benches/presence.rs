@@ -3,7 +3,7 @@
 //! the default model, single thread. Throughput is reported in frames per second.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use odbot::cli::presence::load_model;
+use odbot::perception::model::Model;
 use odbot::perception::pipeline::Perception;
 use odbot::synth::{self, SynthKind};
 use odbot::video::y4m::{WriteChroma, Y4mWriter};
@@ -28,7 +28,7 @@ fn video_bytes() -> (Vec<u8>, u64) {
 
 fn presence_throughput(c: &mut Criterion) {
     let (bytes, frames) = video_bytes();
-    let model = load_model(None).expect("built-in model");
+    let model = Model::builtin().expect("built-in model");
     let mut g = c.benchmark_group("presence");
     g.sample_size(10);
     g.throughput(Throughput::Elements(frames));

@@ -2,6 +2,7 @@
 //! `odbot::cli`. Exit status: 0 success, 2 bad usage or unreadable input, 1 runtime failure.
 
 use clap::{Parser, Subcommand, ValueEnum};
+use odbot::cli::Classify;
 use odbot::perception::mlp::{DescriptorGroup, InputMask};
 use odbot::vision::htd::HtdMode;
 use std::path::PathBuf;
@@ -238,7 +239,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             image,
             json,
             htd_mode,
-        } => Ok(odbot::cli::descriptors::run(&image, json, htd_mode.into())?),
+        } => odbot::cli::descriptors::run(&image, json, htd_mode.into()),
         Command::Simulate {
             scenario,
             random,
@@ -268,8 +269,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             ideal_only,
             first,
         }),
-        Command::Gps { source, baud, json } => Ok(odbot::cli::gps::run(&source, baud, json)?),
-        Command::Synth { kind, out, truth } => Ok(odbot::cli::synth::run(&kind, &out, &truth)?),
+        Command::Gps { source, baud, json } => odbot::cli::gps::run(&source, baud, json),
+        Command::Synth { kind, out, truth } => odbot::cli::synth::run(&kind, &out, &truth),
         Command::Presence {
             input,
             model,
@@ -281,11 +282,12 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
         } => {
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
-                .transpose()?;
+                .transpose()
+                .bad_input()?;
             let zero = zero
                 .map(|z| InputMask::parse_groups(&z))
                 .transpose()
-                .map_err(anyhow::Error::from)?;
+                .bad_input()?;
             odbot::cli::presence::run(odbot::cli::presence::PresenceArgs {
                 input: &input,
                 model: model.as_deref(),
@@ -307,14 +309,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 .iter()
                 .map(|g| g.parse::<DescriptorGroup>())
                 .collect::<Result<Vec<_>, _>>()
-                .map_err(anyhow::Error::from)?;
-            Ok(odbot::cli::train::run(
-                &out,
-                seed,
-                report.as_deref(),
-                plot.as_deref(),
-                &groups,
-            )?)
+                .bad_input()?;
+            odbot::cli::train::run(&out, seed, report.as_deref(), plot.as_deref(), &groups)
         }
     }
 }

@@ -174,6 +174,15 @@ fn add_noise(img: &mut RgbImage, rng: &mut Rng) {
     }
 }
 
+/// The training or validation dataset of one synthetic video: the Table 5 features of its
+/// frames (the first frame is the reference) with their desired presence.
+pub fn dataset(
+    kind: SynthKind,
+    settings: crate::perception::features::FeatureSettings,
+) -> Result<crate::perception::train::Dataset, crate::perception::features::FeatureError> {
+    crate::perception::dataset::from_frames(generate(kind).map(|f| (f.image, f.presence)), settings)
+}
+
 /// Generates every frame of a synthetic video, in order.
 pub fn generate(kind: SynthKind) -> Box<dyn Iterator<Item = SynthFrame>> {
     if let SynthKind::Rendered(i) = kind {

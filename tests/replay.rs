@@ -2,7 +2,7 @@
 //! the comparison catches a changed decision, replay is deterministic whatever the thread
 //! counts, a broken fixture is exit status 2 naming the file and line, and replay speed.
 
-use odbot::daemon::replay;
+use odbot::daemon::{fixture, replay};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -64,7 +64,7 @@ fn every_fixture_replays_to_its_golden_trace_faster_than_real_time() {
             dir.join("README.md").exists(),
             "{name}: a one-line README says what it shows"
         );
-        let expected = replay::read_trace(&replay::golden_path(&dir)).expect("golden trace");
+        let expected = fixture::read_trace(&fixture::golden_path(&dir)).expect("golden trace");
         let run = odbot::cli::replay::replay_dir(&dir, &[]).expect("replay");
         assert_eq!(
             replay::compare(&expected, &run.replayed.trace),
@@ -95,7 +95,7 @@ fn every_fixture_replays_to_its_golden_trace_faster_than_real_time() {
 #[test]
 fn the_fixtures_show_what_their_names_say() {
     let trace = |name: &str| {
-        replay::read_trace(&replay::golden_path(&fixtures_dir().join(name))).expect("golden")
+        fixture::read_trace(&fixture::golden_path(&fixtures_dir().join(name))).expect("golden")
     };
     let t = trace("table6");
     assert!(
@@ -206,7 +206,7 @@ fn replay_is_deterministic_across_runs_and_thread_counts() {
             .map(|_| s.spawn(|| odbot::cli::replay::replay_dir(&dir, &[]).expect("replay")))
             .collect();
         hs.into_iter()
-            .map(|h| replay::trace_text(&h.join().expect("thread").replayed.trace))
+            .map(|h| fixture::trace_text(&h.join().expect("thread").replayed.trace))
             .collect()
     });
     assert!(traces.windows(2).all(|w| w[0] == w[1]));
@@ -339,7 +339,7 @@ fn record_writes_the_fixture_layout_and_a_golden_trace_replay_reproduces() {
         cmds.contains("\"cmd/estop\"") && cmds.contains("\"engage\""),
         "{cmds}"
     );
-    let golden = replay::read_trace(&replay::golden_path(&d)).expect("golden");
+    let golden = fixture::read_trace(&fixture::golden_path(&d)).expect("golden");
     assert!(
         golden.iter().any(|r| r.mode == "estop"),
         "the e-stop reached the core"
@@ -387,7 +387,7 @@ fn assert_same_recording(first: &Path, again: &Path) {
         "the golden traces"
     );
     assert!(!read(again, "expected/trace.jsonl").is_empty());
-    let end_ms = replay::load(again, &[]).expect("load").meta.end_ms;
+    let end_ms = fixture::load(again, &[]).expect("load").meta.end_ms;
     let upto = |text: String, t_of: fn(&str) -> Option<u64>| -> Vec<String> {
         text.lines()
             .filter(|l| t_of(l).is_some_and(|t| t <= end_ms))
@@ -414,7 +414,7 @@ fn assert_same_recording(first: &Path, again: &Path) {
         upto(read(again, "commands.jsonl"), cmd_t)
     );
     // The pictures: PNG frames are the same pixels, MJPEG the same bytes.
-    let video_of = |d: &Path| replay::load(d, &[]).expect("load").video_path();
+    let video_of = |d: &Path| fixture::load(d, &[]).expect("load").video_path();
     let (v1, v2) = (video_of(first), video_of(again));
     assert_eq!(v1.file_name(), v2.file_name(), "the same video format");
     let pictures = |p: &Path| -> Vec<(Vec<u8>, Option<odbot::video::Stored>)> {

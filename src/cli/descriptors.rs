@@ -103,16 +103,18 @@ pub fn describe(name: &str, img: &RgbImage, htd_mode: htd::HtdMode) -> ImageRepo
     }
 }
 
-/// Reads the image and prints its report; errors name the file.
-pub fn run(path: &Path, json: bool, htd_mode: htd::HtdMode) -> anyhow::Result<()> {
-    let img = RgbImage::open(path)?;
+/// Reads the image and prints its report; errors name the file. An image that cannot be read
+/// is bad input (exit 2).
+pub fn run(path: &Path, json: bool, htd_mode: htd::HtdMode) -> Result<(), super::CliError> {
+    use super::Classify;
+    let img = RgbImage::open(path).bad_input()?;
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let report = describe(&name, &img, htd_mode);
     if json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        println!("{}", serde_json::to_string_pretty(&report).failed()?);
     } else {
         print!("{}", render_text(&report));
     }

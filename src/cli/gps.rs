@@ -3,6 +3,7 @@
 //! NMEA as a receiver wrote it, or a fixture's `gps.log` (`<t_ms><TAB><line>`); binary noise,
 //! bad checksums and cut sentences are counted and skipped.
 
+use super::{Classify, CliError};
 use crate::io::gps::nmea::{decode, Decoded, Frame, Framer, Stats};
 use std::io::{Read, Write};
 use std::path::Path;
@@ -95,8 +96,10 @@ fn print_summary(stats: &Stats, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the command on a log file or a serial device.
-pub fn run(source: &Path, baud: u32, json: bool) -> anyhow::Result<()> {
+/// Runs the command on a log file or a serial device. A source that cannot be opened or read
+/// is bad input (exit 2); a serial device that fails after it opened is a run-time failure
+/// (exit 1).
+pub fn run(source: &Path, baud: u32, json: bool) -> Result<(), CliError> {
     let mut framer = Framer::new();
     let mut frames = Vec::new();
     let mut stats = Stats::default();
@@ -106,7 +109,8 @@ pub fn run(source: &Path, baud: u32, json: bool) -> anyhow::Result<()> {
         let mut port = serialport::new(source.to_string_lossy(), baud)
             .timeout(std::time::Duration::from_millis(500))
             .open()
-            .map_err(|e| anyhow::anyhow!("{}: cannot open serial port: {e}", source.display()))?;
+            .map_err(|e| anyhow::anyhow!("{}: cannot open serial port: {e}", source.display()))
+            .bad_input()?;
         let mut buf = [0u8; 1024];
         loop {
             match port.read(&mut buf) {
@@ -114,15 +118,21 @@ pub fn run(source: &Path, baud: u32, json: bool) -> anyhow::Result<()> {
                 Ok(n) => framer.push(&buf[..n], &mut frames),
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(anyhow::anyhow!("{}: read error: {e}", source.display())),
+                Err(e) => {
+                    return Err(CliError::Runtime(anyhow::anyhow!(
+                        "{}: read error: {e}",
+                        source.display()
+                    )))
+                }
             }
             if !report(&mut frames, &mut stats, json, &mut out) {
                 break;
             }
         }
     } else {
-        let bytes =
-            std::fs::read(source).map_err(|e| anyhow::anyhow!("{}: {e}", source.display()))?;
+        let bytes = std::fs::read(source)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", source.display()))
+            .bad_input()?;
         framer.push(&strip_fixture_stamps(&bytes), &mut frames);
         framer.finish(&mut frames);
         report(&mut frames, &mut stats, json, &mut out);
@@ -130,7 +140,7 @@ pub fn run(source: &Path, baud: u32, json: bool) -> anyhow::Result<()> {
     framer.finish(&mut frames);
     report(&mut frames, &mut stats, json, &mut out);
     drop(out);
-    print_summary(&stats, json)
+    print_summary(&stats, json).failed()
 }
 
 #[cfg(test)]

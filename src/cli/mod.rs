@@ -37,9 +37,22 @@ impl std::fmt::Display for CliError {
     }
 }
 
-/// Errors from reading inputs are input errors unless a command says otherwise.
-impl From<anyhow::Error> for CliError {
-    fn from(e: anyhow::Error) -> Self {
-        CliError::Input(e)
+/// Sorts a command's failures into [`CliError`]: every `?` in a command says which kind its
+/// error is, so a failure at run time never leaves with the bad-input status by default.
+pub trait Classify<T> {
+    /// The error is the user's input: a file, argument or config that cannot be used (exit 2).
+    fn bad_input(self) -> Result<T, CliError>;
+    /// The error happened while working on good input: an output that cannot be written, a
+    /// device that fails mid-stream (exit 1).
+    fn failed(self) -> Result<T, CliError>;
+}
+
+impl<T, E: Into<anyhow::Error>> Classify<T> for Result<T, E> {
+    fn bad_input(self) -> Result<T, CliError> {
+        self.map_err(|e| CliError::Input(e.into()))
+    }
+
+    fn failed(self) -> Result<T, CliError> {
+        self.map_err(|e| CliError::Runtime(e.into()))
     }
 }

@@ -6,7 +6,7 @@
 //! A corrupt or truncated frame stops the run: the rows of the frames before it are written,
 //! the message names the frame, and the exit status is 2.
 
-use super::CliError;
+use super::{Classify, CliError};
 use crate::perception::features::{smooth, Features, FEATURE_NAMES};
 use crate::perception::mlp::InputMask;
 use crate::perception::model::Model;
@@ -17,16 +17,13 @@ use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
 
-/// The default model, built into the binary so `presence` works on a fresh machine.
-pub const DEFAULT_MODEL_JSON: &str = include_str!("../../config/model.json");
-
-/// Loads `--model PATH` or the built-in default.
+/// Loads `--model PATH` or the built-in default ([`Model::builtin`]).
 pub fn load_model(path: Option<&Path>) -> anyhow::Result<Model> {
     match path {
         Some(p) => {
             Model::load(p, None).with_context(|| format!("{}: cannot load model", p.display()))
         }
-        None => Model::from_json(DEFAULT_MODEL_JSON, None).context("built-in default model"),
+        None => Model::builtin().context("built-in default model"),
     }
 }
 
@@ -139,18 +136,19 @@ pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
 }
 
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
-    let model = load_model(args.model)?;
-    let truth = args.truth.map(read_truth).transpose()?;
-    let mut perception =
-        Perception::new(&model, args.zero, args.refresh).map_err(anyhow::Error::from)?;
-    let source = crate::video::open(args.input).map_err(anyhow::Error::from)?;
+    let model = load_model(args.model).bad_input()?;
+    let truth = args.truth.map(read_truth).transpose().bad_input()?;
+    let mut perception = Perception::new(&model, args.zero, args.refresh).bad_input()?;
+    let source = crate::video::open(args.input).bad_input()?;
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(
-            std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?,
+            std::fs::File::create(p)
+                .with_context(|| format!("{}: cannot create", p.display()))
+                .failed()?,
         )),
         None => Box::new(std::io::BufWriter::new(std::io::stdout())),
     };
-    writeln!(csv, "frame,presence,{}", FEATURE_NAMES.join(",")).map_err(anyhow::Error::from)?;
+    writeln!(csv, "frame,presence,{}", FEATURE_NAMES.join(",")).failed()?;
     let mut features: Vec<Features> = Vec::new();
     let mut presence: Vec<f64> = Vec::new();
     let mut failure = None;
@@ -171,7 +169,7 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
                     "{},{},{},{},{},{},{}",
                     frame.index, r.presence, f[0], f[1], f[2], f[3], f[4]
                 )
-                .map_err(anyhow::Error::from)?;
+                .failed()?;
                 features.push(f);
                 presence.push(r.presence);
             }
@@ -185,7 +183,7 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
             }
         }
     }
-    csv.flush().map_err(anyhow::Error::from)?;
+    csv.flush().failed()?;
     drop(csv);
     let secs = t0.elapsed().as_secs_f64();
     eprintln!(
@@ -234,7 +232,8 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
             &presence,
             desired.as_deref(),
             args.input,
-        )?;
+        )
+        .failed()?;
         eprintln!("odbot presence: plot written to {}", path.display());
     }
     match failure {

@@ -20,13 +20,17 @@
 //! decoded with the MQTT decoder and sent to the daemon as MQTT would. Stops at
 //! `--duration-s`, at mission end (`mission.exit_on_complete`), or on SIGINT/SIGTERM.
 
+use super::replay::write_failed;
 use super::CliError;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::LocalFrame;
 use crate::daemon::camera::CameraFrame;
+use crate::daemon::fixture::{
+    self, CommandRow, FixtureMeta, FixtureText, RecordError, FIXTURE_FORMAT,
+};
 use crate::daemon::gps::GpsLine;
-use crate::daemon::recorder::{self, FixtureText, RecordError, RecordedVideo, VideoRecorder};
-use crate::daemon::replay::{self, CommandRow, FixtureMeta, FIXTURE_FORMAT};
+use crate::daemon::recorder::{self, RecordedVideo, VideoRecorder};
+use crate::daemon::replay;
 use crate::daemon::trace::TraceRecord;
 use crate::daemon::{self, Hooks, RemoteInput};
 use crate::io::camera::Delivered;
@@ -48,11 +52,6 @@ pub struct RecordArgs {
     pub sets: Vec<String>,
     pub commands: Option<PathBuf>,
     pub description: String,
-}
-
-/// A fixture that could not be written (exit status 1).
-pub(super) fn write_failed(e: RecordError) -> CliError {
-    CliError::Runtime(anyhow::anyhow!(e))
 }
 
 fn bad(e: impl std::fmt::Display) -> CliError {
@@ -144,7 +143,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         None => Vec::new(),
         Some(p) => {
             let ctx = replay::decode_context(&cfg, frame);
-            let rows = replay::read_commands_file(p).map_err(bad)?;
+            let rows = fixture::read_commands_file(p).map_err(bad)?;
             let mut out = Vec::new();
             for r in rows {
                 let input = replay::command_input(&r, &ctx)
@@ -154,7 +153,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             out
         }
     };
-    recorder::clear_fixture(&args.out).map_err(write_failed)?;
+    fixture::clear_fixture(&args.out).map_err(write_failed)?;
 
     let (frame_tx, frame_rx) = std::sync::mpsc::sync_channel(FRAME_QUEUE);
     let writer = {
@@ -238,10 +237,10 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
     };
     let config = recorder::fixture_config(&cfg, &frame, waypoints, &video.name);
     let out = &args.out;
-    recorder::write_fixture(
+    fixture::write_fixture(
         out,
         &FixtureText {
-            video: &video,
+            frames: &video.rows,
             gps: &gps,
             inputs: &inputs,
             frame: &frame,
@@ -253,8 +252,8 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
 
     let run = super::replay::replay_dir(out, &[])?;
     super::replay::write_file(
-        &replay::golden_path(out),
-        &replay::trace_text(&run.replayed.trace),
+        &fixture::golden_path(out),
+        &fixture::trace_text(&run.replayed.trace),
     )?;
     eprintln!(
         "recorded {}: {} frames, {} NMEA lines, {} operator inputs, {:.1} s ({:?}); golden trace: {} ticks (replayed at {:.0}x real time)",

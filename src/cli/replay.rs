@@ -12,10 +12,16 @@
 //! OUT gives the same trace: the check that a recording holds everything a decision needs.
 
 use super::CliError;
-use crate::daemon::recorder::{self, FixtureText};
-use crate::daemon::replay::{self, Consumed, Fixture, FixtureMeta, ReplayError, Replayed};
+use crate::daemon::fixture::{self, Fixture, FixtureMeta, FixtureText, RecordError, ReplayError};
+use crate::daemon::recorder;
+use crate::daemon::replay::{self, Consumed, Replayed};
 use std::path::Path;
 use std::time::Instant;
+
+/// A fixture that could not be written (exit status 1).
+pub(super) fn write_failed(e: RecordError) -> CliError {
+    CliError::Runtime(anyhow::anyhow!(e))
+}
 
 /// The outcome of one replay, for the CLI and tests.
 #[derive(Clone, Debug)]
@@ -51,7 +57,7 @@ pub fn replay_and_record(
     sets: &[String],
     record: Option<&Path>,
 ) -> Result<ReplayRun, CliError> {
-    let fx = replay::load(dir, sets).map_err(input)?;
+    let fx = fixture::load(dir, sets).map_err(input)?;
     let mut consumed = match record {
         Some(out) => {
             if same_dir(dir, out) {
@@ -60,7 +66,7 @@ pub fn replay_and_record(
                     out.display()
                 )));
             }
-            recorder::clear_fixture(out).map_err(super::record::write_failed)?;
+            fixture::clear_fixture(out).map_err(write_failed)?;
             Some(Consumed::new(out))
         }
         None => None,
@@ -93,10 +99,7 @@ fn write_recording(
     consumed: Consumed,
     replayed: &Replayed,
 ) -> Result<(), CliError> {
-    let video = consumed
-        .video
-        .finish()
-        .map_err(super::record::write_failed)?;
+    let video = consumed.video.finish().map_err(write_failed)?;
     // The periodic ticks keep the original phase (start_ms); a replay that ended at mission
     // completion ends the new recording at that tick, as the live recorder would.
     let end_ms = match replayed.trace.last() {
@@ -123,10 +126,10 @@ fn write_recording(
         fx.config.mission.waypoints.clone(),
         &video.name,
     );
-    recorder::write_fixture(
+    fixture::write_fixture(
         out,
         &FixtureText {
-            video: &video,
+            frames: &video.rows,
             gps: &consumed.gps,
             inputs: &consumed.inputs,
             frame: &frame,
@@ -134,10 +137,10 @@ fn write_recording(
             config: &config,
         },
     )
-    .map_err(super::record::write_failed)?;
+    .map_err(write_failed)?;
     write_file(
-        &replay::golden_path(out),
-        &replay::trace_text(&replayed.trace),
+        &fixture::golden_path(out),
+        &fixture::trace_text(&replayed.trace),
     )
 }
 
@@ -167,13 +170,13 @@ pub fn run(
     record: Option<&Path>,
     sets: &[String],
 ) -> Result<(), CliError> {
-    let golden = replay::golden_path(dir);
+    let golden = fixture::golden_path(dir);
     let regen = regenerate();
     // Read the golden trace first: a fixture without one is bad before any work is done.
     let expected = if regen {
         None
     } else {
-        Some(replay::read_trace(&golden).map_err(input)?)
+        Some(fixture::read_trace(&golden).map_err(input)?)
     };
     let run = replay_and_record(dir, sets, record)?;
     if let Some(out) = record {
@@ -183,7 +186,7 @@ pub fn run(
         );
     }
     let r = &run.replayed;
-    let text = replay::trace_text(&r.trace);
+    let text = fixture::trace_text(&r.trace);
     if let Some(path) = trace {
         write_file(path, &text)?;
     }

@@ -4,7 +4,7 @@
 //! Exit 0 whatever the outcome (a collision is a result); 2 for a bad scenario.
 
 use super::presence::load_model;
-use super::CliError;
+use super::{Classify, CliError};
 use crate::control::avoid::{AvoidParams, Side};
 use crate::perception::pipeline::Perception;
 use crate::plot::{Color, Dash, Figure, LegendPos, Marker, Panel, Series};
@@ -119,7 +119,7 @@ fn load_world(path: Option<&Path>, policy: Policy) -> Result<(World, String), Cl
 }
 
 pub fn run(args: SimulateArgs) -> Result<(), CliError> {
-    let model = load_model(args.model.as_deref())?;
+    let model = load_model(args.model.as_deref()).bad_input()?;
     let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     if let Some(n) = args.random {
         return run_random(
@@ -162,10 +162,7 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
             runs: &runs,
             turning_point_discrepancy_m: discrepancy,
         };
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?
-        );
+        println!("{}", serde_json::to_string_pretty(&report).failed()?);
     } else {
         print_summary(&world, &name, &runs, discrepancy, wall_s);
     }
@@ -634,12 +631,9 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
             "vision_ms_per_step": 1e3 * vision_s / steps.max(1) as f64,
         });
         for (name, st) in &controllers {
-            obj[*name] = serde_json::to_value(st).map_err(anyhow::Error::from)?;
+            obj[*name] = serde_json::to_value(st).failed()?;
         }
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&obj).map_err(anyhow::Error::from)?
-        );
+        println!("{}", serde_json::to_string_pretty(&obj).failed()?);
     } else {
         println!(
             "{count} random scenarios ({first}..{n}), seed {seed}, policy {}:",

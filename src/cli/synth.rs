@@ -2,6 +2,7 @@
 //! (see [`crate::synth`]) as numbered PNG frames (a directory: lossless, what training uses)
 //! or as Y4M 4:4:4 (`.y4m`), and its desired presence per frame.
 
+use super::{Classify, CliError};
 use crate::synth::{self, SynthKind};
 use crate::video::frames_dir::FrameDirWriter;
 use crate::video::y4m::{WriteChroma, Y4mWriter};
@@ -10,10 +11,16 @@ use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
 
-pub fn run(kind: &str, out: &Path, truth: &Path) -> anyhow::Result<()> {
-    let kind = SynthKind::parse(kind).with_context(|| {
-        format!("unknown synthetic video {kind:?}: use c, d, e, v, r1, r2 or r3")
-    })?;
+/// An unknown video name is bad input (exit 2); an output that cannot be written is a failure
+/// at run time (exit 1).
+pub fn run(kind: &str, out: &Path, truth: &Path) -> Result<(), CliError> {
+    let kind = SynthKind::parse(kind)
+        .with_context(|| format!("unknown synthetic video {kind:?}: use c, d, e, v, r1, r2 or r3"))
+        .bad_input()?;
+    write(kind, out, truth).failed()
+}
+
+fn write(kind: SynthKind, out: &Path, truth: &Path) -> anyhow::Result<()> {
     let mut truth_file = std::io::BufWriter::new(
         std::fs::File::create(truth)
             .with_context(|| format!("{}: cannot create", truth.display()))?,

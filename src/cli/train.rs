@@ -14,7 +14,7 @@ use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
 use crate::perception::model::DescriptorSettings;
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
 use crate::plot::{Dash, Figure, Panel, Series};
-use crate::synth::SynthKind;
+use crate::synth::{self, SynthKind};
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -33,10 +33,10 @@ pub struct TrainingData {
 /// Builds the datasets with the default feature settings: training on video C, validation
 /// on the three rendered approach sequences (each with its own first frame as reference).
 pub fn default_data(settings: FeatureSettings) -> anyhow::Result<TrainingData> {
-    let train = dataset::synthetic(SynthKind::C, settings).context("features of video C")?;
+    let train = synth::dataset(SynthKind::C, settings).context("features of video C")?;
     let parts = (1..=3)
         .map(|i| {
-            dataset::synthetic(SynthKind::Rendered(i), settings)
+            synth::dataset(SynthKind::Rendered(i), settings)
                 .with_context(|| format!("features of sequence r{i}"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
@@ -61,13 +61,32 @@ fn descriptor_settings(settings: FeatureSettings, data: &TrainingData) -> Descri
     }
 }
 
+/// Training reads only the embedded videos, so every failure here is one at run time (exit 1):
+/// features that cannot be computed, an output that cannot be written.
 pub fn run(
     out: &Path,
     seed: u64,
     report: Option<&Path>,
     plot: Option<&Path>,
     zero: &[DescriptorGroup],
+) -> Result<(), super::CliError> {
+    use super::Classify;
+    train(out, seed, report, plot, zero).failed()
+}
+
+fn train(
+    out: &Path,
+    seed: u64,
+    report: Option<&Path>,
+    plot: Option<&Path>,
+    zero: &[DescriptorGroup],
 ) -> anyhow::Result<()> {
+    // The output's directory first: a path that cannot be written fails now, not after the
+    // minutes of training.
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create", dir.display()))?;
+    }
     let settings = FeatureSettings::default();
     eprintln!("odbot train: computing features of the training and validation videos ...");
     let t0 = std::time::Instant::now();
@@ -103,10 +122,6 @@ pub fn run(
         pv.slope_similarity,
         t1.elapsed().as_secs_f64()
     );
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("{}: cannot create", dir.display()))?;
-    }
     model.save(out)?;
     eprintln!("odbot train: model written to {}", out.display());
     if let Some(path) = report {

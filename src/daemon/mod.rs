@@ -23,6 +23,7 @@
 pub mod camera;
 pub mod clock;
 pub mod core;
+pub mod fixture;
 pub mod gps;
 pub mod latency;
 pub mod motor;
@@ -264,8 +265,7 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
 pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     let setup = DaemonError::Setup;
     let model = if cfg.perception.model.as_os_str().is_empty() {
-        Model::from_json(crate::cli::presence::DEFAULT_MODEL_JSON, None)
-            .map_err(|e| setup(format!("built-in model: {e}")))?
+        Model::builtin().map_err(|e| setup(format!("built-in model: {e}")))?
     } else {
         Model::load(&cfg.perception.model, None)
             .map_err(|e| setup(format!("perception.model: {e}")))?

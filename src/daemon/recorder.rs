@@ -1,5 +1,5 @@
-//! Writing a hardware-in-the-loop fixture (interfaces.md, "Fixtures"; the layout `replay`
-//! reads). One writer for both recorders: `odbot record`, which feeds it from the live
+//! Recording a hardware-in-the-loop fixture's video and configuration (the format and the
+//! writer of its text files are [`super::fixture`]'s). One recorder for both: `odbot record`, which feeds it from the live
 //! daemon's taps, and `odbot replay --record`, which feeds it what a replay consumed, so a
 //! fixture recorded from a replay has exactly the layout and encoding of a live recording.
 //!
@@ -14,56 +14,15 @@
 //! - `commands.jsonl`: every operator input, re-encoded as the MQTT message that carries it.
 //! - `fixture.toml` from the meta and the configuration as replay should run it.
 
-use super::replay::{self, FixtureMeta};
-use super::RemoteInput;
+use super::fixture::{err, RecordError};
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend, Waypoint};
-use crate::control::{Command, LocalFrame};
+use crate::control::LocalFrame;
 use crate::io::camera::Delivered;
 use crate::video::frames_dir::FrameDirWriter;
 use crate::video::y4m::{yuyv_to_planes, Chroma, ColorRange, Y4mHeader};
 use crate::vision::RgbImage;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-
-/// Why a fixture could not be written (the path and the reason).
-#[derive(Debug, thiserror::Error)]
-#[error("{}: {why}", .path.display())]
-pub struct RecordError {
-    pub path: PathBuf,
-    pub why: String,
-}
-
-fn err(path: &Path, why: impl std::fmt::Display) -> RecordError {
-    RecordError {
-        path: path.to_path_buf(),
-        why: why.to_string(),
-    }
-}
-
-/// Removes what an earlier recording left in `out` (only the fixture's own files).
-pub fn clear_fixture(out: &Path) -> Result<(), RecordError> {
-    std::fs::create_dir_all(out).map_err(|e| err(out, e))?;
-    for d in ["frames", "expected"] {
-        let p = out.join(d);
-        if p.exists() {
-            std::fs::remove_dir_all(&p).map_err(|e| err(&p, e))?;
-        }
-    }
-    for f in [
-        "frames.csv",
-        "gps.log",
-        "commands.jsonl",
-        "fixture.toml",
-        "video.mjpeg",
-        "video.y4m",
-    ] {
-        let p = out.join(f);
-        if p.exists() {
-            std::fs::remove_file(&p).map_err(|e| err(&p, e))?;
-        }
-    }
-    Ok(())
-}
 
 enum VideoOut {
     None,
@@ -220,43 +179,6 @@ impl VideoRecorder {
     }
 }
 
-/// The MQTT message that carries an operator input (the inverse of the decoder).
-pub fn encode_input(t_ms: u64, input: &RemoteInput, frame: &LocalFrame) -> serde_json::Value {
-    use serde_json::json;
-    let (topic, payload) = match input {
-        RemoteInput::LinkUp => ("link", json!("up")),
-        RemoteInput::LinkDown => ("link", json!("down")),
-        RemoteInput::Command(c) => match c {
-            Command::EstopEngage => ("cmd/estop", json!("engage")),
-            Command::EstopRelease => ("cmd/estop", json!("release")),
-            Command::SetMode(m) => ("cmd/mode", json!(m.name())),
-            Command::Drive {
-                speed_mps,
-                steer_deg,
-                ttl_ms,
-            } => {
-                let mut o = json!({"speed_mps": speed_mps, "steer_deg": steer_deg});
-                if let (Some(t), Some(map)) = (ttl_ms, o.as_object_mut()) {
-                    map.insert("ttl_ms".into(), json!(t));
-                }
-                ("cmd/drive", o)
-            }
-            Command::Waypoints(w) => (
-                "cmd/waypoints",
-                serde_json::Value::Array(
-                    w.iter()
-                        .map(|p| {
-                            let ll = frame.to_latlon(*p);
-                            json!({"lat": ll.lat_deg, "lon": ll.lon_deg})
-                        })
-                        .collect(),
-                ),
-            ),
-        },
-    };
-    json!({"t_ms": t_ms, "topic": topic, "payload": payload})
-}
-
 /// The configuration a fixture stores: the recording's, with the mission resolved (origin
 /// and waypoints, so replay needs no simulator) and the sources replay stands for (the
 /// recorded video and NMEA, the mock motor, no MQTT, no decision log).
@@ -279,49 +201,6 @@ pub fn fixture_config(
     c.log.decision_log = PathBuf::new();
     c.mqtt.enabled = false;
     c
-}
-
-/// Everything of a fixture but its video (already written) and its golden trace.
-pub struct FixtureText<'a> {
-    pub video: &'a RecordedVideo,
-    /// `(arrival ms, line)` of each NMEA line.
-    pub gps: &'a [(u64, String)],
-    /// `(arrival ms, input)` of each operator input.
-    pub inputs: &'a [(u64, RemoteInput)],
-    pub frame: &'a LocalFrame,
-    pub meta: &'a FixtureMeta,
-    /// As [`fixture_config`] makes it.
-    pub config: &'a Config,
-}
-
-/// Writes `frames.csv`, `gps.log`, `commands.jsonl` (when there are inputs) and
-/// `fixture.toml` into `out`.
-pub fn write_fixture(out: &Path, f: &FixtureText) -> Result<(), RecordError> {
-    let mut csv = String::from("frame,t_ms\n");
-    for (seq, t) in &f.video.rows {
-        csv.push_str(&format!("{seq},{t}\n"));
-    }
-    let mut gps = String::new();
-    for (t, line) in f.gps {
-        gps.push_str(&format!("{t}\t{line}\n"));
-    }
-    let mut commands = String::new();
-    for (t, input) in f.inputs {
-        commands.push_str(&encode_input(*t, input, f.frame).to_string());
-        commands.push('\n');
-    }
-    let toml =
-        replay::fixture_toml(f.meta, f.config).map_err(|e| err(&out.join("fixture.toml"), e))?;
-    let write = |name: &str, text: &str| {
-        let p = out.join(name);
-        std::fs::write(&p, text).map_err(|e| err(&p, e))
-    };
-    write("frames.csv", &csv)?;
-    write("gps.log", &gps)?;
-    if !commands.is_empty() {
-        write("commands.jsonl", &commands)?;
-    }
-    write("fixture.toml", &toml)
 }
 
 #[cfg(test)]

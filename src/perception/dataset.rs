@@ -1,10 +1,10 @@
 //! Training and validation data: the feature vectors of a sequence of frames (the first frame
-//! is the reference) paired with their desired presence. Built from the thesis' synthetic
-//! videos (`synth`) or from the simulator's rendered approach sequences.
+//! is the reference) paired with their desired presence, from any sequence of frames (the
+//! thesis' synthetic videos come through [`crate::synth::dataset`], so perception does not
+//! depend on the simulator that renders them).
 
 use super::features::{FeatureError, FeatureExtractor, FeatureSettings};
 use super::train::Dataset;
-use crate::synth::{self, SynthKind};
 use crate::vision::RgbImage;
 
 /// Features of `frames` (in order, first = reference) with their desired presence.
@@ -20,14 +20,6 @@ pub fn from_frames(
         targets.push(desired);
     }
     Ok(Dataset { inputs, targets })
-}
-
-/// The dataset of one of the thesis' synthetic videos.
-pub fn synthetic(kind: SynthKind, settings: FeatureSettings) -> Result<Dataset, FeatureError> {
-    from_frames(
-        synth::generate(kind).map(|f| (f.image, f.presence)),
-        settings,
-    )
 }
 
 /// Concatenates datasets.

@@ -176,7 +176,16 @@ struct ModelFile {
     provenance: Provenance,
 }
 
+/// The shipped default model (`config/model.json`), built into the binary so every command
+/// works on a fresh machine from any directory.
+pub const BUILTIN_MODEL_JSON: &str = include_str!("../../config/model.json");
+
 impl Model {
+    /// The built-in default model ([`BUILTIN_MODEL_JSON`]).
+    pub fn builtin() -> Result<Self, ModelError> {
+        Self::from_json(BUILTIN_MODEL_JSON, None)
+    }
+
     /// The model as its JSON file text (pretty-printed, ending in a newline).
     pub fn to_json(&self) -> Result<String, ModelError> {
         // serde_json writes a non-finite float as `null`, which would then not load: refuse

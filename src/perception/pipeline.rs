@@ -216,7 +216,7 @@ mod tests {
 
     #[test]
     fn side_presence_is_higher_on_the_side_the_obstacle_stands() {
-        let model = crate::cli::presence::load_model(None).expect("built-in model");
+        let model = crate::perception::model::Model::builtin().expect("built-in model");
         let renderer = Renderer::new(
             Camera::default(),
             Backdrop::default_with_seed(11, GroundColors::default()),
