@@ -1,7 +1,9 @@
-//! The MQTT link (`odbot::io::remote::mqtt::run`) against a real broker: rumqttd started in
-//! this process on an ephemeral 127.0.0.1 port, an operator that is a plain rumqttc client,
-//! and the daemon's ends of the channels held by the test. A TCP relay between robot and
-//! broker lets the tests cut the link and refuse connections (rumqttd cannot be stopped).
+//! The MQTT link (`odbot::io::remote::mqtt::run`) against a real broker: the test broker
+//! (`tests/support/broker.rs`) started in this process on an ephemeral 127.0.0.1 port, an
+//! operator that is a plain rumqttc client, and the daemon's ends of the channels held by the
+//! test. A TCP relay between robot and broker lets the tests cut the link and refuse
+//! connections (the broker itself stays up: with `ODBOT_TEST_MQTT_PORT` it is a mosquitto the
+//! tests do not own).
 
 mod support;
 

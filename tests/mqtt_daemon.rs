@@ -4,8 +4,9 @@
 //! daemon's decision traces, events, operator inputs and (with `motor.backend = "mock"`) motor
 //! commands are tapped through `Hooks`.
 //!
-//! The broker is rumqttd in this process, except for the broker-restart test, which needs a
-//! broker it can kill: mosquitto in a child process (skipped, saying so, without the binary).
+//! The broker is the test broker (`tests/support/broker.rs`) in this process, except for the
+//! broker-restart test, which needs a broker it can kill: mosquitto in a child process
+//! (skipped, saying so, without the binary).
 //! The tests run one at a time (a shared lock): each measures timing (e-stop latency, tick
 //! gaps), and the machine has few cores.
 

@@ -1,27 +1,30 @@
 //! Broker and operator code shared by the MQTT test files (`tests/mqtt.rs`,
-//! `tests/mqtt_daemon.rs`): an in-process rumqttd on an ephemeral loopback port (or the broker
-//! `ODBOT_TEST_MQTT_PORT` names), a mosquitto child process that a test may kill and restart,
-//! and the operator, a plain rumqttc client that records what it receives.
+//! `tests/mqtt_daemon.rs`, `tests/test_broker.rs`): the test broker of `broker.rs` in this
+//! process on an ephemeral loopback port (or the broker `ODBOT_TEST_MQTT_PORT` names), a
+//! mosquitto child process that a test may kill and restart, and the operator, a plain rumqttc
+//! client that records what it receives.
 
 // Each test file uses a different part of this module; what one file leaves unused is not dead.
 #![allow(dead_code)]
 
+pub mod broker;
+
 use rumqttc::{AsyncClient, MqttOptions, Packet, QoS};
 use serde_json::Value;
-use std::collections::HashMap;
-use std::net::SocketAddr;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::{timeout, Instant};
 
-/// A free loopback port. rumqttd cannot bind port 0 and tell us the port, so the port is
-/// taken from the OS and released just before the broker binds it.
+/// A free loopback port, for mosquitto, which is told its port on the command line (and
+/// restarts on the same one): the port is taken from the OS and released just before
+/// mosquitto binds it.
 pub fn free_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
     l.local_addr().expect("local addr").port()
 }
 
-/// Starts rumqttd on 127.0.0.1 and waits until it accepts connections. With
+/// Starts the test broker (`broker.rs`) on 127.0.0.1, on a port the OS picks, and returns
+/// that port; it is listening when this returns and runs until the test process exits. With
 /// `ODBOT_TEST_MQTT_PORT` set, uses the broker already listening on that loopback port instead
 /// (anonymous access), so the same scenarios run against mosquitto.
 pub async fn start_broker() -> u16 {
@@ -31,50 +34,9 @@ pub async fn start_broker() -> u16 {
     {
         return port;
     }
-    let port = free_port();
-    let mut servers = HashMap::new();
-    servers.insert(
-        "v4".to_string(),
-        rumqttd::ServerSettings {
-            name: "v4".into(),
-            listen: SocketAddr::from(([127, 0, 0, 1], port)),
-            tls: None,
-            next_connection_delay_ms: 1,
-            connections: rumqttd::ConnectionSettings {
-                connection_timeout_ms: 5000,
-                max_payload_size: 1 << 20,
-                max_inflight_count: 200,
-                auth: None,
-                external_auth: None,
-                dynamic_filters: true,
-            },
-        },
-    );
-    let config = rumqttd::Config {
-        id: 0,
-        router: rumqttd::RouterConfig {
-            max_connections: 64,
-            max_outgoing_packet_count: 200,
-            max_segment_size: 16 << 20,
-            max_segment_count: 4,
-            ..Default::default()
-        },
-        v4: Some(servers),
-        ..Default::default()
-    };
-    std::thread::spawn(move || {
-        let mut broker = rumqttd::Broker::new(config);
-        let _ = broker.start();
-    });
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while tokio::net::TcpStream::connect(("127.0.0.1", port))
-        .await
-        .is_err()
-    {
-        assert!(Instant::now() < deadline, "broker did not start");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    port
+    broker::Broker::start()
+        .expect("start the test broker")
+        .detach()
 }
 
 /// What the operator's client receives.
