@@ -35,7 +35,15 @@ fn bench_mjpeg(c: &mut Criterion) {
         .expect("encode");
     let mut scratch = Vec::new();
     c.bench_function("mjpeg_320x240", |b| {
-        b.iter(|| mjpeg::decode_frame(black_box(&jpeg), None, &mut scratch).expect("frame"))
+        b.iter(|| {
+            mjpeg::decode_frame(
+                black_box(&jpeg),
+                None,
+                &mut scratch,
+                odbot::video::SizeCap::FILE,
+            )
+            .expect("frame")
+        })
     });
 }
 

@@ -45,7 +45,9 @@ impl FrameDir {
         if files.is_empty() {
             return Err(VideoError::NoFrames { path: name });
         }
-        files.sort_by(|a, b| frame_order(&file_name(a), &file_name(b)));
+        // Names that are not UTF-8 compare by their lossy form; the full paths break the
+        // ties that form may create, so the order is total and stable.
+        files.sort_by(|a, b| frame_order(&file_name(a), &file_name(b)).then_with(|| a.cmp(b)));
         Ok(Self { files, next: 0 })
     }
 
@@ -110,18 +112,24 @@ fn decode_file(path: &Path) -> Result<RgbImage, FrameProblem> {
     let hint = path
         .extension()
         .and_then(image::ImageFormat::from_extension);
-    super::decode_still(&bytes, hint).map_err(FrameProblem::Decode)
+    super::decode_still(&bytes, hint, super::SizeCap::FILE)
 }
 
 /// The frame number of a file name: its last run of ASCII digits, without leading zeros
 /// (kept as text so a 30-digit number neither overflows nor panics).
+///
+/// The search runs over bytes: an ASCII digit is one byte and never part of a multibyte
+/// UTF-8 character, so both ends of the run are character boundaries whatever surrounds it
+/// (`é1.png`, `１２3.png` with full-width digits, which are not frame numbers).
 fn frame_number(name: &str) -> Option<&str> {
     let stem = name.rsplit_once('.').map_or(name, |(stem, _)| stem);
-    let end = stem.rfind(|c: char| c.is_ascii_digit())? + 1;
-    let start = stem[..end]
-        .rfind(|c: char| !c.is_ascii_digit())
+    let bytes = stem.as_bytes();
+    let end = bytes.iter().rposition(u8::is_ascii_digit)? + 1;
+    let start = bytes[..end]
+        .iter()
+        .rposition(|b| !b.is_ascii_digit())
         .map_or(0, |i| i + 1);
-    let digits = &stem[start..end];
+    let digits = stem.get(start..end)?;
     let trimmed = digits.trim_start_matches('0');
     Some(if trimmed.is_empty() { "0" } else { trimmed })
 }
@@ -227,6 +235,79 @@ mod tests {
     }
 
     #[test]
+    fn names_with_multibyte_characters_order_by_their_number_without_panicking() {
+        // Multibyte characters before, between and after the digits, and non-ASCII digits
+        // (full-width, Arabic-Indic), which are letters here, not frame numbers.
+        assert_eq!(frame_number("é1.png"), Some("1"));
+        assert_eq!(frame_number("ü12é.png"), Some("12"));
+        assert_eq!(frame_number("日本3語04.jpg"), Some("4"));
+        assert_eq!(frame_number("é.png"), None);
+        assert_eq!(frame_number("１２.png"), None);
+        assert_eq!(frame_number("٣é7.png"), Some("7"));
+        assert_eq!(frame_number("🦀🦀009🦀.ppm"), Some("9"));
+        let mut names = vec![
+            "日本10.png",
+            "é2.png",
+            "ü12é.png",
+            "é1.png",
+            "１２.png",
+            "🦀🦀009🦀.ppm",
+            "a.png",
+        ];
+        names.sort_by(|a, b| frame_order(a, b));
+        assert_eq!(
+            names,
+            [
+                "é1.png",
+                "é2.png",
+                "🦀🦀009🦀.ppm",
+                "日本10.png",
+                "ü12é.png",
+                "a.png",
+                "１２.png"
+            ]
+        );
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_directory_with_unicode_and_non_utf8_names_lists_in_frame_order() {
+        use std::os::unix::ffi::OsStrExt;
+        let dir = temp_dir("unicode");
+        let img = RgbImage::from_fn(32, 32, |x, y| [x as u8, y as u8, 0]);
+        let names: [&[u8]; 4] = [
+            b"\xC3\xA93.png",
+            b"\xFF\xFE2.png",
+            "é1.png".as_bytes(),
+            b"\xFF0.png",
+        ];
+        for name in names {
+            let path = dir.join(std::ffi::OsStr::from_bytes(name));
+            img.save_png(&path).unwrap();
+        }
+        let listed: Vec<Vec<u8>> = FrameDir::open(&dir)
+            .unwrap()
+            .files()
+            .iter()
+            .map(|p| p.file_name().unwrap().as_bytes().to_vec())
+            .collect();
+        assert_eq!(
+            listed,
+            [
+                b"\xFF0.png".to_vec(),
+                "é1.png".into(),
+                b"\xFF\xFE2.png".to_vec(),
+                "é3.png".into()
+            ]
+        );
+        assert_eq!(
+            FrameDir::open(&dir).unwrap().filter(Result::is_ok).count(),
+            4
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn written_frames_read_back_exactly_in_order() {
         let dir = temp_dir("roundtrip");
         let mut w = FrameDirWriter::create(&dir).unwrap();
@@ -296,7 +377,7 @@ mod tests {
             let data = [magics[magic], &bytes].concat();
             use image::ImageFormat::{Jpeg, Png, Pnm};
             for hint in [None, Some(Png), Some(Jpeg), Some(Pnm)] {
-                let _ = super::super::decode_still(&data, hint);
+                let _ = super::super::decode_still(&data, hint, super::super::SizeCap::FILE);
             }
         }
     }

@@ -76,8 +76,32 @@ enum State {
 /// [`JpegSplitter::split`] with what it has, removes bytes from the front as told, appends
 /// input on [`Split::NeedMore`]. Once inside a frame, the frame starts at offset 0; the
 /// splitter remembers how far it got, so appending input never rescans a frame.
+///
+/// # Linear time on hostile input
+///
+/// After a broken frame the search resumes just after its SOI, so every `FF D8 FF` inside
+/// the broken span is tried as a frame start. The walk from a start is deterministic: from
+/// a given byte in a given state (expecting a marker, or scanning entropy-coded data) it
+/// always goes the same way. So the splitter remembers, by absolute stream offset, every
+/// byte a walk has stood on; a later walk that steps on one of them would follow the
+/// earlier, broken walk and is reported broken at once instead of walking it again. Each
+/// byte is thus examined by at most one walk per state, and a stream of false starts
+/// costs time linear in its length (without the memory, a span of nested false starts
+/// costs time quadratic in its length). The memory is two bits per buffered byte.
 #[derive(Clone, Debug, Default)]
 pub struct JpegSplitter {
+    walk: Walk,
+    /// Stream offset of the caller's `buf[0]`: the bytes dropped so far.
+    consumed: u64,
+    /// Offsets where a walk stood while expecting a marker.
+    seen_markers: PosSet,
+    /// Offsets a walk scanned as entropy-coded data.
+    seen_entropy: PosSet,
+}
+
+/// Where the walk through the current frame is.
+#[derive(Clone, Copy, Debug, Default)]
+struct Walk {
     state: State,
     pos: usize,
     /// Whether a DHT segment has been seen in this frame so far.
@@ -86,26 +110,101 @@ pub struct JpegSplitter {
     first_sos: Option<(usize, bool)>,
 }
 
+/// A set of stream offsets at or above a moving floor, as a bitmap (one bit per byte).
+#[derive(Clone, Debug, Default)]
+struct PosSet {
+    /// Offset of bit 0 of `words[0]`; a multiple of 64.
+    base: u64,
+    words: std::collections::VecDeque<u64>,
+}
+
+impl PosSet {
+    fn slot(&self, at: u64) -> Option<(usize, u64)> {
+        let rel = at.checked_sub(self.base)?;
+        Some((usize::try_from(rel / 64).ok()?, 1u64 << (rel % 64)))
+    }
+
+    fn contains(&self, at: u64) -> bool {
+        self.slot(at)
+            .and_then(|(word, bit)| self.words.get(word).map(|w| w & bit != 0))
+            .unwrap_or(false)
+    }
+
+    /// Adds `at`; offsets under the floor are ignored (they are gone from the buffer).
+    fn insert(&mut self, at: u64) {
+        if let Some((word, bit)) = self.slot(at) {
+            if word >= self.words.len() {
+                self.words.resize(word + 1, 0);
+            }
+            self.words[word] |= bit;
+        }
+    }
+
+    /// Forgets everything under `floor` (whole words only).
+    fn forget_below(&mut self, floor: u64) {
+        while self.base + 64 <= floor {
+            if self.words.pop_front().is_none() {
+                self.base = floor - floor % 64;
+                return;
+            }
+            self.base += 64;
+        }
+    }
+}
+
+/// Why a walk that ran into an earlier broken walk stops.
+const JOINS_BROKEN: &str =
+    "its marker segments run into those of an earlier broken frame (no end of frame there)";
+
 impl JpegSplitter {
     pub fn new() -> Self {
         Self::default()
     }
 
     /// Looks at `buf` (the unconsumed input; `eof` = no more will come) and says what is
-    /// at its front. Never panics, whatever the bytes.
+    /// at its front. Never panics, whatever the bytes. The caller must drop from the front
+    /// exactly what the answer says (the splitter counts it to know stream offsets).
     pub fn split(&mut self, buf: &[u8], eof: bool) -> Split {
+        let answer = self.split_walk(buf, eof);
+        let dropped = match &answer {
+            Split::Skip(n) => *n,
+            Split::Frame(span) => span.len,
+            Split::Broken { resume, .. } => *resume,
+            Split::NeedMore | Split::End => 0,
+        };
+        self.consumed += dropped.min(buf.len()) as u64;
+        self.seen_markers.forget_below(self.consumed);
+        self.seen_entropy.forget_below(self.consumed);
+        answer
+    }
+
+    /// Moves the walk to `pos`, where a marker is expected. False when an earlier walk
+    /// already stood there expecting a marker: this walk would go the same, broken way.
+    fn goto_marker(&mut self, pos: usize) -> bool {
+        let at = self.consumed + pos as u64;
+        self.walk.pos = pos;
+        if self.seen_markers.contains(at) {
+            return false;
+        }
+        self.seen_markers.insert(at);
+        true
+    }
+
+    fn split_walk(&mut self, buf: &[u8], eof: bool) -> Split {
         loop {
-            match self.state {
+            match self.walk.state {
                 State::SeekSoi => {
                     // SOI must be followed by another marker: a lone FF D8 in garbage is
                     // not taken for a frame.
                     match buf.windows(3).position(|w| w == [0xFF, SOI, 0xFF]) {
                         Some(0) => {
-                            *self = Self {
+                            self.walk = Walk {
                                 state: State::Markers,
-                                pos: 2,
-                                ..Self::default()
+                                ..Walk::default()
                             };
+                            if !self.goto_marker(2) {
+                                return self.broken(2, JOINS_BROKEN.into());
+                            }
                         }
                         Some(at) => return Split::Skip(at),
                         None => {
@@ -120,7 +219,7 @@ impl JpegSplitter {
                     }
                 }
                 State::Markers => {
-                    let pos = self.pos;
+                    let pos = self.walk.pos;
                     let Some(&byte) = buf.get(pos) else {
                         return self.more(buf, eof);
                     };
@@ -132,21 +231,35 @@ impl JpegSplitter {
                             format!("expected a marker at byte {pos}, found 0x{byte:02X}"),
                         );
                     }
-                    // Any number of FF fill bytes may precede the marker code.
-                    let Some(m) = buf[pos..].iter().position(|&b| b != 0xFF).map(|i| pos + i)
-                    else {
-                        return self.more(buf, eof);
-                    };
+                    // Any number of FF fill bytes may precede the marker code; each is a
+                    // place a walk may arrive at, so each is remembered.
+                    let mut m = pos + 1;
+                    loop {
+                        match buf.get(m) {
+                            None => {
+                                // Resume at the last fill byte, already remembered.
+                                self.walk.pos = m - 1;
+                                return self.more(buf, eof);
+                            }
+                            Some(0xFF) => {
+                                if !self.goto_marker(m) {
+                                    return self.broken(2, JOINS_BROKEN.into());
+                                }
+                                m += 1;
+                            }
+                            Some(_) => break,
+                        }
+                    }
                     match buf[m] {
                         EOI => {
                             let span = JpegSpan {
                                 len: m + 1,
-                                dht_insert_at: match self.first_sos {
+                                dht_insert_at: match self.walk.first_sos {
                                     Some((at, false)) => Some(at),
                                     _ => None,
                                 },
                             };
-                            *self = Self::default();
+                            self.walk = Walk::default();
                             return Split::Frame(span);
                         }
                         SOI => {
@@ -156,7 +269,11 @@ impl JpegSplitter {
                             )
                         }
                         // Standalone markers without a length.
-                        0xD0..=0xD7 | 0x01 => self.pos = m + 1,
+                        0xD0..=0xD7 | 0x01 => {
+                            if !self.goto_marker(m + 1) {
+                                return self.broken(2, JOINS_BROKEN.into());
+                            }
+                        }
                         0x00 => {
                             return self.broken(
                                 2,
@@ -168,6 +285,8 @@ impl JpegSplitter {
                         }
                         marker => {
                             let Some(len_bytes) = buf.get(m + 1..m + 3) else {
+                                // Wait at the last fill byte (already remembered).
+                                self.walk.pos = m - 1;
                                 return self.more(buf, eof);
                             };
                             let len = usize::from(u16::from_be_bytes([len_bytes[0], len_bytes[1]]));
@@ -176,46 +295,61 @@ impl JpegSplitter {
                                     .broken(2, format!("marker FF{marker:02X} has length {len}"));
                             }
                             if marker == DHT {
-                                self.dht_seen = true;
-                            }
-                            if marker == SOS {
-                                if self.first_sos.is_none() {
-                                    self.first_sos = Some((m - 1, self.dht_seen));
-                                }
-                                self.state = State::Entropy;
+                                self.walk.dht_seen = true;
                             }
                             // May point past the data read so far; the next call resumes there.
-                            self.pos = m + 1 + len;
+                            let next = m + 1 + len;
+                            if marker == SOS {
+                                if self.walk.first_sos.is_none() {
+                                    self.walk.first_sos = Some((m - 1, self.walk.dht_seen));
+                                }
+                                self.walk.state = State::Entropy;
+                                self.walk.pos = next;
+                            } else if !self.goto_marker(next) {
+                                return self.broken(2, JOINS_BROKEN.into());
+                            }
                         }
                     }
                 }
                 State::Entropy => {
-                    let pos = self.pos;
-                    let Some(i) = buf
-                        .get(pos..)
-                        .and_then(|rest| rest.iter().position(|&b| b == 0xFF))
-                    else {
-                        self.pos = self.pos.max(buf.len());
-                        return self.more(buf, eof);
-                    };
-                    let i = pos + i;
+                    // Byte by byte, remembering each: a later walk entering this stretch of
+                    // data anywhere would end where this one does.
+                    let mut i = self.walk.pos;
+                    loop {
+                        let Some(&b) = buf.get(i) else {
+                            self.walk.pos = i;
+                            return self.more(buf, eof);
+                        };
+                        let at = self.consumed + i as u64;
+                        if self.seen_entropy.contains(at) {
+                            return self.broken(2, JOINS_BROKEN.into());
+                        }
+                        if b == 0xFF {
+                            break;
+                        }
+                        self.seen_entropy.insert(at);
+                        i += 1;
+                    }
                     let Some(&next) = buf.get(i + 1) else {
-                        self.pos = i;
+                        self.walk.pos = i;
                         return self.more(buf, eof);
                     };
+                    self.seen_entropy.insert(self.consumed + i as u64);
                     match next {
                         // Stuffed data byte, restart marker: still inside the scan.
-                        0x00 | 0xD0..=0xD7 => self.pos = i + 2,
+                        0x00 | 0xD0..=0xD7 => self.walk.pos = i + 2,
                         // Fill byte: the marker code follows.
-                        0xFF => self.pos = i + 1,
+                        0xFF => self.walk.pos = i + 1,
                         // The markers that may follow a scan end it.
                         SOI | EOI | SOS | DHT | DAC | DQT | DNL | DRI | COM | 0xE0..=0xEF => {
-                            self.state = State::Markers;
-                            self.pos = i;
+                            self.walk.state = State::Markers;
+                            if !self.goto_marker(i) {
+                                return self.broken(2, JOINS_BROKEN.into());
+                            }
                         }
                         // Anything else cannot be there: corrupt data, which the decoder
                         // will judge; keep looking for the end of the frame.
-                        _ => self.pos = i + 2,
+                        _ => self.walk.pos = i + 2,
                     }
                 }
             }
@@ -244,7 +378,7 @@ impl JpegSplitter {
     }
 
     fn broken(&mut self, resume: usize, reason: String) -> Split {
-        *self = Self::default();
+        self.walk = Walk::default();
         Split::Broken {
             resume: resume.max(1),
             reason,
@@ -317,12 +451,14 @@ pub fn push_standard_dht(out: &mut Vec<u8>) {
 }
 
 /// Decodes one complete JPEG frame, inserting the standard Huffman tables first when the
-/// splitter found none. `scratch` is reused for the patched copy.
+/// splitter found none. `scratch` is reused for the patched copy. A frame whose SOF header
+/// declares a size beyond `cap` is refused before it is decoded.
 pub fn decode_frame(
     frame: &[u8],
     dht_insert_at: Option<usize>,
     scratch: &mut Vec<u8>,
-) -> Result<RgbImage, String> {
+    cap: super::SizeCap,
+) -> Result<RgbImage, FrameProblem> {
     let bytes = match dht_insert_at.and_then(|at| Some((frame.get(..at)?, frame.get(at..)?))) {
         Some((head, tail)) => {
             scratch.clear();
@@ -333,7 +469,7 @@ pub fn decode_frame(
         }
         None => frame,
     };
-    super::decode_still(bytes, Some(image::ImageFormat::Jpeg))
+    super::decode_still(bytes, Some(image::ImageFormat::Jpeg), cap)
 }
 
 /// Reads and decodes the frames of a concatenated-JPEG stream; see the module doc for the
@@ -341,8 +477,12 @@ pub fn decode_frame(
 pub struct MjpegReader<R> {
     reader: R,
     name: String,
-    /// Unconsumed input; the current frame (if any) starts at offset 0.
+    /// Input read; `buf[start..]` is the unconsumed part, where the current frame (if
+    /// any) starts. Consuming only moves `start` (dropping bytes from the front of a large
+    /// buffer a few at a time would copy it each time); the consumed front is dropped once
+    /// it is at least half the buffer.
     buf: Vec<u8>,
+    start: usize,
     splitter: JpegSplitter,
     eof: bool,
     next_index: u64,
@@ -359,6 +499,7 @@ impl<R: Read> MjpegReader<R> {
             reader,
             name: name.to_owned(),
             buf: Vec::with_capacity(READ_CHUNK),
+            start: 0,
             splitter: JpegSplitter::new(),
             eof: false,
             next_index: 0,
@@ -387,6 +528,18 @@ impl<R: Read> MjpegReader<R> {
         }
     }
 
+    /// Drops `n` unconsumed bytes from the front.
+    fn consume(&mut self, n: usize) {
+        self.start = (self.start + n).min(self.buf.len());
+        if self.start == self.buf.len() {
+            self.buf.clear();
+            self.start = 0;
+        } else if self.start >= READ_CHUNK && self.start * 2 >= self.buf.len() {
+            self.buf.drain(..self.start);
+            self.start = 0;
+        }
+    }
+
     fn take_index(&mut self) -> u64 {
         let index = self.next_index;
         self.next_index += 1;
@@ -402,10 +555,10 @@ impl<R: Read> Iterator for MjpegReader<R> {
             return None;
         }
         loop {
-            match self.splitter.split(&self.buf, self.eof) {
+            match self.splitter.split(&self.buf[self.start..], self.eof) {
                 Split::Skip(n) => {
                     tracing::debug!(input = %self.name, bytes = n, "skipping bytes between JPEG frames");
-                    self.buf.drain(..n.min(self.buf.len()));
+                    self.consume(n);
                 }
                 Split::NeedMore => {
                     if let Err(e) = self.fill() {
@@ -424,13 +577,17 @@ impl<R: Read> Iterator for MjpegReader<R> {
                 }
                 Split::Frame(span) => {
                     let index = self.take_index();
-                    let len = span.len.min(self.buf.len());
-                    let decoded =
-                        decode_frame(&self.buf[..len], span.dht_insert_at, &mut self.scratch);
-                    let stored = self
-                        .keep_jpeg
-                        .then(|| super::Stored::Jpeg(self.buf[..len].to_vec()));
-                    self.buf.drain(..len);
+                    let frame = &self.buf[self.start..];
+                    let frame = &frame[..span.len.min(frame.len())];
+                    let len = frame.len();
+                    let decoded = decode_frame(
+                        frame,
+                        span.dht_insert_at,
+                        &mut self.scratch,
+                        super::SizeCap::FILE,
+                    );
+                    let stored = self.keep_jpeg.then(|| super::Stored::Jpeg(frame.to_vec()));
+                    self.consume(len);
                     return Some(match decoded {
                         Ok(image) => Ok(Frame {
                             index,
@@ -438,16 +595,12 @@ impl<R: Read> Iterator for MjpegReader<R> {
                             pts_ms: None,
                             stored,
                         }),
-                        Err(reason) => Err(VideoError::frame(
-                            &self.name,
-                            index,
-                            FrameProblem::Decode(reason),
-                        )),
+                        Err(problem) => Err(VideoError::frame(&self.name, index, problem)),
                     });
                 }
                 Split::Broken { resume, reason } => {
                     let index = self.take_index();
-                    self.buf.drain(..resume.min(self.buf.len()));
+                    self.consume(resume);
                     return Some(Err(VideoError::frame(
                         &self.name,
                         index,
@@ -515,7 +668,7 @@ pub(crate) mod tests {
     }
 
     fn reference_decode(jpeg: &[u8]) -> RgbImage {
-        decode_frame(jpeg, None, &mut Vec::new()).unwrap()
+        decode_frame(jpeg, None, &mut Vec::new(), crate::video::SizeCap::FILE).unwrap()
     }
 
     #[test]
@@ -550,7 +703,13 @@ pub(crate) mod tests {
         assert!(stripped.len() < jpeg.len());
         assert!(!segments(&stripped).iter().any(|(m, _)| *m == DHT));
         // Without the fix the decoder refuses the frame.
-        assert!(decode_frame(&stripped, None, &mut Vec::new()).is_err());
+        assert!(decode_frame(
+            &stripped,
+            None,
+            &mut Vec::new(),
+            crate::video::SizeCap::FILE
+        )
+        .is_err());
         let frames = decode_all([stripped.clone(), stripped].concat());
         assert_eq!(frames.len(), 2);
         for f in frames {
@@ -682,6 +841,51 @@ pub(crate) mod tests {
             .data()
             .chunks_exact(3)
             .all(|p| p[0] == p[1] && p[1] == p[2]));
+    }
+
+    /// Runs the reader over `bytes`: (time taken, items, whether the last item is a frame).
+    fn time_reader(bytes: Vec<u8>) -> (std::time::Duration, usize, bool) {
+        let t0 = std::time::Instant::now();
+        let (items, last_ok) = MjpegReader::new(Cursor::new(bytes), "t.mjpeg")
+            .fold((0usize, false), |(n, _), item| (n + 1, item.is_ok()));
+        (t0.elapsed(), items, last_ok)
+    }
+
+    #[test]
+    fn false_start_markers_cost_time_linear_in_their_length() {
+        let good = encode_jpeg(&test_image(32, 32));
+        // `FF D8` repeated: each one a frame start broken at once by the next.
+        let repeated_soi = |len: usize| -> Vec<u8> {
+            let mut v: Vec<u8> = [0xFF, SOI].repeat(len / 2);
+            v.extend_from_slice(&good);
+            v
+        };
+        // `FF D8 FF E0 00 04` repeated: each SOI is followed by an APP0 segment whose
+        // payload holds the next SOI, so the walk from every start runs to the end of the
+        // span before it breaks (the bad bytes there); resumed after each SOI without
+        // memory, that is quadratic in the span.
+        let nested = |len: usize| -> Vec<u8> {
+            let mut v: Vec<u8> = [0xFF, SOI, 0xFF, 0xE0, 0x00, 0x04].repeat(len / 6);
+            v.extend_from_slice(&[0, 0, 0]);
+            v.extend_from_slice(&good);
+            v
+        };
+        for (name, make) in [
+            ("repeated FF D8", &repeated_soi as &dyn Fn(usize) -> Vec<u8>),
+            ("nested false starts", &nested),
+        ] {
+            let (t2, n2, ok2) = time_reader(make(2 << 20));
+            let (t8, n8, ok8) = time_reader(make(8 << 20));
+            eprintln!("{name}: 2 MiB {t2:?} ({n2} items), 8 MiB {t8:?} ({n8} items)");
+            // The real frame after the garbage is still found.
+            assert!(
+                ok2 && ok8,
+                "{name}: the frame after the false starts is lost"
+            );
+            let bound = t2 * 3 + std::time::Duration::from_millis(250);
+            assert!(t8 < bound, "{name}: 8 MiB took {t8:?}, 2 MiB {t2:?}");
+            assert!(t8 < std::time::Duration::from_secs(5), "{name}: {t8:?}");
+        }
     }
 
     #[test]

@@ -9,7 +9,11 @@
 //!
 //! Frame size rules are enforced here, once, for every format: a frame must be at least
 //! 32x32 ([`crate::vision::image::MIN_SIDE_PX`]) and the same size as the first frame; grey
-//! inputs come out as R = G = B.
+//! inputs come out as R = G = B. A frame may be at most 4096x4096 ([`SizeCap::FILE`]): the
+//! size a JPEG, PNG or PNM header (or the Y4M stream header) declares is checked before
+//! anything of that size is allocated, so a small file declaring a huge image is one frame
+//! error, not gigabytes of memory. An input that ends without any frame, good or bad, is an
+//! error too ([`VideoError::Empty`]).
 //!
 //! # Errors and what happens after them
 //!
@@ -26,6 +30,8 @@
 //!   read error ends the stream: the error is the last item.
 //! - Opening errors (missing file, bad Y4M stream header, empty directory) come from
 //!   [`open`] itself.
+//! - An input that ends before a single frame (good or bad) came out yields one
+//!   [`VideoError::Empty`], then ends.
 //!
 //! Callers choose their policy: `odbot presence` stops at the first error (it writes the
 //! rows of the frames before it and exits 2 naming the frame), while the daemon and replay
@@ -116,6 +122,14 @@ pub enum FrameProblem {
     },
     #[error("size {width}x{height} is under the smallest accepted {MIN_SIDE_PX}x{MIN_SIDE_PX}")]
     TooSmall { width: usize, height: usize },
+    /// The size an image's header declares, refused before decoding.
+    #[error("size {width}x{height} exceeds the largest accepted {max_width}x{max_height}")]
+    TooLarge {
+        width: usize,
+        height: usize,
+        max_width: usize,
+        max_height: usize,
+    },
 }
 
 /// Why a video could not be opened or a frame could not be read.
@@ -136,6 +150,10 @@ pub enum VideoError {
     Header { path: String, reason: String },
     #[error("{path}: no frame files (PNG, JPEG, PGM, PPM) in the directory")]
     NoFrames { path: String },
+    /// The input ended without a single frame, good or bad (an MJPEG file without any JPEG
+    /// in it, a Y4M stream with only its header).
+    #[error("{path}: no frame at all in this {kind} input")]
+    Empty { path: String, kind: &'static str },
     #[error("{path}: frame {index}: {problem}")]
     Frame {
         path: String,
@@ -193,6 +211,15 @@ pub enum VideoKind {
 }
 
 impl VideoKind {
+    /// The format's name in messages.
+    pub fn label(&self) -> &'static str {
+        match self {
+            VideoKind::Y4m => "Y4M",
+            VideoKind::Mjpeg => "MJPEG",
+            VideoKind::FrameDir => "frame directory",
+        }
+    }
+
     /// The decoder [`open`] uses for a path: `-` and `*.y4m` are Y4M, `*.mjpeg`/`*.mjpg`
     /// MJPEG, an existing directory a frame directory (extensions are case-insensitive).
     pub fn for_path(path: &Path) -> Option<Self> {
@@ -227,6 +254,9 @@ pub struct VideoSource {
     name: String,
     /// Size of the first good frame; later frames must match it.
     first_size: Option<(usize, usize)>,
+    /// Whether any item (frame or frame error) came out yet: an input that ends before one
+    /// did is reported as [`VideoError::Empty`], once.
+    any_item: bool,
 }
 
 /// Opens a video input by path: `-` = Y4M on stdin, `*.y4m`, `*.mjpeg`/`*.mjpg`, or a
@@ -292,6 +322,7 @@ impl VideoSource {
             decoder,
             name,
             first_size: None,
+            any_item: false,
         }
     }
 
@@ -356,11 +387,22 @@ impl Iterator for VideoSource {
     type Item = Result<Frame, VideoError>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let item = match &mut self.decoder {
-            Decoder::Y4m(r) => r.next()?,
-            Decoder::Mjpeg(r) => r.next()?,
-            Decoder::Dir(d) => d.next()?,
+        let next = match &mut self.decoder {
+            Decoder::Y4m(r) => r.next(),
+            Decoder::Mjpeg(r) => r.next(),
+            Decoder::Dir(d) => d.next(),
         };
+        let Some(item) = next else {
+            if self.any_item {
+                return None;
+            }
+            self.any_item = true;
+            return Some(Err(VideoError::Empty {
+                path: self.name.clone(),
+                kind: self.kind().label(),
+            }));
+        };
+        self.any_item = true;
         Some(item.and_then(|frame| match self.check_size(&frame) {
             Ok(()) => Ok(frame),
             Err(problem) => {
@@ -385,35 +427,217 @@ impl std::fmt::Debug for VideoSource {
     }
 }
 
+/// The largest frame a decoder may produce, checked against the sizes an image's header
+/// declares before any pixel is decoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SizeCap {
+    pub width_px: u32,
+    pub height_px: u32,
+}
+
+impl SizeCap {
+    /// The cap for every video file and frame-directory file: 4096x4096 (4K video fits). At
+    /// that size an RGB8 frame takes 48 MiB, so a forged header cannot ask for gigabytes.
+    pub const FILE: SizeCap = SizeCap {
+        width_px: MAX_FILE_SIDE_PX,
+        height_px: MAX_FILE_SIDE_PX,
+    };
+
+    /// Whether a `width` x `height` image fits.
+    pub fn fits(&self, width: u64, height: u64) -> bool {
+        width <= u64::from(self.width_px) && height <= u64::from(self.height_px)
+    }
+
+    /// The decoders' allocation budget for an image at the cap: 8 bytes per pixel (the
+    /// widest layout the decoders produce, RGBA with 16-bit samples), at least 16 MiB.
+    fn alloc_budget_bytes(&self) -> u64 {
+        (u64::from(self.width_px) * u64::from(self.height_px) * 8).max(16 << 20)
+    }
+}
+
+/// Largest frame side accepted from a file (frame directories, MJPEG, Y4M): see
+/// [`SizeCap::FILE`].
+pub const MAX_FILE_SIDE_PX: u32 = 4096;
+
 /// Decodes one still image (a frame-directory file or an MJPEG frame) held in memory.
-/// The `image` crate's limits keep a forged header from asking for gigabytes.
-fn decode_still(bytes: &[u8], hint: Option<image::ImageFormat>) -> Result<RgbImage, String> {
+///
+/// The header is read first and its declared size checked against `cap`, so an oversize
+/// image is refused before its pixels are decoded; the decoders also get the `image`
+/// crate's allocation limit for an image at the cap.
+fn decode_still(
+    bytes: &[u8],
+    hint: Option<image::ImageFormat>,
+    cap: SizeCap,
+) -> Result<RgbImage, FrameProblem> {
+    use image::ImageDecoder;
+    let decode_err = |e: image::ImageError| FrameProblem::Decode(e.to_string());
     let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes));
     if let Some(format) = hint {
         reader.set_format(format);
     }
-    let mut reader = reader.with_guessed_format().map_err(|e| e.to_string())?;
+    let mut reader = reader
+        .with_guessed_format()
+        .map_err(|e| FrameProblem::Decode(e.to_string()))?;
+    // First only the allocation budget, so the size check below can name both sizes; the
+    // dimension limits follow once the declared size is known to fit.
     let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE_PX);
-    limits.max_image_height = Some(MAX_SIDE_PX);
-    reader.limits(limits);
+    limits.max_alloc = Some(cap.alloc_budget_bytes());
+    reader.limits(limits.clone());
     // A panic inside a third-party decoder on hostile bytes must not take the robot's
     // controller down: it becomes a decode error of this frame like any other.
-    let decoded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| reader.decode()))
-        .map_err(|_| "decoder panicked on this data".to_owned())?
-        .map_err(|e| e.to_string())?;
-    // `into_rgb8` expands grey to R = G = B and does not copy an image that already is RGB8.
-    let rgb = decoded.into_rgb8();
-    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    RgbImage::new(w, h, rgb.into_raw()).map_err(|e| e.to_string())
+    let decode = std::panic::AssertUnwindSafe(move || {
+        let mut decoder = reader.into_decoder().map_err(decode_err)?;
+        let (width, height) = decoder.dimensions();
+        if !cap.fits(u64::from(width), u64::from(height)) {
+            return Err(FrameProblem::TooLarge {
+                width: width as usize,
+                height: height as usize,
+                max_width: cap.width_px as usize,
+                max_height: cap.height_px as usize,
+            });
+        }
+        let mut limits = limits;
+        limits.max_image_width = Some(cap.width_px);
+        limits.max_image_height = Some(cap.height_px);
+        decoder.set_limits(limits).map_err(decode_err)?;
+        let decoded = image::DynamicImage::from_decoder(decoder).map_err(decode_err)?;
+        // `into_rgb8` expands grey to R = G = B and does not copy an image that already is
+        // RGB8.
+        let rgb = decoded.into_rgb8();
+        let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+        RgbImage::new(w, h, rgb.into_raw()).map_err(|e| FrameProblem::Decode(e.to_string()))
+    });
+    std::panic::catch_unwind(decode)
+        .unwrap_or_else(|_| Err(FrameProblem::Decode("decoder panicked on this data".into())))
 }
-
-/// Largest frame side accepted from any decoder: 8K video fits, a forged header does not.
-pub const MAX_SIDE_PX: u32 = 16384;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// CRC-32 (ISO-HDLC, as PNG chunks use it), bit by bit: tests only.
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut crc = !0u32;
+        for &b in bytes {
+            crc ^= u32::from(b);
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        !crc
+    }
+
+    /// A small grey PNG whose IHDR is patched to declare `w` x `h` (CRC fixed up).
+    fn png_declaring(w: u32, h: u32) -> Vec<u8> {
+        let mut png = Vec::new();
+        let grey = vec![7u8; 32 * 32];
+        image::codecs::png::PngEncoder::new(&mut png)
+            .write_image(&grey, 32, 32, image::ExtendedColorType::L8)
+            .unwrap();
+        png[16..20].copy_from_slice(&w.to_be_bytes());
+        png[20..24].copy_from_slice(&h.to_be_bytes());
+        let crc = crc32(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        png
+    }
+
+    /// A small grey JPEG whose SOF0 is patched to declare `w` x `h`.
+    fn jpeg_declaring(w: u16, h: u16) -> Vec<u8> {
+        let mut jpeg = Vec::new();
+        let grey = vec![7u8; 32 * 32];
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode(&grey, 32, 32, image::ExtendedColorType::L8)
+            .unwrap();
+        let sof = jpeg.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        jpeg[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+        jpeg[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+        jpeg
+    }
+
+    use image::ImageEncoder;
+
+    #[test]
+    fn an_image_declaring_more_than_the_cap_is_refused_before_decoding() {
+        use image::ImageFormat::{Jpeg, Png};
+        let too_large = |w, h| FrameProblem::TooLarge {
+            width: w,
+            height: h,
+            max_width: 4096,
+            max_height: 4096,
+        };
+        for (bytes, format) in [
+            (png_declaring(16384, 16384), Png),
+            (jpeg_declaring(16384, 16384), Jpeg),
+        ] {
+            let t0 = std::time::Instant::now();
+            assert_eq!(
+                decode_still(&bytes, Some(format), SizeCap::FILE),
+                Err(too_large(16384, 16384))
+            );
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(1),
+                "{:?}",
+                t0.elapsed()
+            );
+        }
+        // One side over is enough; the cap itself is accepted by the size check (the
+        // patched data then fails to decode, which is a different problem).
+        assert_eq!(
+            decode_still(&png_declaring(32, 4097), Some(Png), SizeCap::FILE),
+            Err(too_large(32, 4097))
+        );
+        assert!(matches!(
+            decode_still(&png_declaring(4096, 32), Some(Png), SizeCap::FILE),
+            Err(FrameProblem::Decode(_))
+        ));
+        // A camera's cap is its negotiated size.
+        let cam = SizeCap {
+            width_px: 320,
+            height_px: 240,
+        };
+        let msg = decode_still(&jpeg_declaring(640, 480), Some(Jpeg), cam)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(msg, "size 640x480 exceeds the largest accepted 320x240");
+        assert!(decode_still(&jpeg_declaring(32, 32), Some(Jpeg), cam).is_ok());
+    }
+
+    #[test]
+    fn an_mjpeg_file_without_any_jpeg_is_one_empty_error_naming_it() {
+        let dir = std::env::temp_dir().join(format!("odbot-video-empty-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (name, bytes) in [
+            ("nothing.mjpeg", b"".to_vec()),
+            ("text.mjpg", b"hello, no JPEG \xFF\xD8 here\n".to_vec()),
+        ] {
+            let path = dir.join(name);
+            std::fs::write(&path, bytes).unwrap();
+            let items: Vec<_> = open(&path).unwrap().collect();
+            assert_eq!(items.len(), 1, "{items:?}");
+            let err = items[0].as_ref().unwrap_err();
+            assert!(matches!(err, VideoError::Empty { .. }));
+            assert_eq!(err.frame_index(), None);
+            assert_eq!(
+                err.to_string(),
+                format!("{}: no frame at all in this MJPEG input", path.display())
+            );
+        }
+        // A Y4M stream with only its header.
+        let y4m = b"YUV4MPEG2 W32 H32 F25:1 C444\n".to_vec();
+        let items: Vec<_> = VideoSource::y4m(std::io::Cursor::new(y4m), "hdr.y4m")
+            .unwrap()
+            .collect();
+        assert_eq!(items.len(), 1);
+        assert_eq!(
+            items[0].as_ref().unwrap_err().to_string(),
+            "hdr.y4m: no frame at all in this Y4M input"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn kind_follows_the_path() {

@@ -37,8 +37,9 @@ pub const MAGIC: &[u8] = b"YUV4MPEG2";
 const MAX_HEADER_LEN: usize = 4096;
 /// Longest `FRAME` line accepted (frame parameters are rare and short).
 const MAX_FRAME_HEADER_LEN: usize = 1024;
-/// Largest accepted frame side (8K fits).
-const MAX_SIDE: usize = super::MAX_SIDE_PX as usize;
+/// Largest accepted frame side ([`super::SizeCap::FILE`]), checked on the stream header
+/// before any frame buffer is allocated.
+const MAX_SIDE: usize = super::MAX_FILE_SIDE_PX as usize;
 
 /// Chroma layout of a Y4M stream (the `C` tag).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -1102,8 +1103,17 @@ mod tests {
 
     #[test]
     fn garbage_and_bad_headers_are_clear_errors() {
-        let cases: [(&[u8], &str); 7] = [
+        let cases: [(&[u8], &str); 9] = [
             (b"", "empty input"),
+            // Over the 4096 cap, refused on the header before any frame buffer exists.
+            (
+                b"YUV4MPEG2 W16384 H16384\n",
+                "width `W16384` is outside 1..4096",
+            ),
+            (
+                b"YUV4MPEG2 W320 H4097\n",
+                "height `H4097` is outside 1..4096",
+            ),
             (b"\x89PNG\r\n\x1a\n....", "not a YUV4MPEG2 stream"),
             (b"YUV4MPEG2 W320\n", "missing height"),
             (b"YUV4MPEG2 W320 H2x0\n", "bad height tag `H2x0`"),

@@ -121,12 +121,19 @@ impl RgbImage {
             path: path.display().to_string(),
             reason,
         };
-        let decoded = image::ImageReader::open(path)
+        let mut reader = image::ImageReader::open(path)
             .map_err(|e| read_err(e.to_string()))?
             .with_guessed_format()
-            .map_err(|e| read_err(e.to_string()))?
-            .decode()
             .map_err(|e| read_err(e.to_string()))?;
+        // The same cap as every video frame (4096x4096): a forged header is refused before
+        // decoding instead of asking for gigabytes.
+        let side = crate::video::MAX_FILE_SIDE_PX;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(side);
+        limits.max_image_height = Some(side);
+        limits.max_alloc = Some(u64::from(side) * u64::from(side) * 8);
+        reader.limits(limits);
+        let decoded = reader.decode().map_err(|e| read_err(e.to_string()))?;
         let rgb = decoded.to_rgb8();
         let (w, h) = (rgb.width() as usize, rgb.height() as usize);
         Self::new(w, h, rgb.into_raw())

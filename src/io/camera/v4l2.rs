@@ -599,9 +599,17 @@ impl FrameConverter {
         let frame = bytes
             .get(at..at + span.len)
             .ok_or(FrameError::NoJpeg { len: bytes.len() })?;
-        let image = mjpeg::decode_frame(frame, span.dht_insert_at, &mut self.scratch)
-            .map_err(FrameError::Decode)?;
         let (want_w, want_h) = (self.layout.width, self.layout.height);
+        // The negotiated size is the cap: a frame declaring more is refused before decoding.
+        let cap = crate::video::SizeCap {
+            width_px: want_w,
+            height_px: want_h,
+        };
+        let image = mjpeg::decode_frame(frame, span.dht_insert_at, &mut self.scratch, cap)
+            .map_err(|problem| match problem {
+                crate::video::FrameProblem::Decode(reason) => FrameError::Decode(reason),
+                other => FrameError::Decode(other.to_string()),
+            })?;
         if image.width() != want_w as usize || image.height() != want_h as usize {
             return Err(FrameError::SizeMismatch {
                 width: image.width(),
