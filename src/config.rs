@@ -52,6 +52,12 @@ impl Problem {
     }
 }
 
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.key, self.why)
+    }
+}
+
 fn render_problems(problems: &[Problem]) -> String {
     problems
         .iter()
@@ -567,6 +573,81 @@ fn check_values(defaults: &toml::Table, user: &toml::Table, problems: &mut Vec<P
     }
 }
 
+/// The accepted range of every numeric key, inclusive: `(key, lowest, highest)`, as the
+/// templates' comments state them. The bounds keep every value a TOML file can hold (NaN,
+/// infinities, 1e300, negatives) away from the arithmetic that would panic on it
+/// (`Duration` from seconds, `Instant` plus a period) and from settings that disable a
+/// failsafe in practice (a control loop at 1e-30 Hz never ticks). Keys with a tighter rule
+/// (`> 0`, a cross-key rule) keep it too; a key gets one problem, the first found.
+pub const RANGES: &[(&str, f64, f64)] = &[
+    ("camera.width", 32.0, 4096.0),
+    ("camera.height", 32.0, 4096.0),
+    ("camera.fps", 0.0, 1000.0),
+    ("gps.baud", 1.0, 10_000_000.0),
+    ("gps.rate_hz", 0.01, 1000.0),
+    ("gps.max_hdop", 0.0, 100.0),
+    ("gps.min_fix_quality", 0.0, 9.0),
+    ("gps.course_min_speed_mps", 0.0, 100.0),
+    ("motor.baud", 1.0, 10_000_000.0),
+    ("motor.rate_hz", 5.0, 1000.0),
+    ("motor.reconnect_min_ms", 1.0, 3_600_000.0),
+    ("motor.reconnect_max_ms", 1.0, 3_600_000.0),
+    ("control.rate_hz", 1.0, 1000.0),
+    ("navigation.cruise_speed_mps", 0.0, 100.0),
+    ("navigation.arrival_radius_m", 0.0, 10_000.0),
+    ("navigation.wheelbase_m", 0.0, 100.0),
+    ("navigation.min_lookahead_m", 0.0, 10_000.0),
+    ("navigation.steering_gain", 0.0, 100.0),
+    ("navigation.heading_deadband_deg", 0.0, 90.0),
+    ("navigation.slowdown_radius_m", 0.0, 10_000.0),
+    ("avoidance.threshold", 0.0, 1.0),
+    ("avoidance.release_threshold", 0.0, 1.0),
+    ("avoidance.hold_after_m", 0.0, 10_000.0),
+    ("avoidance.steer_deg", 0.0, 90.0),
+    ("avoidance.speed_mps", 0.0, 100.0),
+    ("avoidance.side_guard_threshold", 0.0, 1.0),
+    ("avoidance.side_escape_threshold", 0.0, 1.0),
+    ("avoidance.side_escape_margin", 0.0, 1.0),
+    ("avoidance.side_tie_margin", 0.0, 1.0),
+    ("avoidance.side_memory_m", 0.0, 10_000.0),
+    ("avoidance.side_persist_frames", 1.0, 10_000.0),
+    ("avoidance.side_guard_max_m", 0.0, 10_000.0),
+    ("limits.max_speed_mps", 0.0, 100.0),
+    ("limits.max_reverse_mps", 0.0, 100.0),
+    ("limits.max_steer_deg", 0.0, 90.0),
+    ("failsafe.frame_timeout_ms", 1.0, 600_000.0),
+    ("failsafe.perception_deadline_ms", 0.0, 600_000.0),
+    ("failsafe.fix_timeout_ms", 1.0, 600_000.0),
+    ("mission.origin_lat", -90.0, 90.0),
+    ("mission.origin_lon", -180.0, 180.0),
+    ("mqtt.port", 1.0, 65_535.0),
+    ("mqtt.telemetry_hz", 0.01, 1000.0),
+    ("mqtt.route_period_s", 0.1, 86_400.0),
+    ("mqtt.keep_alive_s", 1.0, 86_400.0),
+    ("mqtt.reconnect_min_ms", 1.0, 3_600_000.0),
+    ("mqtt.reconnect_max_ms", 1.0, 3_600_000.0),
+    ("mqtt.manual_ttl_ms", 1.0, 600_000.0),
+    ("log.summary_period_s", 0.0, 86_400.0),
+];
+
+/// Lowest `camera.fps` other than 0: one frame every 10 s is far below any failsafe's
+/// patience already; below it the pacing period runs into `Instant` overflow.
+pub const MIN_CAMERA_FPS: f64 = 0.1;
+
+/// A period of `secs` seconds from the configuration, through a checked conversion:
+/// validation ([`RANGES`]) keeps configured values well inside what a `Duration` holds,
+/// and this is the second line for any value that did not pass through it.
+pub fn period_from_secs(key: &str, secs: f64) -> Result<std::time::Duration, Problem> {
+    std::time::Duration::try_from_secs_f64(secs)
+        .map_err(|e| Problem::new(key, format!("{secs} s is not a usable period: {e}")))
+}
+
+/// The period of a rate of `hz` per second from the configuration (checked, see
+/// [`period_from_secs`]).
+pub fn period_from_hz(key: &str, hz: f64) -> Result<std::time::Duration, Problem> {
+    period_from_secs(key, 1.0 / hz)
+}
+
 impl Config {
     /// Parses a configuration text (`name` is the file for messages) with overrides.
     pub fn parse(text: &str, name: &str, sets: &[String]) -> Result<Config, ConfigError> {
@@ -622,6 +703,44 @@ impl Config {
 
     /// Range and cross-key checks, all at once.
     pub fn problems(&self) -> Vec<Problem> {
+        let mut p = self.specific_problems();
+        self.range_problems(&mut p);
+        p
+    }
+
+    /// The [`RANGES`] of the numeric keys, for keys without a problem already.
+    fn range_problems(&self, p: &mut Vec<Problem>) {
+        // Read back through the same TOML shape the file has, so a key here is the key a
+        // user writes.
+        let Ok(table) = toml::Table::try_from(self) else {
+            p.push(Problem::new(
+                "config",
+                "cannot be represented as TOML to check its ranges",
+            ));
+            return;
+        };
+        for &(key, lowest, highest) in RANGES {
+            let Some((section, name)) = key.split_once('.') else {
+                continue;
+            };
+            let value = match table.get(section).and_then(|t| t.get(name)) {
+                Some(Value::Float(v)) => *v,
+                Some(Value::Integer(v)) => *v as f64,
+                _ => continue,
+            };
+            // `contains` is false for NaN, so NaN is out of range too.
+            let in_range = (lowest..=highest).contains(&value);
+            if !in_range && !p.iter().any(|q| q.key == key) {
+                p.push(Problem::new(
+                    key,
+                    format!("must be in [{lowest}, {highest}], got {value}"),
+                ));
+            }
+        }
+    }
+
+    /// The checks particular to some keys: `> 0`, cross-key rules, paths, features.
+    fn specific_problems(&self) -> Vec<Problem> {
         let mut p = Vec::new();
         let mut positive = |key: &str, v: f64| {
             if !(v.is_finite() && v > 0.0) {
@@ -697,11 +816,11 @@ impl Config {
         );
         check(
             self.camera.fps.is_finite()
-                && (self.camera.fps > 0.0
+                && (self.camera.fps >= MIN_CAMERA_FPS
                     || (self.camera.fps == 0.0 && self.camera.backend == CameraBackend::File)),
             "camera.fps",
             format!(
-                "must be > 0 (0 = the file's own rate, file backend only), got {}",
+                "must be at least {MIN_CAMERA_FPS} (0 = the file's own rate, file backend only), got {}",
                 self.camera.fps
             ),
         );
@@ -962,6 +1081,137 @@ mod tests {
             }
         }
         assert_eq!(template, defaults);
+    }
+
+    /// The numeric keys of the built-in configuration, with whether each is an integer.
+    fn numeric_keys() -> Vec<(String, bool)> {
+        let mut keys = Vec::new();
+        for (section, table) in schema() {
+            let Value::Table(table) = table else { continue };
+            for (name, v) in table {
+                match v {
+                    Value::Integer(_) => keys.push((format!("{section}.{name}"), true)),
+                    Value::Float(_) => keys.push((format!("{section}.{name}"), false)),
+                    _ => {}
+                }
+            }
+        }
+        keys
+    }
+
+    #[test]
+    fn every_numeric_key_has_a_range_that_holds_both_templates() {
+        let keys = numeric_keys();
+        assert!(keys.len() >= 40, "{keys:?}");
+        for (key, _) in &keys {
+            assert!(
+                RANGES.iter().any(|(k, _, _)| k == key),
+                "{key} has no range in RANGES"
+            );
+        }
+        for (key, lowest, highest) in RANGES {
+            assert!(
+                keys.iter().any(|(k, _)| k == key),
+                "{key} is not a numeric key"
+            );
+            assert!(lowest <= highest && lowest.is_finite() && highest.is_finite());
+        }
+        for (name, text) in [
+            ("config/odbot.toml", include_str!("../config/odbot.toml")),
+            ("config/sim.toml", include_str!("../config/sim.toml")),
+        ] {
+            let table: toml::Table = toml::from_str(text).unwrap();
+            for (key, lowest, highest) in RANGES {
+                let (section, k) = key.split_once('.').unwrap();
+                let v = table[section][k]
+                    .as_float()
+                    .or(table[section][k].as_integer().map(|i| i as f64));
+                let v = v.unwrap_or_else(|| panic!("{name}: {key} missing"));
+                assert!((*lowest..=*highest).contains(&v), "{name}: {key} = {v}");
+                // The template states the range in its section's comments.
+                let start = text.find(&format!("\n[{section}]\n")).unwrap();
+                let end = text[start + 1..]
+                    .find("\n[")
+                    .map_or(text.len(), |e| start + 1 + e);
+                let stated = format!("{k} [{lowest}, {highest}]");
+                assert!(
+                    text[start..end].contains(&stated),
+                    "{name}: [{section}] does not state `{stated}`"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_values_that_used_to_panic_are_config_errors_naming_their_key() {
+        for (key, value) in [
+            ("control.rate_hz", "1e300"),
+            ("control.rate_hz", "1e-30"),
+            ("log.summary_period_s", "1e300"),
+            ("mqtt.route_period_s", "1e300"),
+            ("camera.fps", "1e-30"),
+        ] {
+            let e = Config::parse(DEFAULT_CONFIG_TOML, "t.toml", &[format!("{key}={value}")])
+                .expect_err(key);
+            let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
+            assert_eq!(keys, [key], "{e}");
+        }
+    }
+
+    #[test]
+    fn hostile_numbers_in_every_numeric_key_are_problems_never_panics() {
+        let floats = ["nan", "inf", "-inf", "1e300", "-1e300", "1e-300", "-1", "0"];
+        let ints = [
+            "-1",
+            "0",
+            "9223372036854775807",
+            "-9223372036854775808",
+            "1e300",
+            "nan",
+        ];
+        for (key, is_int) in numeric_keys() {
+            let &(_, lowest, highest) = RANGES.iter().find(|(k, _, _)| *k == key).unwrap();
+            for raw in if is_int { &ints[..] } else { &floats[..] } {
+                let result =
+                    Config::parse(DEFAULT_CONFIG_TOML, "t.toml", &[format!("{key}={raw}")]);
+                let in_range = raw
+                    .parse::<f64>()
+                    .is_ok_and(|v| (lowest..=highest).contains(&v))
+                    && (!is_int || raw.parse::<i64>().is_ok());
+                match result {
+                    // Out of range: a problem names the key. In range, a cross-key rule
+                    // may still refuse it (a threshold under its release threshold).
+                    Err(e) => assert!(
+                        in_range || e.problems.iter().any(|p| p.key == key),
+                        "{key}={raw}: the problems do not name the key: {e}"
+                    ),
+                    Ok(cfg) => {
+                        assert!(in_range, "{key}={raw} was accepted");
+                        // What the daemon builds from the rates and periods is then sound.
+                        for (k, hz) in [
+                            ("control.rate_hz", cfg.control.rate_hz),
+                            ("motor.rate_hz", cfg.motor.rate_hz),
+                            ("mqtt.telemetry_hz", cfg.mqtt.telemetry_hz),
+                            ("gps.rate_hz", cfg.gps.rate_hz),
+                        ] {
+                            let period = period_from_hz(k, hz).unwrap();
+                            assert!(period > std::time::Duration::ZERO && period.as_secs() <= 100);
+                            let _ = std::time::Instant::now() + period;
+                        }
+                        for (k, secs) in [
+                            ("mqtt.route_period_s", cfg.mqtt.route_period_s),
+                            ("log.summary_period_s", cfg.log.summary_period_s),
+                        ] {
+                            let period = period_from_secs(k, secs).unwrap();
+                            let _ = std::time::Instant::now() + period;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(period_from_secs("k", f64::NAN).is_err());
+        assert!(period_from_secs("k", 1e300).is_err());
+        assert!(period_from_hz("k", 1e-30).is_err());
     }
 
     #[test]

@@ -181,7 +181,13 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         ..Hooks::default()
     };
     let runtime = super::run::daemon_runtime()?;
-    let duration = args.duration_s.map(Duration::from_secs_f64);
+    let duration = args
+        .duration_s
+        .map(|d| {
+            Duration::try_from_secs_f64(d)
+                .map_err(|e| bad(format!("--duration-s {d}: not a usable duration: {e}")))
+        })
+        .transpose()?;
     let result = runtime.block_on(async {
         let start = tokio::time::Instant::now();
         if let Some(d) = duration {

@@ -42,7 +42,8 @@ pub fn run(
     let period = source
         .pace_fps()
         .filter(|f| f.is_finite() && *f > 0.0)
-        .map(|f| Duration::from_secs_f64(1.0 / f));
+        // Checked: a rate so low its period overflows is no pacing rather than a panic.
+        .and_then(|f| Duration::try_from_secs_f64(1.0 / f).ok());
     let mut next = Instant::now();
     let mut seq = 0u64;
     let mut bad_in_a_row = 0u64;

@@ -509,10 +509,19 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     }
     let watchdog_every = notifier.watchdog_ping_period();
     let mut last_watchdog = Instant::now();
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / cfg.control.rate_hz));
+    let setup = |p: crate::config::Problem| DaemonError::Setup(p.to_string());
+    let tick_period =
+        crate::config::period_from_hz("control.rate_hz", cfg.control.rate_hz).map_err(setup)?;
+    let mut tick = tokio::time::interval(tick_period);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let summary_every =
-        (cfg.log.summary_period_s > 0.0).then(|| Duration::from_secs_f64(cfg.log.summary_period_s));
+    let summary_every = if cfg.log.summary_period_s > 0.0 {
+        Some(
+            crate::config::period_from_secs("log.summary_period_s", cfg.log.summary_period_s)
+                .map_err(setup)?,
+        )
+    } else {
+        None
+    };
     let mut last_summary = Instant::now();
     let mut sigterm = signals::Signals::new()?;
     let mut pending_latency: Option<(u64, Instant)> = None;

@@ -338,7 +338,10 @@ pub fn run(
     handle: Handle,
     cancel: CancellationToken,
 ) {
-    let period = Duration::from_secs_f64(1.0 / timing.rate_hz.max(1.0));
+    // Validation keeps motor.rate_hz in [5, 1000]; the checked conversion is the second
+    // line (a period of 1 s at worst, still within the controller's failsafe restart).
+    let period = crate::config::period_from_hz("motor.rate_hz", timing.rate_hz.max(1.0))
+        .unwrap_or(Duration::from_secs(1));
     let mut link = Link {
         seq: 0,
         up: false,

@@ -577,10 +577,15 @@ impl Link {
         mut telemetry: watch::Receiver<Option<Telemetry>>,
         mut events: broadcast::Receiver<Event>,
     ) -> Result<(), RemoteError> {
-        let mut telemetry_tick =
-            tokio::time::interval(Duration::from_secs_f64(1.0 / self.settings.telemetry_hz));
+        let settings_err = |p: crate::config::Problem| RemoteError::Settings(p.to_string());
+        let telemetry_period =
+            crate::config::period_from_hz("mqtt.telemetry_hz", self.settings.telemetry_hz)
+                .map_err(settings_err)?;
+        let mut telemetry_tick = tokio::time::interval(telemetry_period);
         telemetry_tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
-        let route_period = Duration::from_secs_f64(self.settings.route_period_s);
+        let route_period =
+            crate::config::period_from_secs("mqtt.route_period_s", self.settings.route_period_s)
+                .map_err(settings_err)?;
         let mut route_tick = tokio::time::interval_at(Instant::now() + route_period, route_period);
         route_tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
         let mut housekeeping = tokio::time::interval(Duration::from_millis(200));
