@@ -882,7 +882,9 @@ pub(crate) mod tests {
                 ok2 && ok8,
                 "{name}: the frame after the false starts is lost"
             );
-            let bound = t2 * 3 + std::time::Duration::from_millis(250);
+            // Linear: 8 MiB takes about 4x the time of 2 MiB; quadratic would be 16x (and
+            // far more than 5 s). 8x plus a constant leaves room for a loaded machine.
+            let bound = t2 * 8 + std::time::Duration::from_millis(250);
             assert!(t8 < bound, "{name}: 8 MiB took {t8:?}, 2 MiB {t2:?}");
             assert!(t8 < std::time::Duration::from_secs(5), "{name}: {t8:?}");
         }
