@@ -141,10 +141,42 @@ pub fn split_stamp(line: &str) -> (Option<u64>, &str) {
     }
 }
 
+/// Longest log line read whole: an NMEA sentence is at most 82 bytes and a fixture stamp
+/// adds about 20, so anything longer is garbage; reading it is bounded by this (a file
+/// without newlines cannot make the reader buffer without limit).
+pub const MAX_LOG_LINE_BYTES: usize = 4096;
+
+/// Longest wait between two lines of a paced log. A log whose time jumps further forward
+/// (a receiver restarted, an edited or corrupt stamp) goes on after this wait, with the
+/// jump logged, instead of putting the GPS thread to sleep for hours.
+pub const MAX_LOG_GAP: Duration = Duration::from_secs(10);
+
+/// Reads one line of at most [`MAX_LOG_LINE_BYTES`] into `raw`. `Ok(None)` at the end of
+/// the file; `Ok(Some(false))` for an overlong line, whose rest is skipped up to its
+/// newline in bounded reads.
+fn read_log_line(reader: &mut impl BufRead, raw: &mut Vec<u8>) -> std::io::Result<Option<bool>> {
+    raw.clear();
+    let limit = MAX_LOG_LINE_BYTES as u64;
+    if reader.by_ref().take(limit).read_until(b'\n', raw)? == 0 {
+        return Ok(None);
+    }
+    if raw.len() < MAX_LOG_LINE_BYTES || raw.ends_with(b"\n") {
+        return Ok(Some(true));
+    }
+    loop {
+        raw.clear();
+        if reader.by_ref().take(limit).read_until(b'\n', raw)? == 0 || raw.ends_with(b"\n") {
+            raw.clear();
+            return Ok(Some(false));
+        }
+    }
+}
+
 /// Plays an NMEA log until its end or cancellation. Stamped lines are paced by their
 /// stamps; bare NMEA by the time fields of its sentences (a time going backwards, a
 /// receiver restart or midnight, is not waited for). Binary noise and cut lines go through
-/// the same framer as a serial port.
+/// the same framer as a serial port. A line longer than [`MAX_LOG_LINE_BYTES`] is skipped
+/// and counted as truncated; a wait longer than [`MAX_LOG_GAP`] is cut to it and logged.
 pub fn run_file(
     path: &Path,
     clock: Clock,
@@ -158,16 +190,25 @@ pub fn run_file(
     let mut first_stamp: Option<u64> = None;
     let mut last_time: Option<u64> = None;
     let mut offset = Duration::ZERO;
+    // Log time skipped by cutting long waits to MAX_LOG_GAP.
+    let mut skipped = Duration::ZERO;
     let mut framer = Framer::new();
     let mut frames = Vec::new();
     let mut raw = Vec::new();
+    let mut line_no = 0u64;
     loop {
         if cancel.is_cancelled() {
             return Ok(());
         }
-        raw.clear();
-        if reader.read_until(b'\n', &mut raw)? == 0 {
-            break;
+        line_no += 1;
+        match read_log_line(&mut reader, &mut raw)? {
+            None => break,
+            Some(false) => {
+                tracing::warn!(path = %path.display(), line = line_no, max_bytes = MAX_LOG_LINE_BYTES, "GPS log: overlong line skipped");
+                Stats::bump(&stats.gps_truncated);
+                continue;
+            }
+            Some(true) => {}
         }
         let text = String::from_utf8_lossy(&raw);
         let (stamp, body) = split_stamp(&text);
@@ -185,10 +226,21 @@ pub fn run_file(
             }),
         };
         if let Some(due) = due {
-            sleep_cancellable(
-                (start + due).saturating_duration_since(Instant::now()),
-                &cancel,
-            );
+            // No `Instant` arithmetic with log times: a stamp near u64::MAX ms would
+            // overflow it.
+            let mut wait = due.saturating_sub(skipped).saturating_sub(start.elapsed());
+            if wait > MAX_LOG_GAP {
+                tracing::warn!(
+                    path = %path.display(),
+                    line = line_no,
+                    jump_s = wait.as_secs_f64(),
+                    "GPS log: time jumps forward; waiting {} s instead",
+                    MAX_LOG_GAP.as_secs()
+                );
+                skipped += wait - MAX_LOG_GAP;
+                wait = MAX_LOG_GAP;
+            }
+            sleep_cancellable(wait, &cancel);
         }
         framer.push(body.as_bytes(), &mut frames);
         if stamp.is_some() && !body.ends_with('\n') {
@@ -233,6 +285,68 @@ pub async fn run_sim(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Plays `log` through `run_file` on a thread; returns the lines, the truncated count and
+    /// the time taken (the thread is cancelled after `limit`).
+    fn play(log: &[u8], name: &str, limit: Duration) -> (Vec<String>, u64, Duration) {
+        let path = std::env::temp_dir().join(format!("odbot-gps-{}-{name}", std::process::id()));
+        std::fs::write(&path, log).unwrap();
+        let (tx, mut rx) = mpsc::channel(1024);
+        let stats = Arc::new(Stats::default());
+        let cancel = CancellationToken::new();
+        let t0 = Instant::now();
+        let worker = {
+            let (path, stats, cancel) = (path.clone(), stats.clone(), cancel.clone());
+            std::thread::spawn(move || run_file(&path, Clock::start(), tx, stats, cancel))
+        };
+        while !worker.is_finished() && t0.elapsed() < limit {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        cancel.cancel();
+        worker.join().unwrap().unwrap();
+        let elapsed = t0.elapsed();
+        let mut lines = Vec::new();
+        while let Ok(l) = rx.try_recv() {
+            lines.push(l.line);
+        }
+        std::fs::remove_file(&path).unwrap();
+        let truncated = stats
+            .gps_truncated
+            .load(std::sync::atomic::Ordering::Relaxed);
+        (lines, truncated, elapsed)
+    }
+
+    const GGA: &str = "$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47";
+
+    #[test]
+    fn an_overlong_log_line_is_skipped_and_counted_and_the_next_line_follows() {
+        let mut log = format!("{GGA}\n").into_bytes();
+        // 8 MiB of printable bytes without a newline, then a newline and a good line.
+        log.extend(std::iter::repeat_n(b'A', 8 << 20));
+        log.extend_from_slice(format!("\n{GGA}\n").as_bytes());
+        let (lines, truncated, _) = play(&log, "overlong", Duration::from_secs(20));
+        assert_eq!(lines, [GGA, GGA]);
+        assert_eq!(truncated, 1);
+        // One line just under the bound is read whole (and is garbage to the framer only).
+        let mut read = std::io::Cursor::new(vec![b'$'; MAX_LOG_LINE_BYTES - 1]);
+        let mut raw = Vec::new();
+        assert_eq!(read_log_line(&mut read, &mut raw).unwrap(), Some(true));
+        assert_eq!(raw.len(), MAX_LOG_LINE_BYTES - 1);
+    }
+
+    #[test]
+    fn a_huge_forward_jump_in_log_time_waits_at_most_the_cap() {
+        // Stamped lines: the second is 2^63 ms later (an Instant cannot even hold that).
+        let log = format!("1000\t{GGA}\n9223372036854775807\t{GGA}\n9223372036854775907\t{GGA}\n");
+        let limit = MAX_LOG_GAP + Duration::from_secs(20);
+        let (lines, _, elapsed) = play(log.as_bytes(), "jump", limit);
+        assert_eq!(lines.len(), 3, "{lines:?}");
+        assert!(elapsed >= MAX_LOG_GAP, "{elapsed:?}");
+        assert!(
+            elapsed < MAX_LOG_GAP + Duration::from_secs(5),
+            "{elapsed:?}"
+        );
+    }
 
     #[test]
     fn nmea_time_fields_become_milliseconds_of_the_day() {
