@@ -15,8 +15,8 @@
 //! file leaves out take the defaults of [`Config::default`], which are the robot's
 //! (`config/odbot.toml`): a file never silently inherits a simulated backend.
 
-use crate::control::avoid::AvoidParams;
-use crate::control::controller::{ControlParams, FailsafeParams, Limits};
+use crate::control::avoid::{AvoidParams, AvoidPolicy};
+use crate::control::controller::{ControlParams, FailsafeParams, Limits, MAX_MANUAL_TTL_MS};
 use crate::control::navigate::{NavParams, Steering};
 use crate::control::{LatLon, Mode};
 use serde::{Deserialize, Serialize};
@@ -165,6 +165,9 @@ pub struct GpsConfig {
     pub max_hdop: f64,
     /// GGA fix quality below this is refused (1 = GPS fix, 4 = RTK fixed).
     pub min_fix_quality: u8,
+    /// GGA fix qualities refused even above `min_fix_quality`; RMC/GLL positions follow the
+    /// last GGA's quality.
+    pub refuse_qualities: Vec<u8>,
     /// Course over ground is used as the heading only above this speed (below it a GNSS
     /// course is noise); an HDT heading sentence is always used.
     pub course_min_speed_mps: f64,
@@ -182,6 +185,9 @@ pub struct MotorConfig {
     /// First reconnect delay after a write error; doubles up to `reconnect_max_ms`.
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
+    /// The motor task sends stops instead of a command older than this (a stalled control
+    /// loop); must be at least two control ticks.
+    pub command_max_age_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -266,8 +272,11 @@ pub struct MqttConfig {
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
     pub on_link_loss: LinkLoss,
-    /// Lifetime of a manual drive command that does not give its own `ttl_ms`.
+    /// Lifetime of a manual drive command that does not give its own `ttl_ms` (at most
+    /// `MAX_MANUAL_TTL_MS`; longer `ttl_ms` are cut to that).
     pub manual_ttl_ms: u64,
+    /// Manual mode without an operator heartbeat (`cmd/heartbeat`) for this long: hold.
+    pub heartbeat_timeout_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -334,6 +343,7 @@ impl Default for Config {
                 rate_hz: 5.0,
                 max_hdop: 5.0,
                 min_fix_quality: 1,
+                refuse_qualities: crate::daemon::position::NOT_MEASURED_QUALITIES.to_vec(),
                 course_min_speed_mps: 0.3,
             },
             motor: MotorConfig {
@@ -343,6 +353,7 @@ impl Default for Config {
                 rate_hz: 20.0,
                 reconnect_min_ms: 100,
                 reconnect_max_ms: 5000,
+                command_max_age_ms: 150,
             },
             perception: PerceptionConfig {
                 model: PathBuf::new(),
@@ -365,6 +376,9 @@ impl Default for Config {
                 // Hysteresis, not the thesis' single threshold (config/odbot.toml says why).
                 release_threshold: 0.35,
                 hold_after_m: 1.0,
+                // The side-aware policy: the thesis' fixed side fails most random scenarios
+                // (README, "The side-aware policy").
+                policy: AvoidPolicy::FreerSide,
                 ..AvoidParams::default()
             },
             limits: Limits::default(),
@@ -387,8 +401,10 @@ impl Default for Config {
                 keep_alive_s: 5,
                 reconnect_min_ms: 500,
                 reconnect_max_ms: 10_000,
-                on_link_loss: LinkLoss::Continue,
+                // A robot whose operator can no longer reach it stops (config/odbot.toml).
+                on_link_loss: LinkLoss::Hold,
                 manual_ttl_ms: 500,
+                heartbeat_timeout_ms: crate::control::controller::DEFAULT_HEARTBEAT_TIMEOUT_MS,
             },
             sim: SimConfig {
                 scenario: PathBuf::new(),
@@ -672,11 +688,35 @@ impl Config {
         positive("mqtt.keep_alive_s", self.mqtt.keep_alive_s as f64);
         positive("mqtt.reconnect_min_ms", self.mqtt.reconnect_min_ms as f64);
         positive("mqtt.manual_ttl_ms", self.mqtt.manual_ttl_ms as f64);
+        positive(
+            "mqtt.heartbeat_timeout_ms",
+            self.mqtt.heartbeat_timeout_ms as f64,
+        );
         let mut check = |ok: bool, key: &str, why: String| {
             if !ok {
                 p.push(Problem::new(key, why));
             }
         };
+        let tick_ms = 1000.0 / self.control.rate_hz;
+        check(
+            !tick_ms.is_finite() || self.motor.command_max_age_ms as f64 >= 2.0 * tick_ms,
+            "motor.command_max_age_ms",
+            format!(
+                "must be at least two control ticks ({:.0} ms at control.rate_hz = {}), got {}",
+                2.0 * tick_ms,
+                self.control.rate_hz,
+                self.motor.command_max_age_ms
+            ),
+        );
+        check(
+            self.mqtt.manual_ttl_ms <= MAX_MANUAL_TTL_MS,
+            "mqtt.manual_ttl_ms",
+            format!(
+                "at most {MAX_MANUAL_TTL_MS} (a manual command must not outlive the operator's \
+                 attention), got {}",
+                self.mqtt.manual_ttl_ms
+            ),
+        );
         check(
             !self.robot.id.is_empty()
                 && self
@@ -878,6 +918,7 @@ impl Config {
             limits: self.limits,
             failsafe: self.failsafe,
             manual_ttl_ms: self.mqtt.manual_ttl_ms,
+            heartbeat_timeout_ms: self.mqtt.heartbeat_timeout_ms,
         }
     }
 

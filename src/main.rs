@@ -95,8 +95,10 @@ enum Command {
         /// `hysteresis` (turn until presence <= 0.35, then 1 m straight before navigating) or
         /// `freer-side` (left and right presence: turn away from the more obstructed side,
         /// commit until the centre is clear, never steer back into an obstacle in view).
-        #[arg(long, value_enum, default_value_t = PolicyArg::Scenario)]
-        policy: PolicyArg,
+        /// Default: `freer_side` with --random (the robot's default policy), otherwise
+        /// `scenario` (Table 6 keeps the thesis' rule).
+        #[arg(long, value_enum)]
+        policy: Option<PolicyArg>,
         /// With --random: write one CSV row per scenario and controller (outcome, obstacle
         /// offsets from the path, collision circumstances).
         #[arg(long)]
@@ -259,7 +261,11 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             csv,
             json,
             model,
-            policy: match policy {
+            policy: match policy.unwrap_or(if random.is_some() {
+                PolicyArg::FreerSide
+            } else {
+                PolicyArg::Scenario
+            }) {
                 PolicyArg::Scenario => odbot::cli::simulate::Policy::Scenario,
                 PolicyArg::Hysteresis => odbot::cli::simulate::Policy::Hysteresis,
                 PolicyArg::FreerSide => odbot::cli::simulate::Policy::FreerSide,

@@ -206,6 +206,34 @@ fn a_camera_that_stops_delivering_stops_the_robot_within_the_frame_timeout() {
 }
 
 #[test]
+fn no_failsafe_event_before_the_first_frame_is_due() {
+    let _cpu = cpu_bound();
+    let (hooks, mut seen) = Observed::hooks();
+    let cfg = config(&["motor.backend=mock", "log.summary_period_s=0"]);
+    run_for(cfg, hooks, Duration::from_millis(1200)).expect("ran");
+    let (traces, events) = seen.drain();
+    let start_ms = traces.first().expect("ticks").t_ms;
+    let timeout_ms = cfg_frame_timeout_ms();
+    let early: Vec<&Event> = events
+        .iter()
+        .filter(|e| e.kind == EventKind::Failsafe && e.t_ms < start_ms + timeout_ms)
+        .collect();
+    assert!(
+        early.is_empty(),
+        "failsafe events before the first frame was due: {early:?}"
+    );
+    assert!(
+        traces.iter().any(|t| t.frame.is_some()),
+        "frames came (the check above is not vacuous)"
+    );
+}
+
+/// The built-in config's `failsafe.frame_timeout_ms`.
+fn cfg_frame_timeout_ms() -> u64 {
+    config(&[]).failsafe.frame_timeout_ms
+}
+
+#[test]
 fn perception_slower_than_its_deadline_stops_and_reports() {
     let (hooks, mut seen) = Observed::hooks();
     // Perception takes a few ms; a 0.01 ms deadline makes every result late.
@@ -398,6 +426,7 @@ fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
                 speed_mps: 0.5,
                 steer_deg: 10.0,
                 ttl_ms: Some(400),
+                seq: None,
             }))
             .await
             .expect("send");
@@ -424,6 +453,108 @@ fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
         .map(|(_, l)| parse_drive(l))
         .expect("a final sentence");
     assert_eq!((last.0, last.1), (0, 0), "the last sentence is a stop");
+}
+
+#[test]
+fn a_stalled_control_loop_gets_stops_on_the_motor_line_within_200_ms() {
+    use odbot::control::MotorCommand;
+    use odbot::daemon::clock::Clock;
+    use odbot::daemon::motor::{self, MotorTiming, SerialMotor};
+    let _cpu = cpu_bound();
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let rt = runtime();
+    // The test plays the control loop: the sending end of the motor task's `watch`.
+    let (orders, rx) = tokio::sync::watch::channel(MotorCommand::STOP);
+    let cancel = CancellationToken::new();
+    let stats = Arc::new(Stats::default());
+    let (events_tx, mut events_rx) = broadcast::channel(64);
+    let sink = Box::new(SerialMotor::new(
+        std::path::Path::new(&slave_path),
+        115_200,
+        stats.clone(),
+        cancel.clone(),
+    ));
+    let timing = MotorTiming {
+        rate_hz: 20.0,
+        reconnect_min_ms: 100,
+        reconnect_max_ms: 1000,
+        command_max_age_ms: 150,
+    };
+    let (handle, c) = (rt.handle().clone(), cancel.clone());
+    let motor = std::thread::spawn(move || {
+        motor::run(
+            sink,
+            timing,
+            Clock::start(),
+            rx,
+            stats,
+            events_tx,
+            handle,
+            c,
+        )
+    });
+    let drive = MotorCommand {
+        speed_mps: 0.5,
+        steer_deg: 0.0,
+    };
+    // 0.6 s of commands at the control rate, then the loop stalls (the sender stays alive:
+    // a stalled loop, not a finished one).
+    let commander = std::thread::spawn(move || {
+        for _ in 0..12 {
+            orders.send_replace(drive);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        orders.send_replace(drive);
+        (orders, Instant::now())
+    });
+    let seen = read_sentences(&mut master, Duration::from_millis(1600));
+    let (orders, last_command) = commander.join().expect("commander");
+    let p: Vec<(Instant, i64)> = seen.iter().map(|(t, l)| (*t, parse_drive(l).0)).collect();
+    let driving = p
+        .iter()
+        .position(|x| x.1 == 500)
+        .expect("the command drove");
+    let stop = driving
+        + p[driving..]
+            .iter()
+            .position(|x| x.1 == 0)
+            .expect("a stop after the stall");
+    let after_ms = p[stop]
+        .0
+        .saturating_duration_since(last_command)
+        .as_millis();
+    eprintln!(
+        "control loop stalled: first stop on the motor line {after_ms} ms after its last command"
+    );
+    assert!(
+        after_ms <= 200,
+        "stopped {after_ms} ms after the last command"
+    );
+    assert!(after_ms >= 140, "stopped early: {after_ms} ms");
+    assert!(
+        p[driving..stop].iter().all(|x| x.1 == 500),
+        "drove until then"
+    );
+    let stops = &p[stop..];
+    assert!(stops.iter().all(|x| x.1 == 0), "only stops while stalled");
+    assert!(
+        stops.len() >= 12,
+        "stops keep coming at the rate: {}",
+        stops.len()
+    );
+    let event = events_rx.try_recv().expect("an event");
+    assert_eq!(event.kind, EventKind::Failsafe);
+    assert!(event.detail.contains("control loop"), "{}", event.detail);
+    // The loop recovers: its next command drives again.
+    orders.send_replace(drive);
+    let resumed = read_sentences(&mut master, Duration::from_millis(200));
+    assert!(
+        resumed.iter().any(|(_, l)| parse_drive(l).0 == 500),
+        "driving again after the loop commanded"
+    );
+    cancel.cancel();
+    motor.join().expect("motor thread");
 }
 
 #[test]
@@ -521,6 +652,7 @@ fn the_gps_task_reads_a_real_nmea_stream_over_a_pty_counting_the_garbage() {
         FixPolicy {
             max_hdop: 5.0,
             min_fix_quality: 1,
+            refuse_qualities: vec![6, 7, 8],
             course_min_speed_mps: 0.3,
         },
     );

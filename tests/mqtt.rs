@@ -236,6 +236,7 @@ async fn valid_commands_of_every_kind_arrive_decoded() {
                 speed_mps: 0.8,
                 steer_deg: -12.5,
                 ttl_ms: Some(300),
+                seq: None,
             },
         ),
         (
@@ -245,12 +246,24 @@ async fn valid_commands_of_every_kind_arrive_decoded() {
                 speed_mps: 2.0,
                 steer_deg: 30.0,
                 ttl_ms: Some(500),
+                seq: None,
             },
         ),
         ("cmd/mode", "manual".into(), Command::SetMode(Mode::Manual)),
         ("cmd/mode", r#""auto""#.into(), Command::SetMode(Mode::Auto)),
         ("cmd/estop", "engage".into(), Command::EstopEngage),
         ("cmd/estop", "release".into(), Command::EstopRelease),
+        ("cmd/heartbeat", "".into(), Command::Heartbeat),
+        (
+            "cmd/drive",
+            r#"{"speed_mps":0.5,"steer_deg":0,"seq":17}"#.into(),
+            Command::Drive {
+                speed_mps: 0.5,
+                steer_deg: 0.0,
+                ttl_ms: Some(500),
+                seq: Some(17),
+            },
+        ),
         (
             "cmd/waypoints",
             format!(r#"[{{"lat":{},"lon":{}}}]"#, wp.lat_deg, wp.lon_deg),
@@ -641,9 +654,68 @@ async fn a_full_input_queue_rejects_commands_but_holds_the_estop_until_there_is_
         speed_mps: 0.5,
         steer_deg: 0.0,
         ttl_ms: Some(500),
+        seq: None,
     };
     assert_eq!(
         got,
         vec![want_drive.clone(), want_drive, Command::EstopEngage]
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn retained_commands_left_on_the_broker_are_refused_and_never_reach_the_daemon() {
+    let port = start_broker().await;
+    let id = "retained-link";
+    let mut op = Operator::connect(port, &format!("operator-{id}")).await;
+    // An earlier session left an e-stop release and a mode change retained on the broker.
+    // The operator's own subscription sees them come back: the broker stored them.
+    op.subscribe(&format!("odbot/{id}/cmd/+")).await;
+    let left = [("cmd/estop", "release"), ("cmd/mode", "auto")];
+    for (suffix, payload) in left {
+        op.client
+            .publish(
+                format!("odbot/{id}/{suffix}"),
+                rumqttc::QoS::AtLeastOnce,
+                true,
+                payload,
+            )
+            .await
+            .expect("publish queued");
+        assert!(op.next_on(suffix, T).await.is_some(), "{suffix} stored");
+    }
+    op.subscribe(&format!("odbot/{id}/+")).await;
+    let mut robot = start_robot(settings(id, port), 16);
+    assert_eq!(robot.next_input(T).await, Some(RemoteInput::LinkUp));
+    // Both are answered with command_rejected, saying why.
+    let mut details = Vec::new();
+    let deadline = Instant::now() + T;
+    while details.len() < 2 {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let Some(v) = op.next_json("/events", left).await else {
+            break;
+        };
+        if v["kind"] == "command_rejected" {
+            details.push(v["detail"].as_str().unwrap_or_default().to_string());
+        }
+    }
+    details.sort();
+    assert_eq!(details.len(), 2, "{details:?}");
+    assert!(details[0].starts_with("cmd/estop: retained"), "{details:?}");
+    assert!(details[1].starts_with("cmd/mode: retained"), "{details:?}");
+    // Nothing reached the daemon; a live command right after still does.
+    op.publish(&robot.topic("cmd/estop"), "engage").await;
+    assert_eq!(robot.next_command(T).await, Some(Command::EstopEngage));
+    // Clear them (a broker shared between runs would keep them).
+    for (suffix, _) in left {
+        op.client
+            .publish(
+                format!("odbot/{id}/{suffix}"),
+                rumqttc::QoS::AtLeastOnce,
+                true,
+                Vec::new(),
+            )
+            .await
+            .expect("publish queued");
+    }
+    robot.cancel.cancel();
 }

@@ -220,6 +220,24 @@ fn waypoint_json(p: Enu) -> String {
 
 const DRIVING: Duration = Duration::from_secs(10);
 
+/// The operator station's heartbeat (`cmd/heartbeat` at 4 Hz) until the task is aborted:
+/// manual mode holds after 1.5 s without one.
+fn heartbeats(op: &Operator, topic: String) -> tokio::task::JoinHandle<()> {
+    let client = op.client.clone();
+    tokio::spawn(async move {
+        loop {
+            if client
+                .publish(&topic, rumqttc::QoS::AtMostOnce, false, "1")
+                .await
+                .is_err()
+            {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(250)).await;
+        }
+    })
+}
+
 #[test]
 fn an_estop_stops_the_motor_within_100_ms_and_latches_until_release() {
     serial(async {
@@ -300,6 +318,7 @@ fn an_expired_manual_drive_command_stops_the_robot() {
     serial(async {
         let port = start_broker().await;
         let (mut op, d) = connected("ttl", port, &["motor.backend=mock"]).await;
+        let beat = heartbeats(&op, d.topic("cmd/heartbeat"));
         op.publish(&d.topic("cmd/mode"), "manual").await;
         telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
             .await
@@ -344,6 +363,7 @@ fn an_expired_manual_drive_command_stops_the_robot() {
                 .is_some(),
             "an expiry stops but stays in manual"
         );
+        beat.abort();
         d.stop().await;
     });
 }
@@ -668,11 +688,13 @@ fn manual_mode_holds_when_the_broker_goes_away() {
             return;
         };
         let (mut op, mut d) = connected("lost", broker.port, &["motor.backend=mock"]).await;
+        let beat = heartbeats(&op, d.topic("cmd/heartbeat"));
         op.publish(&d.topic("cmd/mode"), "manual").await;
         telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
             .await
             .expect("manual mode");
-        // A long ttl: only the link-loss policy can stop this before 5 s. The wait starts
+        // The longest ttl (cut to 1 s): only the link-loss policy can stop this sooner (the
+        // heartbeats keep manual mode alive until the broker goes). The wait starts
         // after what is logged now and looks for this command's speed: the auto mode the
         // daemon started in may have logged a drive before the switch to manual.
         let before = d.motor().len();
@@ -713,6 +735,149 @@ fn manual_mode_holds_when_the_broker_goes_away() {
         );
         let traces = d.drain_traces();
         assert_eq!(traces.last().map(|t| t.mode.as_str()), Some("hold"));
+        beat.abort();
+        d.stop().await;
+    });
+}
+
+#[test]
+fn a_retained_mode_command_left_on_the_broker_is_refused_and_the_robot_stays_in_hold() {
+    serial(async {
+        let port = start_broker().await;
+        let id = "retained1";
+        let mode_topic = format!("odbot/{id}/cmd/mode");
+        // An earlier operator session left `auto` retained on the broker; the operator's own
+        // subscription sees it come back, so the broker has stored it before the robot starts.
+        let mut op = Operator::connect(port, &format!("operator-{id}")).await;
+        op.subscribe(&mode_topic).await;
+        op.client
+            .publish(&mode_topic, rumqttc::QoS::AtLeastOnce, true, "auto")
+            .await
+            .expect("publish queued");
+        assert!(
+            op.next_on("/cmd/mode", Duration::from_secs(5))
+                .await
+                .is_some(),
+            "the broker took the retained command"
+        );
+        op.subscribe(&format!("odbot/{id}/+")).await;
+        let mut d = Daemon::start(id, port, &["motor.backend=mock", "control.start_mode=hold"]);
+        assert!(
+            op.wait_status("online", Duration::from_secs(10))
+                .await
+                .is_some(),
+            "the daemon reports online"
+        );
+        let rejected = event_of(&mut op, "command_rejected", Duration::from_secs(5))
+            .await
+            .expect("the retained command is answered with command_rejected");
+        let detail = rejected["detail"].as_str().unwrap_or_default();
+        assert!(
+            detail.contains("cmd/mode") && detail.contains("retained"),
+            "{detail}"
+        );
+        // The robot would drive its mission within a second in auto mode.
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let t = telemetry_where(&mut op, Duration::from_secs(2), |_| true)
+            .await
+            .expect("telemetry");
+        assert_eq!(t["mode"], "hold");
+        let traces = d.drain_traces();
+        assert!(!traces.is_empty());
+        assert!(traces.iter().all(|t| t.mode == "hold"), "never left hold");
+        assert!(
+            d.motor().iter().all(|c| c.speed_mps == 0.0),
+            "the motors never drove"
+        );
+        assert_eq!(d.commands_taken(), 0, "nothing reached the control loop");
+        assert!(!d
+            .drain_events()
+            .iter()
+            .any(|e| e.kind == EventKind::ModeChanged));
+        // Clear the retained message (a broker shared between test runs keeps it otherwise).
+        op.client
+            .publish(&mode_topic, rumqttc::QoS::AtLeastOnce, true, Vec::new())
+            .await
+            .expect("publish queued");
+        d.stop().await;
+    });
+}
+
+#[test]
+fn a_silent_operator_station_in_manual_mode_holds_the_robot_within_1600_ms() {
+    serial(async {
+        let port = start_broker().await;
+        let (mut op, mut d) = connected("heartbeat", port, &["motor.backend=mock"]).await;
+        let beat = heartbeats(&op, d.topic("cmd/heartbeat"));
+        op.publish(&d.topic("cmd/mode"), "manual").await;
+        telemetry_where(&mut op, DRIVING, |v| v["mode"] == "manual")
+            .await
+            .expect("manual mode");
+        // Driving by hand for 2 s (longer than the heartbeat timeout), fresh drive commands
+        // every 200 ms, each newer than the one before.
+        let drive =
+            |seq: u64| format!(r#"{{"speed_mps":0.3,"steer_deg":0,"ttl_ms":500,"seq":{seq}}}"#);
+        let mut seq = 0;
+        for _ in 0..10 {
+            seq += 1;
+            op.publish(&d.topic("cmd/drive"), drive(seq)).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        assert!(
+            d.motor().iter().rev().take(5).all(|c| c.speed_mps == 0.3),
+            "drives while the heartbeat comes"
+        );
+        // An older drive than the last is refused (a late or replayed message).
+        op.publish(&d.topic("cmd/drive"), drive(seq - 5)).await;
+        let stale = event_of(&mut op, "command_rejected", Duration::from_secs(2))
+            .await
+            .expect("the older drive is refused");
+        assert!(
+            stale["detail"]
+                .as_str()
+                .unwrap_or_default()
+                .contains("older"),
+            "{stale}"
+        );
+        // The station goes silent; the drive commands keep coming (a stuck joystick).
+        let _ = d.drain_traces();
+        let _ = d.drain_events();
+        beat.abort();
+        let t_last_beat_ms = epoch_ms();
+        let deadline = Instant::now() + Duration::from_millis(2500);
+        while Instant::now() < deadline {
+            seq += 1;
+            op.publish(&d.topic("cmd/drive"), drive(seq)).await;
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        let traces = d.drain_traces();
+        let held = traces
+            .iter()
+            .find(|t| t.mode == "hold")
+            .expect("manual mode holds without a heartbeat");
+        // The last heartbeat went out at most 250 ms before `t_last_beat_ms`.
+        let after_ms = held.t_ms.saturating_sub(t_last_beat_ms);
+        eprintln!(
+            "heartbeat lost: hold {after_ms} ms after the last heartbeat was sent (<= 250 ms more)"
+        );
+        assert!(
+            after_ms <= 1600,
+            "held {after_ms} ms after the last heartbeat"
+        );
+        assert!(after_ms + 250 >= 1400, "held too early: {after_ms} ms");
+        assert!(traces
+            .iter()
+            .filter(|t| t.t_ms >= held.t_ms)
+            .all(|t| t.mode == "hold" && t.speed_mps == 0.0));
+        let events = d.drain_events();
+        assert!(
+            events
+                .iter()
+                .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("heartbeat")),
+            "{events:?}"
+        );
+        let last = d.motor().last().copied().expect("motor commands");
+        assert_eq!(last.speed_mps, 0.0, "stopped");
         d.stop().await;
     });
 }

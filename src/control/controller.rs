@@ -85,6 +85,20 @@ pub struct ControlParams {
     pub failsafe: FailsafeParams,
     /// Lifetime of a manual drive command that does not say its own.
     pub manual_ttl_ms: u64,
+    /// Manual mode without an operator heartbeat (`cmd/heartbeat`) for this long: hold.
+    #[serde(default = "default_heartbeat_timeout_ms")]
+    pub heartbeat_timeout_ms: u64,
+}
+
+/// The longest a manual drive command lives, whatever it or the configuration asks: a
+/// command that outlives its operator's attention by more is not a remote control.
+pub const MAX_MANUAL_TTL_MS: u64 = 1_000;
+
+/// interfaces.md: 1.5 s without a heartbeat in manual mode holds the robot.
+pub const DEFAULT_HEARTBEAT_TIMEOUT_MS: u64 = 1_500;
+
+fn default_heartbeat_timeout_ms() -> u64 {
+    DEFAULT_HEARTBEAT_TIMEOUT_MS
 }
 
 impl Default for ControlParams {
@@ -95,6 +109,7 @@ impl Default for ControlParams {
             limits: Limits::default(),
             failsafe: FailsafeParams::default(),
             manual_ttl_ms: 500,
+            heartbeat_timeout_ms: DEFAULT_HEARTBEAT_TIMEOUT_MS,
         }
     }
 }
@@ -131,8 +146,14 @@ pub enum Command {
         speed_mps: f64,
         steer_deg: f64,
         ttl_ms: Option<u64>,
+        /// The operator's sequence number: a drive older than the last accepted one (in this
+        /// manual session) is refused, so a late or replayed message cannot override a newer
+        /// one.
+        seq: Option<u64>,
     },
     Waypoints(Vec<Enu>),
+    /// The operator's station is alive (`cmd/heartbeat`); required in manual mode.
+    Heartbeat,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -225,11 +246,23 @@ pub struct Controller {
     navigator: Navigator,
     avoider: Avoider,
     manual: Option<(MotorCommand, u64)>,
+    /// The newest `seq` of an accepted drive command in this manual session.
+    last_drive_seq: Option<u64>,
+    /// When manual mode was entered, and the last operator heartbeat: manual mode holds
+    /// `heartbeat_timeout_ms` after the later of the two.
+    manual_since_ms: Option<u64>,
+    heartbeat_ms: Option<u64>,
     stop_reason: Option<StopReason>,
     /// Distance still to drive straight after an avoidance episode (`hold_after_m`).
     hold_remaining_m: f64,
     /// Time and speed of the previous auto tick, to integrate the distance driven.
     last_auto: Option<(u64, f64)>,
+    /// Time of the first tick: an input that has never arrived is not overdue (and not
+    /// reported as a failsafe) before this plus its timeout.
+    started_ms: Option<u64>,
+    /// Whether the current stop reason was reported with a `failsafe` event (a start-up
+    /// wait is not, and so its end is not reported as a recovery either).
+    stop_reported: bool,
 }
 
 impl Controller {
@@ -241,9 +274,14 @@ impl Controller {
             navigator: Navigator::new(waypoints),
             avoider: Avoider::default(),
             manual: None,
+            last_drive_seq: None,
+            manual_since_ms: None,
+            heartbeat_ms: None,
             stop_reason: None,
             hold_remaining_m: 0.0,
             last_auto: None,
+            started_ms: None,
+            stop_reported: false,
         }
     }
 
@@ -271,6 +309,10 @@ impl Controller {
                     self.mode = m;
                     self.avoider.reset();
                     self.manual = None;
+                    // A new manual session: its sequence numbers and heartbeat wait start
+                    // afresh.
+                    self.last_drive_seq = None;
+                    self.manual_since_ms = (m == Mode::Manual).then_some(t_ms);
                 }
             }
             Err(e) => events.push(Event {
@@ -290,6 +332,7 @@ impl Controller {
                 speed_mps,
                 steer_deg,
                 ttl_ms,
+                seq,
             } => {
                 if self.mode != Mode::Manual {
                     events.push(Event {
@@ -302,7 +345,24 @@ impl Controller {
                     });
                     return;
                 }
-                let ttl = ttl_ms.unwrap_or(self.params.manual_ttl_ms);
+                if let (Some(s), Some(last)) = (seq, self.last_drive_seq) {
+                    if *s < last {
+                        events.push(Event {
+                            t_ms,
+                            kind: EventKind::CommandRejected,
+                            detail: format!(
+                                "drive seq {s} is older than the last accepted seq {last}"
+                            ),
+                        });
+                        return;
+                    }
+                }
+                if seq.is_some() {
+                    self.last_drive_seq = *seq;
+                }
+                let ttl = ttl_ms
+                    .unwrap_or(self.params.manual_ttl_ms)
+                    .min(MAX_MANUAL_TTL_MS);
                 let c = self.params.limits.clamp(MotorCommand {
                     speed_mps: *speed_mps,
                     steer_deg: *steer_deg,
@@ -313,6 +373,28 @@ impl Controller {
                 self.navigator.replace(w.clone());
                 self.avoider.reset();
             }
+            Command::Heartbeat => self.heartbeat_ms = Some(t_ms),
+        }
+    }
+
+    /// Manual mode needs an operator who is still there: without a heartbeat for
+    /// `heartbeat_timeout_ms` (counted from entering manual mode at the earliest), hold.
+    fn check_heartbeat(&mut self, t_ms: u64, events: &mut Vec<Event>) {
+        if self.mode != Mode::Manual {
+            return;
+        }
+        let since = *self.manual_since_ms.get_or_insert(t_ms);
+        let last = self.heartbeat_ms.map_or(since, |h| h.max(since));
+        let silent_ms = t_ms.saturating_sub(last);
+        if silent_ms >= self.params.heartbeat_timeout_ms {
+            events.push(Event {
+                t_ms,
+                kind: EventKind::Failsafe,
+                detail: format!(
+                    "no operator heartbeat (cmd/heartbeat) for {silent_ms} ms in manual mode: holding"
+                ),
+            });
+            self.request(t_ms, ModeRequest::Set(Mode::Hold), events);
         }
     }
 
@@ -335,56 +417,88 @@ impl Controller {
         }
     }
 
-    fn set_stop_reason(&mut self, t_ms: u64, reason: Option<StopReason>, events: &mut Vec<Event>) {
-        if reason == self.stop_reason {
-            return;
-        }
-        let detail = match (self.stop_reason, reason) {
-            (_, Some(r)) => format!("{}: stopping", r.describe()),
-            (Some(r), None) => format!("recovered from: {}", r.describe()),
-            (None, None) => return,
+    /// Whether `reason` only means an input has not arrived yet although it is not due:
+    /// the first frame before start + `frame_timeout_ms`, the first fix before start +
+    /// `fix_timeout_ms`. The robot still stands, but that is no failsafe to report.
+    fn not_yet_due(&self, input: &TickInput, reason: Option<StopReason>) -> bool {
+        let Some(start) = self.started_ms else {
+            return false;
         };
+        let f = &self.params.failsafe;
+        let waited_ms = input.t_ms.saturating_sub(start);
+        match reason {
+            Some(StopReason::FrameStale) => {
+                input.perceived.is_none() && waited_ms < f.frame_timeout_ms
+            }
+            Some(StopReason::FixStale) => input.located.is_none() && waited_ms < f.fix_timeout_ms,
+            _ => false,
+        }
+    }
+
+    fn set_stop_reason(
+        &mut self,
+        t_ms: u64,
+        reason: Option<StopReason>,
+        quiet: bool,
+        events: &mut Vec<Event>,
+    ) {
         // A manual command simply running out is not a fault the operator must be told about
-        // as a failsafe; it is still visible in the snapshot.
-        if reason != Some(StopReason::ManualExpired)
-            && self.stop_reason != Some(StopReason::ManualExpired)
-        {
+        // as a failsafe (nor is an input that is not due yet); both are still visible in the
+        // snapshot.
+        let report = !quiet && reason != Some(StopReason::ManualExpired);
+        let changed = reason != self.stop_reason;
+        let detail = match (self.stop_reason, reason) {
+            // A new reason, or a start-up wait for an input that has now become overdue.
+            (_, Some(r)) if report && (changed || !self.stop_reported) => {
+                Some(format!("{}: stopping", r.describe()))
+            }
+            // Only a stop that was reported has a recovery to report.
+            (Some(r), None) if self.stop_reported => {
+                Some(format!("recovered from: {}", r.describe()))
+            }
+            _ => None,
+        };
+        if let Some(detail) = detail {
             events.push(Event {
                 t_ms,
                 kind: EventKind::Failsafe,
                 detail,
             });
         }
+        self.stop_reported = (report && reason.is_some()) || (!changed && self.stop_reported);
         self.stop_reason = reason;
     }
 
     /// One control tick.
     pub fn step(&mut self, input: TickInput) -> TickOutput {
         let t_ms = input.t_ms;
+        self.started_ms.get_or_insert(t_ms);
         let mut events = Vec::new();
         for c in input.commands {
             self.apply(t_ms, c, &mut events);
         }
+        self.check_heartbeat(t_ms, &mut events);
         let mut waypoint_distance_m = None;
         let command = match self.mode {
             Mode::Estop | Mode::Hold => {
-                self.set_stop_reason(t_ms, None, &mut events);
+                self.set_stop_reason(t_ms, None, false, &mut events);
                 MotorCommand::STOP
             }
             Mode::Manual => match self.manual {
                 Some((c, expires)) if t_ms < expires => {
-                    self.set_stop_reason(t_ms, None, &mut events);
+                    self.set_stop_reason(t_ms, None, false, &mut events);
                     c
                 }
                 _ => {
                     self.manual = None;
-                    self.set_stop_reason(t_ms, Some(StopReason::ManualExpired), &mut events);
+                    self.set_stop_reason(t_ms, Some(StopReason::ManualExpired), false, &mut events);
                     MotorCommand::STOP
                 }
             },
             Mode::Auto => {
                 let reason = self.auto_stop_reason(&input);
-                self.set_stop_reason(t_ms, reason, &mut events);
+                let quiet = self.not_yet_due(&input, reason);
+                self.set_stop_reason(t_ms, reason, quiet, &mut events);
                 match (reason, input.located, input.perceived) {
                     (None, Some(loc), Some(per)) => {
                         self.drive_auto(t_ms, loc, per, &mut events, &mut waypoint_distance_m)
@@ -631,6 +745,67 @@ mod tests {
     }
 
     #[test]
+    fn inputs_not_yet_due_at_start_stop_without_a_failsafe_event() {
+        let mut c = auto();
+        let none = |c: &mut Controller, t_ms: u64, p: Option<&Perceived>, l: Option<&Located>| {
+            c.step(TickInput {
+                t_ms,
+                perceived: p,
+                located: l,
+                commands: &[],
+            })
+        };
+        // Start at 1000 ms: no frame until 1250 is not overdue, nor a fix until 3000.
+        let o = none(&mut c, 1000, None, None);
+        assert_eq!(o.command, MotorCommand::STOP);
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::FrameStale));
+        assert_eq!(
+            kinds(&o),
+            vec![],
+            "no failsafe before the first frame is due"
+        );
+        assert_eq!(kinds(&none(&mut c, 1249, None, None)), vec![]);
+        let p = perceived(1200, 0.0);
+        let o = none(&mut c, 1210, Some(&p), None);
+        assert_eq!(o.command, MotorCommand::STOP, "no fix yet");
+        assert_eq!(o.snapshot.stop_reason, Some(StopReason::FixStale));
+        assert_eq!(kinds(&o), vec![], "neither before the first fix is due");
+        let l = located(1300, 0.0, 0.0);
+        let p = perceived(1300, 0.0);
+        let o = none(&mut c, 1300, Some(&p), Some(&l));
+        assert_eq!(o.command.speed_mps, 1.0);
+        assert_eq!(kinds(&o), vec![], "no recovery from an unreported wait");
+    }
+
+    #[test]
+    fn a_first_frame_that_is_overdue_is_a_failsafe() {
+        let mut c = auto();
+        let step = |c: &mut Controller, t_ms: u64| {
+            c.step(TickInput {
+                t_ms,
+                perceived: None,
+                located: None,
+                commands: &[],
+            })
+        };
+        assert_eq!(kinds(&step(&mut c, 1000)), vec![]);
+        let o = step(&mut c, 1250);
+        assert_eq!(kinds(&o), vec![EventKind::Failsafe]);
+        assert!(o.events[0].detail.contains("camera frame"), "{o:?}");
+        assert_eq!(kinds(&step(&mut c, 1300)), vec![], "reported once");
+        let p = perceived(1350, 0.0);
+        let l = located(1350, 0.0, 0.0);
+        let o = c.step(TickInput {
+            t_ms: 1350,
+            perceived: Some(&p),
+            located: Some(&l),
+            commands: &[],
+        });
+        assert_eq!(kinds(&o), vec![EventKind::Failsafe], "recovery is reported");
+        assert!(o.events[0].detail.starts_with("recovered"), "{o:?}");
+    }
+
+    #[test]
     fn late_perception_stops() {
         let mut c = auto();
         let mut p = perceived(0, 0.0);
@@ -686,6 +861,7 @@ mod tests {
                 speed_mps: 1.0,
                 steer_deg: 0.0,
                 ttl_ms: None,
+                seq: None,
             }],
         );
         assert_eq!(
@@ -704,6 +880,7 @@ mod tests {
                     speed_mps: 9.0,
                     steer_deg: -90.0,
                     ttl_ms: None,
+                    seq: None,
                 },
             ],
         );
@@ -727,6 +904,7 @@ mod tests {
                 speed_mps: -5.0,
                 steer_deg: 5.0,
                 ttl_ms: Some(50),
+                seq: None,
             }],
         );
         assert_eq!(
@@ -737,6 +915,133 @@ mod tests {
             }
         );
         assert_eq!(tick(&mut c, 750, 0.0, &[]).command, MotorCommand::STOP);
+    }
+
+    fn drive_cmd(speed_mps: f64, ttl_ms: Option<u64>, seq: Option<u64>) -> Command {
+        Command::Drive {
+            speed_mps,
+            steer_deg: 0.0,
+            ttl_ms,
+            seq,
+        }
+    }
+
+    #[test]
+    fn a_manual_command_lives_at_most_one_second() {
+        let mut c = Controller::new(ControlParams::default(), Mode::Manual, vec![]);
+        let o = tick(
+            &mut c,
+            0,
+            0.0,
+            &[Command::Heartbeat, drive_cmd(0.5, Some(5_000), None)],
+        );
+        assert_eq!(o.command.speed_mps, 0.5);
+        assert_eq!(tick(&mut c, 999, 0.0, &[]).command.speed_mps, 0.5);
+        assert_eq!(tick(&mut c, 1000, 0.0, &[]).command, MotorCommand::STOP);
+        // Also when the configured default asks for more.
+        let params = ControlParams {
+            manual_ttl_ms: 60_000,
+            ..ControlParams::default()
+        };
+        let mut c = Controller::new(params, Mode::Manual, vec![]);
+        tick(&mut c, 0, 0.0, &[drive_cmd(0.5, None, None)]);
+        assert_eq!(tick(&mut c, 1000, 0.0, &[]).command, MotorCommand::STOP);
+    }
+
+    #[test]
+    fn manual_mode_holds_after_1500_ms_without_an_operator_heartbeat() {
+        let mut c = auto();
+        let o = tick(&mut c, 0, 0.0, &[Command::SetMode(Mode::Manual)]);
+        assert_eq!(c.mode(), Mode::Manual, "{o:?}");
+        // Heartbeats at 2 Hz and fresh drive commands: it drives.
+        for t in (500..=2000).step_by(500) {
+            let o = tick(
+                &mut c,
+                t,
+                0.0,
+                &[Command::Heartbeat, drive_cmd(0.5, None, None)],
+            );
+            assert_eq!(
+                (c.mode(), o.command.speed_mps),
+                (Mode::Manual, 0.5),
+                "t {t}"
+            );
+        }
+        // The station goes silent, its drive commands still come (a stuck joystick).
+        let o = tick(&mut c, 3400, 0.0, &[drive_cmd(0.5, None, None)]);
+        assert_eq!((c.mode(), o.command.speed_mps), (Mode::Manual, 0.5));
+        let o = tick(&mut c, 3500, 0.0, &[drive_cmd(0.5, None, None)]);
+        assert_eq!(c.mode(), Mode::Hold);
+        assert_eq!(o.command, MotorCommand::STOP);
+        let failsafe = o.events.iter().find(|e| e.kind == EventKind::Failsafe);
+        assert!(
+            failsafe.is_some_and(|e| e.detail.contains("heartbeat")),
+            "{:?}",
+            o.events
+        );
+        assert!(kinds(&o).contains(&EventKind::ModeChanged));
+        // Entering manual mode again starts a new wait: no instant hold from the old silence.
+        tick(&mut c, 5000, 0.0, &[Command::SetMode(Mode::Manual)]);
+        assert_eq!(tick(&mut c, 6499, 0.0, &[]).snapshot.mode, Mode::Manual);
+        assert_eq!(tick(&mut c, 6500, 0.0, &[]).snapshot.mode, Mode::Hold);
+        // A robot started in manual mode waits from its first tick.
+        let mut c = Controller::new(ControlParams::default(), Mode::Manual, vec![]);
+        assert_eq!(tick(&mut c, 10_000, 0.0, &[]).snapshot.mode, Mode::Manual);
+        assert_eq!(tick(&mut c, 11_500, 0.0, &[]).snapshot.mode, Mode::Hold);
+    }
+
+    #[test]
+    fn a_drive_older_than_the_last_accepted_one_is_refused() {
+        let mut c = Controller::new(ControlParams::default(), Mode::Manual, vec![]);
+        let o = tick(
+            &mut c,
+            0,
+            0.0,
+            &[Command::Heartbeat, drive_cmd(0.5, None, Some(5))],
+        );
+        assert_eq!(o.command.speed_mps, 0.5);
+        let o = tick(&mut c, 50, 0.0, &[drive_cmd(1.5, None, Some(3))]);
+        assert_eq!(kinds(&o), vec![EventKind::CommandRejected]);
+        assert!(o.events[0].detail.contains("seq 3"), "{:?}", o.events);
+        assert_eq!(o.command.speed_mps, 0.5, "the newer command stands");
+        // The same seq again (a QoS 1 redelivery) and newer ones are taken; so is one
+        // without a seq.
+        assert_eq!(
+            tick(&mut c, 100, 0.0, &[drive_cmd(0.6, None, Some(5))])
+                .command
+                .speed_mps,
+            0.6
+        );
+        assert_eq!(
+            tick(&mut c, 150, 0.0, &[drive_cmd(0.7, None, Some(9))])
+                .command
+                .speed_mps,
+            0.7
+        );
+        assert_eq!(
+            tick(&mut c, 200, 0.0, &[drive_cmd(0.8, None, None)])
+                .command
+                .speed_mps,
+            0.8
+        );
+        let o = tick(&mut c, 250, 0.0, &[drive_cmd(0.9, None, Some(8))]);
+        assert_eq!(
+            (kinds(&o), o.command.speed_mps),
+            (vec![EventKind::CommandRejected], 0.8)
+        );
+        // A new manual session (a restarted station counts from 0 again) starts afresh.
+        tick(&mut c, 300, 0.0, &[Command::SetMode(Mode::Hold)]);
+        let o = tick(
+            &mut c,
+            350,
+            0.0,
+            &[
+                Command::SetMode(Mode::Manual),
+                Command::Heartbeat,
+                drive_cmd(0.4, None, Some(0)),
+            ],
+        );
+        assert_eq!(o.command.speed_mps, 0.4, "{o:?}");
     }
 
     #[test]
@@ -781,6 +1086,7 @@ mod tests {
                 speed_mps: f64::NAN,
                 steer_deg: f64::INFINITY,
                 ttl_ms: None,
+                seq: None,
             }],
         );
         assert_eq!(

@@ -223,6 +223,7 @@ mod tests {
             fix: FixPolicy {
                 max_hdop: 5.0,
                 min_fix_quality: 1,
+                refuse_qualities: super::super::position::NOT_MEASURED_QUALITIES.to_vec(),
                 course_min_speed_mps: 0.3,
             },
             link_loss,
@@ -293,6 +294,80 @@ mod tests {
         let r = core.tick(1300);
         assert_eq!(r.output.command, MotorCommand::STOP);
         assert_eq!(r.trace.stop_reason.as_deref(), Some("frame_stale"));
+    }
+
+    #[test]
+    fn no_failsafe_event_before_the_first_frame_is_due() {
+        // `odbot run` ticks at once at start: no frame can have arrived yet.
+        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let failsafes = |r: &TickReport| {
+            r.output
+                .events
+                .iter()
+                .filter(|e| e.kind == EventKind::Failsafe)
+                .count()
+        };
+        for t_ms in [1000, 1050, 1100, 1200] {
+            let r = core.tick(t_ms);
+            assert_eq!(r.output.command, MotorCommand::STOP);
+            assert_eq!(failsafes(&r), 0, "tick at {t_ms}: {:?}", r.output.events);
+        }
+        feed_fix(&mut core, 1210);
+        core.on_perceived(perceived(1, 1220, 0.1));
+        let r = core.tick(1230);
+        assert!(r.output.command.speed_mps > 0.0, "{:?}", r.output.command);
+        assert_eq!(failsafes(&r), 0, "{:?}", r.output.events);
+        // A camera that never delivers is reported once the frame timeout (250 ms) is over.
+        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        assert_eq!(failsafes(&core.tick(1000)), 0);
+        assert_eq!(failsafes(&core.tick(1250)), 1);
+    }
+
+    /// The simulated receiver's sentences at `t_ms` with the GGA edited by `edit`.
+    fn feed_edited_fix(core: &mut Core, t_ms: u64, edit: impl Fn(&str) -> String) {
+        let mut gps = SimGps::new(*core.tracker().frame(), 10.0, 0.0, 1);
+        for line in gps.poll(t_ms, Enu::new(0.0, 0.0), 0.0, 0.0) {
+            let body = line.trim_end().trim_start_matches('$');
+            let body = body.split('*').next().unwrap_or_default();
+            let body = if body.starts_with("GPGGA") {
+                edit(body)
+            } else {
+                body.to_string()
+            };
+            let _ = core.on_nmea(t_ms, crate::sim::gps::with_checksum(&body).trim_end());
+        }
+    }
+
+    #[test]
+    fn a_nan_hdop_or_a_simulator_quality_fix_holds_the_robot() {
+        type Edit = fn(&str) -> String;
+        let edits: [(&str, Edit); 2] = [
+            ("NaN HDOP", |b| b.replace(",1,09,0.8,", ",1,09,nan,")),
+            ("quality 8", |b| b.replace(",1,09,", ",8,09,")),
+        ];
+        for (what, edit) in edits {
+            let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+            feed_fix(&mut core, 1000);
+            core.on_perceived(perceived(1, 1000, 0.1));
+            assert!(core.tick(1010).output.command.speed_mps > 0.0, "{what}");
+            feed_edited_fix(&mut core, 1100, edit);
+            assert_eq!(
+                core.counters.fixes_refused, 2,
+                "{what}: the GGA and the RMC after it"
+            );
+            core.on_perceived(perceived(2, 1100, 0.1));
+            let r = core.tick(1110);
+            assert_eq!(r.output.command, MotorCommand::STOP, "{what}");
+            assert_eq!(r.trace.stop_reason.as_deref(), Some("fix_stale"), "{what}");
+            assert!(
+                r.output
+                    .events
+                    .iter()
+                    .any(|e| e.kind == EventKind::Failsafe),
+                "{what}: {:?}",
+                r.output.events
+            );
+        }
     }
 
     #[test]

@@ -44,7 +44,7 @@ use self::position::FixPolicy;
 use self::sim::SimWorld;
 use self::stats::Stats;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
-use crate::control::{Enu, Event, LocalFrame, MotorCommand, Perceived};
+use crate::control::{Command, Enu, Event, LocalFrame, MotorCommand, Perceived};
 use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
 use crate::io::remote::telemetry::Telemetry;
 use crate::perception::model::Model;
@@ -283,6 +283,7 @@ pub fn core_settings(cfg: &Config, frame: LocalFrame, waypoints: Vec<Enu>) -> Co
         fix: FixPolicy {
             max_hdop: cfg.gps.max_hdop,
             min_fix_quality: cfg.gps.min_fix_quality,
+            refuse_qualities: cfg.gps.refuse_qualities.clone(),
             course_min_speed_mps: cfg.gps.course_min_speed_mps,
         },
         link_loss: cfg.mqtt.on_link_loss,
@@ -474,6 +475,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             rate_hz: cfg.motor.rate_hz,
             reconnect_min_ms: cfg.motor.reconnect_min_ms,
             reconnect_max_ms: cfg.motor.reconnect_max_ms,
+            command_max_age_ms: cfg.motor.command_max_age_ms,
         };
         let (stats, events, cancel, handle) = (
             stats.clone(),
@@ -539,7 +541,12 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
                 }
                 match input {
                     RemoteInput::Command(c) => {
-                        tracing::info!(command = ?c, "operator command");
+                        // Heartbeats come at 2 Hz or more: not worth a line each.
+                        if c == Command::Heartbeat {
+                            tracing::trace!("operator heartbeat");
+                        } else {
+                            tracing::info!(command = ?c, "operator command");
+                        }
                         core.on_command(c);
                     }
                     RemoteInput::LinkUp => core.on_link(t_ms, true),

@@ -6,6 +6,12 @@
 //! command is sent at once rather than at the next period. The command arrives on a `watch`
 //! (latest wins: a command superseded before it was sent is never sent).
 //!
+//! Freshness: the control loop hands over a command at every tick, changed or not. A command
+//! older than `command_max_age_ms` means the loop has stalled (a blocked task, a deadlock, a
+//! starved process); the task then sends stops instead of repeating the last command, with a
+//! `failsafe` event, until a new command arrives. Without this a stalled loop would keep the
+//! wheels turning until the watchdog killed the service, and for ever when run by hand.
+//!
 //! Failure: a write error is an event and a log line; the port is reopened with a delay that
 //! doubles from `reconnect_min_ms` to `reconnect_max_ms` (never a tight loop), and sending
 //! resumes with the then-latest command. On shutdown a stop is the last sentence.
@@ -258,6 +264,8 @@ pub struct MotorTiming {
     pub rate_hz: f64,
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
+    /// A command older than this is not repeated: the task sends stops until a new one comes.
+    pub command_max_age_ms: u64,
 }
 
 struct Link {
@@ -348,8 +356,19 @@ pub fn run(
     tracing::info!(motor = %sink.describe(), rate_hz = timing.rate_hz, "motor task started");
     let mut last_sent: Option<MotorCommand> = None;
     let mut next = Instant::now();
+    let max_age = Duration::from_millis(timing.command_max_age_ms);
+    // When the control loop last handed over a command (none yet: the initial stop stands,
+    // however long the daemon takes to start), and whether its silence has been reported.
+    let mut fresh_at: Option<Instant> = None;
+    let mut stale = false;
     loop {
-        let deadline = tokio::time::Instant::from_std(next);
+        // Wake when the period is up, or just after the command grows too old, so the stop
+        // goes out at once rather than at the next period.
+        let expires = fresh_at
+            .filter(|_| !stale)
+            .map(|t| t + max_age + Duration::from_millis(1));
+        let wake = expires.map_or(next, |e| e.min(next));
+        let deadline = tokio::time::Instant::from_std(wake);
         let woke = handle.block_on(async {
             tokio::select! {
                 _ = cancel.cancelled() => None,
@@ -358,9 +377,33 @@ pub fn run(
         });
         match woke {
             None | Some(Ok(false)) => break, // cancelled, or the control loop is gone
-            Some(_) => {}
+            Some(Ok(true)) => fresh_at = Some(Instant::now()),
+            Some(Err(_)) => {} // the period ran out without a new command
         }
-        let command = *orders.borrow_and_update();
+        let age = fresh_at.map_or(Duration::ZERO, |t| t.elapsed());
+        let command = if age > max_age {
+            if !stale {
+                stale = true;
+                let detail = format!(
+                    "no command from the control loop for {} ms (limit {} ms): stopping the motors",
+                    age.as_millis(),
+                    max_age.as_millis()
+                );
+                tracing::error!("{detail}");
+                let _ = events.send(Event {
+                    t_ms: clock.now_ms(),
+                    kind: EventKind::Failsafe,
+                    detail,
+                });
+            }
+            MotorCommand::STOP
+        } else {
+            if stale {
+                stale = false;
+                tracing::warn!("the control loop is commanding again");
+            }
+            *orders.borrow_and_update()
+        };
         let due = Instant::now() >= next;
         if due || last_sent != Some(command) {
             if link.send(sink.as_mut(), timing, &clock, command, &stats, &events) {

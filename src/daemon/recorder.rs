@@ -234,10 +234,16 @@ pub fn encode_input(t_ms: u64, input: &RemoteInput, frame: &LocalFrame) -> serde
                 speed_mps,
                 steer_deg,
                 ttl_ms,
+                seq,
             } => {
                 let mut o = json!({"speed_mps": speed_mps, "steer_deg": steer_deg});
-                if let (Some(t), Some(map)) = (ttl_ms, o.as_object_mut()) {
-                    map.insert("ttl_ms".into(), json!(t));
+                if let Some(map) = o.as_object_mut() {
+                    if let Some(t) = ttl_ms {
+                        map.insert("ttl_ms".into(), json!(t));
+                    }
+                    if let Some(n) = seq {
+                        map.insert("seq".into(), json!(n));
+                    }
                 }
                 ("cmd/drive", o)
             }
@@ -252,6 +258,7 @@ pub fn encode_input(t_ms: u64, input: &RemoteInput, frame: &LocalFrame) -> serde
                         .collect(),
                 ),
             ),
+            Command::Heartbeat => ("cmd/heartbeat", json!("")),
         },
     };
     json!({"t_ms": t_ms, "topic": topic, "payload": payload})

@@ -4,10 +4,12 @@
 //! the controller nor the broker link repeats any of these checks.
 //!
 //! Payloads (interfaces.md, "MQTT"):
-//! - `cmd/drive`: `{"speed_mps":x,"steer_deg":y,"ttl_ms":500}`, `ttl_ms` optional.
+//! - `cmd/drive`: `{"speed_mps":x,"steer_deg":y,"ttl_ms":500,"seq":n}`, `ttl_ms` and `seq`
+//!   optional (`seq` a whole number >= 0; the controller refuses one older than the last).
 //! - `cmd/mode`: `auto`, `manual` or `hold`, as a bare word or a JSON string.
 //! - `cmd/estop`: `engage` or `release`, as a bare word or a JSON string.
 //! - `cmd/waypoints`: `[{"lat":..,"lon":..}, ...]`, replacing the mission.
+//! - `cmd/heartbeat`: any payload: the operator's station is alive (needed in manual mode).
 //!
 //! What is clamped and what is rejected. A value that is finite and within a sane bound but
 //! above the configured limit is clamped to the limit (interfaces.md: "speeds and steering are
@@ -57,14 +59,14 @@ pub struct DecodeContext {
 }
 
 impl DecodeContext {
-    /// A context with the documented defaults: ttl 500 ms (at most 5 s), at most 1000
+    /// A context with the documented defaults: ttl 500 ms (at most 1 s), at most 1000
     /// waypoints within 20 km of the origin.
     pub fn new(frame: LocalFrame, limits: Limits) -> Self {
         Self {
             frame,
             limits,
             default_ttl_ms: 500,
-            max_ttl_ms: 5_000,
+            max_ttl_ms: crate::control::controller::MAX_MANUAL_TTL_MS,
             max_waypoints: 1_000,
             max_waypoint_distance_m: 20_000.0,
         }
@@ -119,15 +121,22 @@ pub enum Rejection {
 }
 
 /// Decodes the payload of `odbot/<id>/cmd/<topic_suffix>` (`topic_suffix` is `drive`, `mode`,
-/// `estop` or `waypoints`).
+/// `estop`, `waypoints` or `heartbeat`).
 pub fn decode(
     topic_suffix: &str,
     payload: &[u8],
     ctx: &DecodeContext,
 ) -> Result<Command, Rejection> {
     // The topic is checked first so an unknown topic is reported as such whatever it carries.
-    if !matches!(topic_suffix, "drive" | "mode" | "estop" | "waypoints") {
+    if !matches!(
+        topic_suffix,
+        "drive" | "mode" | "estop" | "waypoints" | "heartbeat"
+    ) {
         return Err(Rejection::UnknownTopic(topic_suffix.to_string()));
+    }
+    if topic_suffix == "heartbeat" {
+        // Any payload: only its arrival matters.
+        return Ok(Command::Heartbeat);
     }
     let text = std::str::from_utf8(payload).map_err(|e| Rejection::NotUtf8 {
         valid_up_to: e.valid_up_to(),
@@ -189,7 +198,7 @@ fn number(obj: &Map<String, Value>, key: &str, field: &str) -> Result<f64, Rejec
 fn decode_drive(text: &str, ctx: &DecodeContext) -> Result<Command, Rejection> {
     let v = parse_json(text)?;
     let obj = as_object(&v, "drive")?;
-    check_fields(obj, "", &["speed_mps", "steer_deg", "ttl_ms"])?;
+    check_fields(obj, "", &["speed_mps", "steer_deg", "ttl_ms", "seq"])?;
     let limits = &ctx.limits;
 
     let speed_mps = number(obj, "speed_mps", "speed_mps")?;
@@ -238,6 +247,22 @@ fn decode_drive(text: &str, ctx: &DecodeContext) -> Result<Command, Rejection> {
         }
     };
 
+    let seq = match obj.get("seq") {
+        None => None,
+        Some(v) => Some(v.as_u64().ok_or_else(|| match v {
+            Value::Number(_) => Rejection::OutOfRange {
+                field: "seq".into(),
+                value: v.to_string(),
+                bound: "a whole number >= 0".into(),
+            },
+            _ => Rejection::WrongType {
+                field: "seq".into(),
+                expected: "a number",
+                got: type_name(v),
+            },
+        })?),
+    };
+
     let clamped = limits.clamp(crate::control::MotorCommand {
         speed_mps,
         steer_deg,
@@ -246,6 +271,7 @@ fn decode_drive(text: &str, ctx: &DecodeContext) -> Result<Command, Rejection> {
         speed_mps: clamped.speed_mps,
         steer_deg: clamped.steer_deg,
         ttl_ms: Some(ttl_ms),
+        seq,
     })
 }
 
@@ -352,6 +378,7 @@ mod tests {
             speed_mps,
             steer_deg,
             ttl_ms: Some(ttl_ms),
+            seq: None,
         }
     }
 
@@ -470,10 +497,49 @@ mod tests {
     }
 
     #[test]
+    fn drive_seq_is_a_whole_number_and_heartbeat_takes_any_payload() {
+        assert_eq!(
+            dec("drive", r#"{"speed_mps":1,"steer_deg":0,"seq":42}"#),
+            Ok(Command::Drive {
+                speed_mps: 1.0,
+                steer_deg: 0.0,
+                ttl_ms: Some(500),
+                seq: Some(42),
+            })
+        );
+        for p in [
+            r#"{"speed_mps":1,"steer_deg":0,"seq":-1}"#,
+            r#"{"speed_mps":1,"steer_deg":0,"seq":1.5}"#,
+        ] {
+            assert!(
+                matches!(dec("drive", p), Err(Rejection::OutOfRange { ref field, .. }) if field == "seq"),
+                "{p}"
+            );
+        }
+        assert!(matches!(
+            dec("drive", r#"{"speed_mps":1,"steer_deg":0,"seq":"7"}"#),
+            Err(Rejection::WrongType { .. })
+        ));
+        for p in ["", "1", "{\"t\":3}"] {
+            assert_eq!(dec("heartbeat", p), Ok(Command::Heartbeat), "{p:?}");
+        }
+        assert_eq!(
+            decode("heartbeat", &[0xff, 0xfe], &ctx()),
+            Ok(Command::Heartbeat),
+            "not even UTF-8 needed"
+        );
+    }
+
+    #[test]
     fn ttl_is_clamped_down_and_zero_negative_or_fractional_is_rejected() {
         assert_eq!(
             dec("drive", r#"{"speed_mps":1,"steer_deg":0,"ttl_ms":600000}"#),
-            Ok(drive(1.0, 0.0, 5_000))
+            Ok(drive(1.0, 0.0, 1_000))
+        );
+        assert_eq!(
+            dec("drive", r#"{"speed_mps":1,"steer_deg":0,"ttl_ms":5000}"#),
+            Ok(drive(1.0, 0.0, 1_000)),
+            "a manual command lives at most 1 s"
         );
         for p in [
             r#"{"speed_mps":1,"steer_deg":0,"ttl_ms":0}"#,

@@ -15,7 +15,8 @@
 //! subscription to `cmd/#` (clean session: nothing queued at the broker while the robot was
 //! away is ever delivered late); `telemetry` at `telemetry_hz` and `route` every
 //! `route_period_s`, only while connected (dropped, never queued, while offline); `events` as
-//! they come. A rejected command publishes `command_rejected` and logs a warning with topic and
+//! they come. A command the broker delivers with the retain flag (stored by an earlier session,
+//! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command publishes `command_rejected` and logs a warning with topic and
 //! reason (both rate-limited during a flood: see `Throttle`). Reconnects back off exponentially
 //! from `reconnect_min_ms` to `reconnect_max_ms`. On cancel it publishes `offline` and
 //! disconnects; if it is dropped instead, the socket closes and the broker publishes the will.
@@ -256,6 +257,10 @@ impl RemoteLink {
     }
 }
 
+/// The `command_rejected` reason for a retained command.
+pub const RETAINED_REFUSED: &str = "retained publish refused: commands must be live operator \
+actions (clear it on the broker with an empty retained publish on the topic)";
+
 /// Events kept while offline; older ones are dropped (and counted in the log).
 pub const OFFLINE_EVENTS: usize = 64;
 /// Capacity of rumqttc's request channel (publishes waiting for the event loop). When full,
@@ -279,7 +284,12 @@ const REJECTIONS_PER_S: f64 = 20.0;
 enum NetEvent {
     Connected,
     Lost(String),
-    Message { topic: String, payload: Vec<u8> },
+    Message {
+        topic: String,
+        payload: Vec<u8>,
+        /// The broker delivered a retained message (stored earlier, sent on subscribing).
+        retained: bool,
+    },
     Closed,
 }
 
@@ -484,6 +494,7 @@ async fn drive_eventloop(
             Ok(rumqttc::Event::Incoming(Packet::Publish(p))) => NetEvent::Message {
                 topic: p.topic,
                 payload: p.payload.to_vec(),
+                retained: p.retain,
             },
             Ok(rumqttc::Event::Outgoing(Outgoing::Disconnect)) => {
                 let _ = net.send(NetEvent::Closed).await;
@@ -713,7 +724,11 @@ impl Link {
                     debug!(%reason, "mqtt connect failed");
                 }
             }
-            NetEvent::Message { topic, payload } => self.on_message(&topic, &payload),
+            NetEvent::Message {
+                topic,
+                payload,
+                retained,
+            } => self.on_message(&topic, &payload, retained),
             NetEvent::Closed => {}
         }
     }
@@ -732,13 +747,20 @@ impl Link {
         }
     }
 
-    fn on_message(&mut self, topic: &str, payload: &[u8]) {
+    fn on_message(&mut self, topic: &str, payload: &[u8], retained: bool) {
         let Some(suffix) = topic.strip_prefix(&self.cmd_prefix) else {
             // Only `cmd/#` is subscribed: anything else is the broker's doing, not a command.
             debug!(topic, "ignoring a message outside cmd/");
             return;
         };
         self.counters.commands += 1;
+        if retained {
+            // A retained command was left on the broker by an earlier session: obeying it
+            // on connect would replay an old operator's action (a `mode auto` that drives off,
+            // a `estop release`). Commands are live actions only (interfaces.md, "MQTT").
+            self.reject(topic, RETAINED_REFUSED);
+            return;
+        }
         match decode(suffix, payload, &self.ctx) {
             Ok(cmd) => self.deliver(topic, cmd),
             Err(r) => self.reject(topic, &r.to_string()),
@@ -932,6 +954,37 @@ mod tests {
     use RemoteInput::{LinkDown, LinkUp};
 
     const ESTOP: RemoteInput = RemoteInput::Command(Command::EstopEngage);
+
+    #[tokio::test]
+    async fn a_retained_command_is_refused_and_never_reaches_the_daemon() {
+        use crate::control::controller::Limits;
+        use crate::control::{LatLon, LocalFrame};
+        let settings = MqttSettings::new("r1", "127.0.0.1", 1);
+        // The event loop is never polled: publishes just queue in the client's channel.
+        let (client, _eventloop) = AsyncClient::new(MqttOptions::new("t", "127.0.0.1", 1), 16);
+        let (tx, mut rx) = mpsc::channel(8);
+        let ctx = DecodeContext::new(LocalFrame::new(LatLon::new(0.0, 0.0)), Limits::default());
+        let mut link = Link::new(settings, ctx, tx, Arc::new(|| 0), client);
+        // What an earlier operator session left on the broker, delivered on subscribing.
+        for (topic, payload) in [
+            ("odbot/r1/cmd/mode", "auto"),
+            ("odbot/r1/cmd/estop", "release"),
+            ("odbot/r1/cmd/drive", r#"{"speed_mps":1.0,"steer_deg":0.0}"#),
+        ] {
+            link.on_message(topic, payload.as_bytes(), true);
+        }
+        assert!(
+            rx.try_recv().is_err(),
+            "no retained command reaches the daemon"
+        );
+        assert_eq!(link.counters.rejected, 3);
+        // The same command sent live is obeyed.
+        link.on_message("odbot/r1/cmd/estop", b"release", false);
+        assert_eq!(
+            rx.try_recv().ok(),
+            Some(RemoteInput::Command(Command::EstopRelease))
+        );
+    }
 
     #[test]
     fn backoff_doubles_up_to_the_maximum_and_resets() {
