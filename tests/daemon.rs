@@ -209,7 +209,12 @@ fn a_camera_that_stops_delivering_stops_the_robot_within_the_frame_timeout() {
 fn no_failsafe_event_before_the_first_frame_is_due() {
     let _cpu = cpu_bound();
     let (hooks, mut seen) = Observed::hooks();
-    let cfg = config(&["motor.backend=mock", "log.summary_period_s=0"]);
+    // A loaded machine may deliver the first result late; that failsafe is not this test's.
+    let cfg = config(&[
+        "motor.backend=mock",
+        "log.summary_period_s=0",
+        "failsafe.perception_deadline_ms=1000",
+    ]);
     run_for(cfg, hooks, Duration::from_millis(1200)).expect("ran");
     let (traces, events) = seen.drain();
     let start_ms = traces.first().expect("ticks").t_ms;

@@ -168,3 +168,38 @@ fn random_outcomes_name_every_scenario_and_the_side_policy_beats_the_thesis_on_t
         "freer_side {side} vs thesis {thesis}"
     );
 }
+
+#[test]
+fn a_random_batch_defaults_to_the_side_aware_policy() {
+    let batch = |extra: &[&str]| {
+        let mut args = vec![
+            "simulate",
+            "--random",
+            "4",
+            "--seed",
+            "3",
+            "--ideal-only",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let out = odbot(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+    };
+    let default = batch(&[]);
+    assert_eq!(
+        default["policy"], "freer_side",
+        "the robot's default policy"
+    );
+    let explicit = batch(&["--policy", "freer_side"]);
+    assert_eq!(default["ideal"], explicit["ideal"], "the same runs");
+    assert_ne!(
+        batch(&["--policy", "scenario"])["policy"],
+        default["policy"],
+        "the thesis rule is still there by name"
+    );
+}
