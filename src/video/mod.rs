@@ -456,8 +456,8 @@ impl SizeCap {
 }
 
 /// Largest frame side accepted from a file (frame directories, MJPEG, Y4M): see
-/// [`SizeCap::FILE`].
-pub const MAX_FILE_SIDE_PX: u32 = 4096;
+/// [`SizeCap::FILE`]. The image loader of `vision` owns the number; every decoder uses it.
+pub use crate::vision::image::MAX_FILE_SIDE_PX;
 
 /// Decodes one still image (a frame-directory file or an MJPEG frame) held in memory.
 ///

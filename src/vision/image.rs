@@ -11,6 +11,10 @@ use thiserror::Error;
 /// needs a quarter of each side to be at least 8 pixels).
 pub const MIN_SIDE_PX: usize = 32;
 
+/// Largest image side accepted from a file, 4096 px: larger declared sizes are refused from
+/// the header, before decoding (`crate::video` applies the same cap to every frame source).
+pub const MAX_FILE_SIDE_PX: u32 = 4096;
+
 /// Why an image could not be built or read.
 #[derive(Debug, Error)]
 pub enum ImageError {
@@ -127,7 +131,7 @@ impl RgbImage {
             .map_err(|e| read_err(e.to_string()))?;
         // The same cap as every video frame (4096x4096): a forged header is refused before
         // decoding instead of asking for gigabytes.
-        let side = crate::video::MAX_FILE_SIDE_PX;
+        let side = MAX_FILE_SIDE_PX;
         let mut limits = image::Limits::default();
         limits.max_image_width = Some(side);
         limits.max_image_height = Some(side);
