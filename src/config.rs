@@ -612,6 +612,9 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("motor.rate_hz", 5.0, 1000.0),
     ("motor.reconnect_min_ms", 1.0, 3_600_000.0),
     ("motor.reconnect_max_ms", 1.0, 3_600_000.0),
+    // Past 2 s a stalled control loop would keep the wheels turning long after the
+    // controller's own 250 ms silence stop could have caught a dead daemon.
+    ("motor.command_max_age_ms", 1.0, 2_000.0),
     ("control.rate_hz", 1.0, 1000.0),
     ("navigation.cruise_speed_mps", 0.0, 100.0),
     ("navigation.arrival_radius_m", 0.0, 10_000.0),
@@ -646,7 +649,9 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("mqtt.keep_alive_s", 1.0, 86_400.0),
     ("mqtt.reconnect_min_ms", 1.0, 3_600_000.0),
     ("mqtt.reconnect_max_ms", 1.0, 3_600_000.0),
-    ("mqtt.manual_ttl_ms", 1.0, 600_000.0),
+    ("mqtt.manual_ttl_ms", 1.0, MAX_MANUAL_TTL_MS as f64),
+    // An operator's station that has been silent for more than 10 s is not driving.
+    ("mqtt.heartbeat_timeout_ms", 100.0, 10_000.0),
     ("log.summary_period_s", 0.0, 86_400.0),
 ];
 
@@ -820,9 +825,15 @@ impl Config {
                 p.push(Problem::new(key, why));
             }
         };
+        // Only against a control rate that is itself valid: a bad rate is its own problem,
+        // not one of this key.
         let tick_ms = 1000.0 / self.control.rate_hz;
+        let rate_valid = RANGES
+            .iter()
+            .find(|(k, _, _)| *k == "control.rate_hz")
+            .is_some_and(|&(_, lo, hi)| (lo..=hi).contains(&self.control.rate_hz));
         check(
-            !tick_ms.is_finite() || self.motor.command_max_age_ms as f64 >= 2.0 * tick_ms,
+            !rate_valid || self.motor.command_max_age_ms as f64 >= 2.0 * tick_ms,
             "motor.command_max_age_ms",
             format!(
                 "must be at least two control ticks ({:.0} ms at control.rate_hz = {}), got {}",
