@@ -142,6 +142,9 @@ pub enum LogFormat {
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
     pub id: String,
+    /// Where the e-stop latch is kept across restarts (`estop.json`, see
+    /// `daemon::latch`); empty = not kept.
+    pub state_dir: PathBuf,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -335,6 +338,10 @@ impl Default for Config {
         Self {
             robot: RobotConfig {
                 id: "odbot2".into(),
+                // The unit's StateDirectory=: a robot config that leaves the key out still
+                // keeps its latch, and fails loudly at start where the directory is missing.
+                // The simulation config (the built-in one) sets "" so runs leave nothing.
+                state_dir: "/var/lib/odbot".into(),
             },
             camera: CameraConfig {
                 backend: CameraBackend::V4l2,

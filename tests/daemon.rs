@@ -857,3 +857,246 @@ fn a_closed_stdout_ends_a_one_shot_command_quietly_not_with_a_panic() {
         .expect("odbot");
     assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
 }
+
+/// A daemon running inside the caller's runtime, fed operator inputs through the hook.
+struct Session {
+    inputs: mpsc::Sender<RemoteInput>,
+    seen: Observed,
+    traces: Vec<TraceRecord>,
+    events: Vec<Event>,
+    log: MockLog,
+    cancel: CancellationToken,
+    run: tokio::task::JoinHandle<Result<daemon::Report, DaemonError>>,
+}
+
+impl Session {
+    fn start(state_dir: &std::path::Path) -> Session {
+        let (mut hooks, seen) = Observed::hooks();
+        hooks.camera = Some(Box::new(ScriptedCamera {
+            frames: 0,
+            stall_after: None,
+            panic_after: None,
+        }));
+        let log = MockLog::default();
+        hooks.mock_log = Some(log.clone());
+        let (inputs, rx) = mpsc::channel(16);
+        hooks.remote = Some(rx);
+        let cancel = CancellationToken::new();
+        hooks.cancel = Some(cancel.clone());
+        let dir = format!("robot.state_dir={}", state_dir.display());
+        let cfg = config(&[
+            "motor.backend=mock",
+            "log.summary_period_s=0",
+            "mission.exit_on_complete=false",
+            // What a restart must not obey while the latch is on record.
+            "control.start_mode=auto",
+            &dir,
+        ]);
+        let run = tokio::spawn(daemon::run(cfg, hooks));
+        Session {
+            inputs,
+            seen,
+            traces: Vec::new(),
+            events: Vec::new(),
+            log,
+            cancel,
+            run,
+        }
+    }
+
+    fn collect(&mut self) {
+        let (t, e) = self.seen.drain();
+        self.traces.extend(t);
+        self.events.extend(e);
+    }
+
+    async fn send(&self, c: Command) {
+        self.inputs
+            .send(RemoteInput::Command(c))
+            .await
+            .expect("daemon takes inputs");
+    }
+
+    /// Polls the traces until `pred` holds for the newest one, at most `limit`.
+    async fn wait_for(&mut self, limit: Duration, pred: impl Fn(&TraceRecord) -> bool) -> bool {
+        let until = Instant::now() + limit;
+        while Instant::now() < until {
+            self.collect();
+            if self.traces.last().is_some_and(&pred) {
+                return true;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        false
+    }
+
+    async fn stop(mut self) -> Session {
+        self.cancel.cancel();
+        let report = (&mut self.run).await.expect("join").expect("daemon ran");
+        assert_eq!(report.outcome, Outcome::Cancelled);
+        self.collect();
+        self
+    }
+}
+
+fn latch_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("odbot-latch-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("state dir");
+    dir
+}
+
+#[test]
+fn a_restarted_daemon_keeps_its_estop_latch_until_released_then_holds() {
+    let _cpu = cpu_bound();
+    let dir = latch_dir("restart");
+    let file = dir.join("estop.json");
+    runtime().block_on(async {
+        // First run: drives in auto, gets an e-stop, and is stopped while latched.
+        let mut s = Session::start(&dir);
+        assert!(
+            s.wait_for(Duration::from_secs(5), |t| t.speed_mps > 0.0)
+                .await,
+            "the first run drove in auto"
+        );
+        s.send(Command::EstopEngage).await;
+        assert!(
+            s.wait_for(Duration::from_secs(1), |t| t.mode == "estop")
+                .await
+        );
+        // On disk while the daemon still runs: a crash from here on keeps the latch.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let on_disk = std::fs::read_to_string(&file).expect("state file");
+        assert_eq!(on_disk.trim(), r#"{"estop_latched":true}"#);
+        s.stop().await;
+
+        // Second run, start_mode = auto: up in estop, the motor gets only stops.
+        let mut s = Session::start(&dir);
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        s.collect();
+        assert!(s.traces.len() > 10, "{} ticks", s.traces.len());
+        assert!(
+            s.traces
+                .iter()
+                .all(|t| t.mode == "estop" && t.speed_mps == 0.0),
+            "{:?}",
+            s.traces
+                .iter()
+                .find(|t| t.mode != "estop" || t.speed_mps != 0.0)
+        );
+        let before_release: Vec<_> = s.log.lock().expect("log").clone();
+        assert!(
+            before_release.len() > 10,
+            "{} commands",
+            before_release.len()
+        );
+        assert!(before_release.iter().all(|c| c.speed_mps == 0.0));
+        assert!(
+            s.events.iter().any(|e| e.kind == EventKind::Failsafe
+                && e.detail.contains("e-stop latched before restart")),
+            "{:?}",
+            s.events
+        );
+        // An auto request is refused while latched, a release holds.
+        s.send(Command::SetMode(Mode::Auto)).await;
+        s.send(Command::EstopRelease).await;
+        assert!(
+            s.wait_for(Duration::from_secs(1), |t| t.mode == "hold")
+                .await
+        );
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let s = s.stop().await;
+        assert!(s
+            .events
+            .iter()
+            .any(|e| e.kind == EventKind::CommandRejected));
+        assert!(s
+            .events
+            .iter()
+            .any(|e| e.kind == EventKind::ModeChanged && e.detail == "estop -> hold"));
+        assert!(
+            s.traces.iter().all(|t| t.speed_mps == 0.0),
+            "hold drives not"
+        );
+        assert!(s
+            .log
+            .lock()
+            .expect("log")
+            .iter()
+            .all(|c| c.speed_mps == 0.0));
+        let on_disk = std::fs::read_to_string(&file).expect("state file");
+        assert_eq!(on_disk.trim(), r#"{"estop_latched":false}"#);
+
+        // Third run: released on record, so start_mode (auto) applies again.
+        let mut s = Session::start(&dir);
+        assert!(
+            s.wait_for(Duration::from_secs(5), |t| t.mode == "auto"
+                && t.speed_mps > 0.0)
+                .await,
+            "drives again after the release"
+        );
+        s.stop().await;
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_corrupt_latch_file_starts_the_daemon_latched_naming_the_file() {
+    let _cpu = cpu_bound();
+    let dir = latch_dir("corrupt");
+    let file = dir.join("estop.json");
+    // What a torn write would have left, had the write not been atomic.
+    std::fs::write(&file, "{\"estop_lat").expect("write");
+    runtime().block_on(async {
+        let mut s = Session::start(&dir);
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        let s = {
+            s.collect();
+            s.stop().await
+        };
+        assert!(!s.traces.is_empty());
+        assert!(s
+            .traces
+            .iter()
+            .all(|t| t.mode == "estop" && t.speed_mps == 0.0));
+        assert!(s
+            .log
+            .lock()
+            .expect("log")
+            .iter()
+            .all(|c| c.speed_mps == 0.0));
+        let e = s
+            .events
+            .iter()
+            .find(|e| e.kind == EventKind::Failsafe && e.detail.contains("latched"))
+            .expect("latched event");
+        assert!(
+            e.detail.contains(&file.display().to_string()),
+            "{}",
+            e.detail
+        );
+        assert!(e.detail.contains("malformed"), "{}", e.detail);
+    });
+    // Replaced by the state the daemon runs in.
+    let on_disk = std::fs::read_to_string(&file).expect("state file");
+    assert_eq!(on_disk.trim(), r#"{"estop_latched":true}"#);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_state_dir_that_cannot_take_the_latch_file_is_a_setup_error() {
+    let dir = std::env::temp_dir().join(format!("odbot-latch-missing-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    runtime().block_on(async {
+        let s = Session::start(&dir);
+        match s.run.await.expect("join") {
+            Err(DaemonError::Setup(m)) => {
+                assert!(
+                    m.contains("robot.state_dir") && m.contains("estop.json"),
+                    "{m}"
+                )
+            }
+            other => panic!("expected a setup error, got {other:?}"),
+        }
+    });
+}

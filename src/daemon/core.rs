@@ -159,6 +159,12 @@ impl Core {
         }
     }
 
+    /// An event the daemon shell has to report through the core (published with the next
+    /// tick's events, in order), e.g. the e-stop latch found on disk at start-up.
+    pub fn push_event(&mut self, e: Event) {
+        self.extra_events.push(e);
+    }
+
     /// One control tick at `t_ms`.
     pub fn tick(&mut self, t_ms: u64) -> TickReport {
         self.counters.ticks += 1;

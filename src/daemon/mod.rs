@@ -25,6 +25,7 @@ pub mod clock;
 pub mod core;
 pub mod fixture;
 pub mod gps;
+pub mod latch;
 pub mod latency;
 pub mod motor;
 pub mod perceive;
@@ -273,6 +274,50 @@ pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
 }
 
+/// Reads the e-stop latch from `robot.state_dir`: the recorder that keeps the file current
+/// (`None` without a state directory) and, when the robot has to start latched, the event
+/// that says why. An unreadable or malformed file latches (fail safe); a directory that
+/// cannot take the file is a setup error, found now rather than at the first e-stop.
+fn restore_latch(
+    cfg: &Config,
+    t_ms: u64,
+) -> Result<(Option<latch::LatchRecorder>, Option<Event>), DaemonError> {
+    use crate::control::EventKind;
+    let Some(file) = latch::LatchFile::in_dir(&cfg.robot.state_dir) else {
+        return Ok((None, None));
+    };
+    let (latched, detail) = match file.load() {
+        Ok(true) => {
+            tracing::warn!(
+                path = %file.path().display(),
+                start_mode = %cfg.control.start_mode,
+                "e-stop latched before restart: starting in estop; release to continue"
+            );
+            (
+                true,
+                "e-stop latched before restart: release to continue".to_string(),
+            )
+        }
+        Ok(false) => (false, String::new()),
+        Err(e) => {
+            tracing::error!(error = %e, "e-stop state unknown: starting in estop (fail safe); release to continue");
+            (
+                true,
+                format!("{e}: e-stop latched (fail safe): release to continue"),
+            )
+        }
+    };
+    // Rewrite what holds now: proves the directory writable and replaces a corrupt file.
+    file.store(latched)
+        .map_err(|e| DaemonError::Setup(format!("robot.state_dir: {e}")))?;
+    let event = latched.then_some(Event {
+        t_ms,
+        kind: EventKind::Failsafe,
+        detail,
+    });
+    Ok((Some(latch::LatchRecorder::new(file, latched)), event))
+}
+
 /// The control core's settings from the config (shared with `replay`).
 pub fn core_settings(cfg: &Config, frame: LocalFrame, waypoints: Vec<Enu>) -> CoreSettings {
     CoreSettings {
@@ -504,7 +549,15 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
 
-    let mut core = Core::new(core_settings(&cfg, resolved.frame, resolved.waypoints));
+    let mut settings = core_settings(&cfg, resolved.frame, resolved.waypoints);
+    let (mut latch_recorder, latched_event) = restore_latch(&cfg, clock.now_ms())?;
+    if latched_event.is_some() {
+        settings.start_mode = crate::control::Mode::Estop;
+    }
+    let mut core = Core::new(settings);
+    if let Some(e) = latched_event {
+        core.push_event(e);
+    }
 
     if let Err(e) = notifier.ready() {
         tracing::warn!(error = %e, "systemd notify (READY) failed");
@@ -582,6 +635,12 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         let t_ms = clock.now_ms();
         let report = core.tick(t_ms);
         motor_tx.send_replace(report.output.command);
+        // After the command is out: the latch file follows the mode (a write is rare).
+        if let Some(r) = &mut latch_recorder {
+            if let Some(e) = r.observe(report.output.snapshot.mode) {
+                tracing::error!(error = %e, "e-stop latch not recorded; retrying every tick");
+            }
+        }
         // Capture to command handed to the motor task, once per frame.
         if let Some((frame, captured_at)) = pending_latency.take() {
             if report.trace.frame == Some(frame) {
