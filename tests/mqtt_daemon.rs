@@ -882,3 +882,97 @@ fn a_silent_operator_station_in_manual_mode_holds_the_robot_within_1600_ms() {
         d.stop().await;
     });
 }
+
+/// `odbot run` (the binary) with MQTT on `port` as robot `id`, its log discarded.
+fn spawn_odbot(id: &str, port: u16) -> std::process::Child {
+    let sets = [
+        format!("robot.id={id}"),
+        "mqtt.enabled=true".into(),
+        format!("mqtt.port={port}"),
+        "mqtt.reconnect_min_ms=100".into(),
+        "mqtt.reconnect_max_ms=400".into(),
+        "mission.exit_on_complete=false".into(),
+        "log.summary_period_s=0".into(),
+    ];
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"));
+    cmd.arg("run");
+    for s in &sets {
+        cmd.args(["--set", s]);
+    }
+    cmd.stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start odbot")
+}
+
+/// Issue #19: on SIGTERM the daemon itself publishes the retained `offline` and disconnects
+/// cleanly before the process ends, 20 runs out of 20. The will carries the same payload, so
+/// the test broker's count of published wills tells them apart: it must not move.
+#[test]
+fn sigterm_publishes_offline_and_disconnects_before_exit_every_time() {
+    serial(async {
+        let broker = support::broker::Broker::start().expect("test broker");
+        let port = broker.port();
+        let mut op = Operator::connect(port, "op-sigterm").await;
+        op.subscribe("odbot/+/status").await;
+        let started = Instant::now();
+        let mut failures = Vec::new();
+        for run in 0..20 {
+            let id = format!("sigterm{run}");
+            let topic = format!("odbot/{id}/status");
+            let mut child = spawn_odbot(&id, port);
+            let mut online = false;
+            let deadline = Instant::now() + Duration::from_secs(15);
+            while let Some((p, _)) = op
+                .next_on(&topic, deadline.saturating_duration_since(Instant::now()))
+                .await
+            {
+                let v: Value = serde_json::from_slice(&p).expect("status JSON");
+                if v["state"] == "online" {
+                    online = true;
+                    break;
+                }
+            }
+            assert!(online, "run {run}: no `online` within 15 s");
+            let wills_before = broker.wills_published();
+            let pid = i32::try_from(child.id()).expect("pid");
+            // SAFETY: kill(2) with a pid this test spawned and has not yet reaped.
+            assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0, "kill");
+            let status = tokio::task::spawn_blocking(move || child.wait())
+                .await
+                .expect("join")
+                .expect("wait");
+            assert_eq!(status.code(), Some(0), "run {run}: exit status");
+            // The process has exited: whatever it sent is already in the broker's hands.
+            let offline = match op.next_on(&topic, Duration::from_secs(3)).await {
+                Some((p, _)) => {
+                    let v: Value = serde_json::from_slice(&p).expect("status JSON");
+                    v["state"] == "offline"
+                }
+                None => false,
+            };
+            // Wait until the broker has seen the connection end, then count wills.
+            let gone = Instant::now() + Duration::from_secs(3);
+            while broker.connected(&format!("odbot-{id}")) && Instant::now() < gone {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            assert!(
+                !broker.connected(&format!("odbot-{id}")),
+                "run {run}: the broker still serves the daemon's connection after its exit"
+            );
+            let wills = broker.wills_published() - wills_before;
+            if !offline || wills != 0 {
+                failures.push(format!(
+                    "run {run}: offline received: {offline}, wills published: {wills}"
+                ));
+            }
+        }
+        eprintln!(
+            "20 SIGTERM runs in {:.1} s; failures: {failures:?}",
+            started.elapsed().as_secs_f64()
+        );
+        assert!(
+            failures.is_empty(),
+            "the daemon's own `offline` before exit, 20 of 20: {failures:?}"
+        );
+    });
+}

@@ -17,8 +17,10 @@
 //! I/O), never on the reactor. The control loop ticks at `control.rate_hz` and also at once
 //! when a perception result or an operator command arrives, so a frame never waits for the
 //! next period. Shutdown (SIGTERM, SIGINT, mission complete, or a failed task) commands a
-//! stop first, then cancels every task; a panicked task stops the motors and makes the
-//! daemon exit non-zero so that systemd restarts it.
+//! stop first and waits (100 ms at most) until the motor task has written it, then cancels
+//! every task and awaits every thread and task (`shutdown::Tracked`, 2 s for all), so the
+//! MQTT link's `offline` and DISCONNECT are out before `run` returns; a panicked task stops
+//! the motors and makes the daemon exit non-zero so that systemd restarts it.
 
 pub mod camera;
 pub mod clock;
@@ -31,6 +33,7 @@ pub mod perceive;
 pub mod position;
 pub mod recorder;
 pub mod replay;
+pub mod shutdown;
 pub mod sim;
 pub mod stats;
 pub mod systemd;
@@ -42,6 +45,7 @@ use self::core::{Core, CoreSettings};
 use self::gps::GpsLine;
 use self::motor::{MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor};
 use self::position::FixPolicy;
+use self::shutdown::Tracked;
 use self::sim::SimWorld;
 use self::stats::Stats;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
@@ -143,6 +147,12 @@ impl FrameSource for SimCamera {
     }
 }
 
+/// How long shutdown waits for the motor task to write the stop before it cancels it.
+const MOTOR_STOP_WAIT: Duration = Duration::from_millis(100);
+/// One deadline for every task and thread to end after the cancel (the MQTT link's clean
+/// close takes at most `mqtt::CLOSE_TIMEOUT` of it).
+const SHUTDOWN_TIMEOUT: Duration = Duration::from_secs(2);
+
 /// A worker thread's end, for the supervisor.
 struct WorkerExit {
     name: &'static str,
@@ -169,20 +179,24 @@ fn spawn_worker(
         .map_err(|e| DaemonError::Failed(format!("cannot start the {name} thread: {e}")))
 }
 
-/// Spawns an async task whose panic reaches the supervisor like a thread's.
+/// Spawns an async task whose panic reaches the supervisor like a thread's; shutdown awaits
+/// it through `tracked`.
 fn spawn_task(
     name: &'static str,
     exits: mpsc::UnboundedSender<WorkerExit>,
+    tracked: &mut Tracked,
     f: impl std::future::Future<Output = ()> + Send + 'static,
 ) {
     let task = tokio::spawn(f);
-    tokio::spawn(async move {
+    let work = task.abort_handle();
+    let supervisor = tokio::spawn(async move {
         let panicked = match task.await {
             Err(e) if e.is_panic() => Some(format!("{e}")),
             _ => None,
         };
         let _ = exits.send(WorkerExit { name, panicked });
     });
+    tracked.task(name, supervisor, work);
 }
 
 /// Everything resolved from the config before the tasks start.
@@ -338,6 +352,7 @@ fn motor_sink(
 fn trace_writer(
     path: &std::path::Path,
     exits: mpsc::UnboundedSender<WorkerExit>,
+    tracked: &mut Tracked,
 ) -> Result<Option<std::sync::mpsc::SyncSender<String>>, DaemonError> {
     if path.as_os_str().is_empty() {
         return Ok(None);
@@ -345,7 +360,7 @@ fn trace_writer(
     let file = std::fs::File::create(path)
         .map_err(|e| DaemonError::Setup(format!("log.decision_log: {}: {e}", path.display())))?;
     let (tx, rx) = std::sync::mpsc::sync_channel::<String>(1024);
-    spawn_worker("decision-log", exits, move || {
+    let writer = spawn_worker("decision-log", exits, move || {
         let mut w = std::io::BufWriter::new(file);
         while let Ok(line) = rx.recv() {
             if writeln!(w, "{line}").is_err() {
@@ -361,6 +376,8 @@ fn trace_writer(
         }
         let _ = w.flush();
     })?;
+    // It ends (flushed) when the daemon drops `tx` at shutdown.
+    tracked.thread("decision-log", writer);
     Ok(Some(tx))
 }
 
@@ -401,16 +418,21 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         );
     }
 
+    // Before any task starts: a SIGTERM as soon as `online` is out must reach the shutdown
+    // below, not the default action (which ends the process with no stop and no `offline`).
+    let mut sigterm = signals::Signals::new()?;
+
     // Camera -> perception.
     let (frame_tx, frame_rx) = watch::channel::<LatestFrame>(None);
     let (result_tx, mut result_rx) = mpsc::channel::<(Perceived, Instant)>(8);
-    let mut threads = Vec::new();
+    let mut tracked = Tracked::default();
     {
         let (source, stats, cancel) = (resolved.camera, stats.clone(), cancel.clone());
         let tap = hooks.frame_tap.take();
-        threads.push(spawn_worker("camera", exits_tx.clone(), move || {
+        let camera = spawn_worker("camera", exits_tx.clone(), move || {
             let _ = camera::run(source, clock, frame_tx, tap, stats, cancel);
-        })?);
+        })?;
+        tracked.thread("camera", camera);
     }
     {
         let (perception, stats, cancel, handle) = (
@@ -420,11 +442,12 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             handle.clone(),
         );
         let sides = cfg.avoidance.policy.needs_sides();
-        threads.push(spawn_worker("perception", exits_tx.clone(), move || {
+        let perception = spawn_worker("perception", exits_tx.clone(), move || {
             perceive::run(
                 perception, sides, frame_rx, result_tx, stats, handle, cancel,
             )
-        })?);
+        })?;
+        tracked.thread("perception", perception);
     }
 
     // GPS.
@@ -437,31 +460,32 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
                 stats.clone(),
                 cancel.clone(),
             );
-            threads.push(spawn_worker("gps", exits_tx.clone(), move || {
+            let gps = spawn_worker("gps", exits_tx.clone(), move || {
                 gps::run_serial(path, baud, clock, gps_tx, stats, cancel)
-            })?);
+            })?;
+            tracked.thread("gps", gps);
         }
         GpsBackend::File => {
             let (path, stats, cancel) = (cfg.gps.path.clone(), stats.clone(), cancel.clone());
             std::fs::metadata(&path)
                 .map_err(|e| DaemonError::Setup(format!("gps.path: {}: {e}", path.display())))?;
-            threads.push(spawn_worker("gps", exits_tx.clone(), move || {
+            let gps = spawn_worker("gps", exits_tx.clone(), move || {
                 if let Err(e) = gps::run_file(&path, clock, gps_tx, stats, cancel) {
                     tracing::error!(path = %path.display(), error = %e, "GPS log unreadable");
                 }
-            })?);
+            })?;
+            tracked.thread("gps", gps);
         }
         GpsBackend::Sim => {
             let sim = resolved.sim.clone().ok_or_else(|| {
                 DaemonError::Setup("gps.backend = \"sim\" without a simulator".into())
             })?;
-            tokio::spawn(gps::run_sim(
-                sim,
-                clock,
-                gps_tx,
-                stats.clone(),
-                cancel.clone(),
-            ));
+            spawn_task(
+                "gps",
+                exits_tx.clone(),
+                &mut tracked,
+                gps::run_sim(sim, clock, gps_tx, stats.clone(), cancel.clone()),
+            );
         }
     }
 
@@ -483,23 +507,32 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             cancel.clone(),
             handle.clone(),
         );
-        threads.push(spawn_worker("motor", exits_tx.clone(), move || {
+        let motor = spawn_worker("motor", exits_tx.clone(), move || {
             motor::run(sink, timing, clock, motor_rx, stats, events, handle, cancel)
-        })?);
+        })?;
+        tracked.thread("motor", motor);
     }
 
-    let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone())?;
+    let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone(), &mut tracked)?;
     let (telemetry_tx, telemetry_rx) = watch::channel::<Option<Telemetry>>(None);
-    let mut remote_rx =
-        match start_remote(&cfg, &resolved.frame, &mut hooks, &events, &cancel, clock)? {
-            Some((rx, link)) => {
-                if let Some(link) = link {
-                    spawn_task("mqtt", exits_tx.clone(), link.start(telemetry_rx));
-                }
-                Some(rx)
+    let mut remote_rx = match start_remote(
+        &cfg,
+        &resolved.frame,
+        &mut hooks,
+        &events,
+        &cancel,
+        clock,
+        &mut tracked,
+    )? {
+        Some((rx, link)) => {
+            if let Some(link) = link {
+                let mqtt = link.start(telemetry_rx);
+                spawn_task("mqtt", exits_tx.clone(), &mut tracked, mqtt);
             }
-            None => None,
-        };
+            Some(rx)
+        }
+        None => None,
+    };
     let gps_tap = hooks.gps_tap.take();
     let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
@@ -525,7 +558,6 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         None
     };
     let mut last_summary = Instant::now();
-    let mut sigterm = signals::Signals::new()?;
     let mut pending_latency: Option<(u64, Instant)> = None;
 
     let outcome: Result<Outcome, DaemonError> = loop {
@@ -632,19 +664,25 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         Ok(o) => tracing::info!(reason = ?o, "shutting down: motors stopped"),
         Err(e) => tracing::error!(error = %e, "shutting down after a failure: motors stopped"),
     }
-    // Give the motor thread a moment to send the stop before it is cancelled (it sends a
-    // stop again as its last sentence).
-    tokio::time::sleep(Duration::from_millis(30)).await;
-    cancel.cancel();
-    let deadline = Instant::now() + Duration::from_secs(2);
-    for t in threads {
-        while !t.is_finished() && Instant::now() < deadline {
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-        if !t.is_finished() {
-            tracing::warn!(thread = ?t.thread().name(), "thread did not stop in time");
-        }
+    // Cancel once the motor task has written the stop while it still runs its loop (it
+    // wakes on the changed command), or after a short wait when the link is down; it sends
+    // a stop again as its last sentence either way.
+    let stop_deadline = Instant::now() + MOTOR_STOP_WAIT;
+    while !stats.motor_stopped() && Instant::now() < stop_deadline {
+        tokio::time::sleep(Duration::from_millis(1)).await;
     }
+    if !stats.motor_stopped() {
+        tracing::warn!(
+            wait_ms = MOTOR_STOP_WAIT.as_millis() as u64,
+            "the motor task has not written the stop yet; cancelling (it sends a final stop)"
+        );
+    }
+    cancel.cancel();
+    // The decision-log writer ends, flushed, when its queue's last sender goes.
+    drop(trace_tx);
+    // Every task and thread, the MQTT link's `offline` and DISCONNECT included, before the
+    // runtime that `odbot run` built is dropped.
+    tracked.join(SHUTDOWN_TIMEOUT).await;
     let sim_outcome = resolved.sim.as_ref().map(|s| s.outcome(clock.now_ms()));
     if let Some(o) = sim_outcome {
         tracing::info!(
@@ -708,6 +746,7 @@ fn start_remote(
     events: &broadcast::Sender<Event>,
     cancel: &CancellationToken,
     clock: Clock,
+    tracked: &mut Tracked,
 ) -> Result<Option<(mpsc::Receiver<RemoteInput>, Option<PendingLink>)>, DaemonError> {
     let hook = hooks.remote.take();
     if !cfg.mqtt.enabled {
@@ -744,14 +783,22 @@ fn start_remote(
     // never drops an e-stop or a link change (see `RemoteLink::inputs`).
     let (tx, rx) = mpsc::channel(64);
     if let Some(mut hook) = hook {
-        let tx = tx.clone();
-        tokio::spawn(async move {
-            while let Some(i) = hook.recv().await {
+        let (tx, cancel) = (tx.clone(), cancel.clone());
+        // Ends on cancel too: the caller may hold its sender past the daemon's end.
+        let forward = tokio::spawn(async move {
+            loop {
+                let input = tokio::select! {
+                    _ = cancel.cancelled() => return,
+                    i = hook.recv() => i,
+                };
+                let Some(i) = input else { return };
                 if tx.send(i).await.is_err() {
                     return;
                 }
             }
         });
+        let work = forward.abort_handle();
+        tracked.task("remote-hook", forward, work);
     }
     tracing::info!(host = %m.host, port = m.port, robot = %cfg.robot.id, "MQTT remote link enabled");
     Ok(Some((

@@ -24,6 +24,7 @@ use crate::io::motor::protocol::{decode_reply, encode_drive, Framed, LineFramer,
 use serde::Serialize;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::runtime::Handle;
@@ -320,6 +321,9 @@ impl Link {
             Ok(()) => {
                 self.seq = self.seq.wrapping_add(1);
                 Stats::bump(&stats.motor_writes);
+                stats
+                    .motor_stopped
+                    .store(command == MotorCommand::STOP, Ordering::Release);
                 true
             }
             Err(e) => {

@@ -2,7 +2,7 @@
 //! log and telemetry), and the capture-to-command latency window.
 
 use super::latency::{LatencySummary, LatencyWindow};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 
 /// Latency samples kept for the percentiles (at 30 fps, the last ~34 s).
@@ -23,6 +23,9 @@ pub struct Stats {
     pub motor_writes: AtomicU64,
     pub motor_errors: AtomicU64,
     pub motor_acks: AtomicU64,
+    /// Whether the last command written to the motor controller was a stop (set by the
+    /// motor task after each write; shutdown waits for it).
+    pub motor_stopped: AtomicBool,
     pub trace_dropped: AtomicU64,
     /// Frames the recorder's tap was too slow to take.
     pub tap_dropped: AtomicU64,
@@ -43,6 +46,7 @@ impl Default for Stats {
             motor_writes: AtomicU64::new(0),
             motor_errors: AtomicU64::new(0),
             motor_acks: AtomicU64::new(0),
+            motor_stopped: AtomicBool::new(false),
             trace_dropped: AtomicU64::new(0),
             tap_dropped: AtomicU64::new(0),
             latency: Mutex::new(LatencyWindow::new(LATENCY_WINDOW)),
@@ -53,6 +57,11 @@ impl Default for Stats {
 impl Stats {
     pub fn bump(counter: &AtomicU64) {
         counter.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Whether the last command the motor task wrote was a stop.
+    pub fn motor_stopped(&self) -> bool {
+        self.motor_stopped.load(Ordering::Acquire)
     }
 
     pub fn get(counter: &AtomicU64) -> u64 {

@@ -688,6 +688,21 @@ impl Broker {
         self.shared.lock().dropped
     }
 
+    /// Last wills published so far: a client that said DISCONNECT before closing never adds
+    /// one, so a test can tell a clean exit's `offline` from the will's identical payload.
+    pub fn wills_published(&self) -> u64 {
+        self.shared.lock().wills_published
+    }
+
+    /// Whether a connection currently serves the session of `client_id`.
+    pub fn connected(&self, client_id: &str) -> bool {
+        self.shared
+            .lock()
+            .sessions
+            .get(client_id)
+            .is_some_and(|s| s.conn.is_some())
+    }
+
     /// Leaves the broker running until the process exits; returns its port.
     pub fn detach(mut self) -> u16 {
         self.thread = None;
@@ -716,6 +731,8 @@ struct State {
     next_conn: u64,
     next_auto_id: u64,
     dropped: u64,
+    /// Last wills published so far (connections that ended without DISCONNECT).
+    wills_published: u64,
 }
 
 /// A message on its way to one session (or, in `State::retained`, the retained message of a
@@ -899,6 +916,7 @@ impl State {
     }
 
     fn publish_will(&mut self, limits: &Limits, w: Will) {
+        self.wills_published += 1;
         self.route(limits, w.topic.into(), w.payload.into(), w.qos, w.retain);
     }
 }

@@ -274,7 +274,7 @@ const ROUTE_POINTS: usize = 1000;
 /// Route samples closer than this to the previous one are not recorded.
 const ROUTE_MIN_STEP_M: f64 = 0.05;
 /// How long a clean exit waits for the broker to take `offline` and the disconnect.
-const CLOSE_TIMEOUT: Duration = Duration::from_secs(2);
+const CLOSE_TIMEOUT: Duration = Duration::from_millis(1500);
 /// Rejections reported one by one per second during a flood (events and log lines); the
 /// rest are summed up once a second.
 const REJECTIONS_PER_S: f64 = 20.0;
