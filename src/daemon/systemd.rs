@@ -20,6 +20,10 @@
 //! - A status text is sent on one line (newlines become spaces), so it cannot inject other
 //!   assignments into the datagram.
 //! - The variables are left in the environment; the daemon starts no child processes.
+//! - Not the `sd-notify` crate: its `notify` opens a new socket for every call and sends
+//!   blocking, so a full notification queue would stall the control loop's watchdog ping;
+//!   this module keeps one non-blocking socket for the process (read in sd-notify 0.4/0.5,
+//!   2026-12-18).
 
 use std::ffi::OsStr;
 use std::io;
