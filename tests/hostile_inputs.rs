@@ -117,22 +117,6 @@ fn png_bomb() -> Vec<u8> {
     png
 }
 
-/// CRC-32 as PNG chunks use it (ISO-HDLC), bit by bit.
-fn crc32(bytes: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in bytes {
-        crc ^= u32::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    !crc
-}
-
 /// A few-KiB PNG (a 64x64 grey image) whose IHDR is patched to declare 16384x16384, CRC
 /// fixed up.
 fn patched_png() -> Vec<u8> {
@@ -145,7 +129,7 @@ fn patched_png() -> Vec<u8> {
     // Signature (8), chunk length (4), "IHDR" (4), width (4), height (4), ..., CRC of
     // type + data (bytes 12..29) at 29..33.
     png[16..24].copy_from_slice(&[0, 0, 0x40, 0, 0, 0, 0x40, 0]);
-    let crc = crc32(&png[12..29]);
+    let crc = crc32fast::hash(&png[12..29]);
     png[29..33].copy_from_slice(&crc.to_be_bytes());
     png
 }

@@ -515,22 +515,6 @@ fn decode_still(
 mod tests {
     use super::*;
 
-    /// CRC-32 (ISO-HDLC, as PNG chunks use it), bit by bit: tests only.
-    fn crc32(bytes: &[u8]) -> u32 {
-        let mut crc = !0u32;
-        for &b in bytes {
-            crc ^= u32::from(b);
-            for _ in 0..8 {
-                crc = if crc & 1 == 1 {
-                    (crc >> 1) ^ 0xEDB8_8320
-                } else {
-                    crc >> 1
-                };
-            }
-        }
-        !crc
-    }
-
     /// A small grey PNG whose IHDR is patched to declare `w` x `h` (CRC fixed up).
     fn png_declaring(w: u32, h: u32) -> Vec<u8> {
         let mut png = Vec::new();
@@ -540,7 +524,7 @@ mod tests {
             .unwrap();
         png[16..20].copy_from_slice(&w.to_be_bytes());
         png[20..24].copy_from_slice(&h.to_be_bytes());
-        let crc = crc32(&png[12..29]);
+        let crc = crc32fast::hash(&png[12..29]);
         png[29..33].copy_from_slice(&crc.to_be_bytes());
         png
     }
