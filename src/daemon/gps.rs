@@ -184,6 +184,18 @@ pub fn run_file(
     stats: Arc<Stats>,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
+    play_file(path, clock, tx, stats, cancel, MAX_LOG_GAP)
+}
+
+/// [`run_file`] with the longest wait as a parameter (the tests use a short one).
+fn play_file(
+    path: &Path,
+    clock: Clock,
+    tx: mpsc::Sender<GpsLine>,
+    stats: Arc<Stats>,
+    cancel: CancellationToken,
+    max_gap: Duration,
+) -> std::io::Result<()> {
     let file = std::fs::File::open(path)?;
     let mut reader = std::io::BufReader::new(file);
     let start = Instant::now();
@@ -229,16 +241,16 @@ pub fn run_file(
             // No `Instant` arithmetic with log times: a stamp near u64::MAX ms would
             // overflow it.
             let mut wait = due.saturating_sub(skipped).saturating_sub(start.elapsed());
-            if wait > MAX_LOG_GAP {
+            if wait > max_gap {
                 tracing::warn!(
                     path = %path.display(),
                     line = line_no,
                     jump_s = wait.as_secs_f64(),
                     "GPS log: time jumps forward; waiting {} s instead",
-                    MAX_LOG_GAP.as_secs()
+                    max_gap.as_secs_f64()
                 );
-                skipped += wait - MAX_LOG_GAP;
-                wait = MAX_LOG_GAP;
+                skipped += wait - max_gap;
+                wait = max_gap;
             }
             sleep_cancellable(wait, &cancel);
         }
@@ -289,6 +301,16 @@ mod tests {
     /// Plays `log` through `run_file` on a thread; returns the lines, the truncated count and
     /// the time taken (the thread is cancelled after `limit`).
     fn play(log: &[u8], name: &str, limit: Duration) -> (Vec<String>, u64, Duration) {
+        play_with_gap(log, name, limit, MAX_LOG_GAP)
+    }
+
+    /// [`play`] with a cap on the waits other than [`MAX_LOG_GAP`].
+    fn play_with_gap(
+        log: &[u8],
+        name: &str,
+        limit: Duration,
+        max_gap: Duration,
+    ) -> (Vec<String>, u64, Duration) {
         let path = std::env::temp_dir().join(format!("odbot-gps-{}-{name}", std::process::id()));
         std::fs::write(&path, log).unwrap();
         let (tx, mut rx) = mpsc::channel(1024);
@@ -297,7 +319,7 @@ mod tests {
         let t0 = Instant::now();
         let worker = {
             let (path, stats, cancel) = (path.clone(), stats.clone(), cancel.clone());
-            std::thread::spawn(move || run_file(&path, Clock::start(), tx, stats, cancel))
+            std::thread::spawn(move || play_file(&path, Clock::start(), tx, stats, cancel, max_gap))
         };
         while !worker.is_finished() && t0.elapsed() < limit {
             std::thread::sleep(Duration::from_millis(10));
@@ -338,14 +360,14 @@ mod tests {
     fn a_huge_forward_jump_in_log_time_waits_at_most_the_cap() {
         // Stamped lines: the second is 2^63 ms later (an Instant cannot even hold that).
         let log = format!("1000\t{GGA}\n9223372036854775807\t{GGA}\n9223372036854775907\t{GGA}\n");
-        let limit = MAX_LOG_GAP + Duration::from_secs(20);
-        let (lines, _, elapsed) = play(log.as_bytes(), "jump", limit);
+        // The cap is MAX_LOG_GAP (10 s) in the daemon; a short one keeps the test quick and
+        // exercises the same cut.
+        let gap = Duration::from_millis(300);
+        let limit = gap + Duration::from_secs(20);
+        let (lines, _, elapsed) = play_with_gap(log.as_bytes(), "jump", limit, gap);
         assert_eq!(lines.len(), 3, "{lines:?}");
-        assert!(elapsed >= MAX_LOG_GAP, "{elapsed:?}");
-        assert!(
-            elapsed < MAX_LOG_GAP + Duration::from_secs(5),
-            "{elapsed:?}"
-        );
+        assert!(elapsed >= gap, "{elapsed:?}");
+        assert!(elapsed < gap + Duration::from_secs(5), "{elapsed:?}");
     }
 
     #[test]
