@@ -186,6 +186,17 @@ enum Command {
         /// Descriptor groups to zero (ablation): color, texture, edge.
         #[arg(long, value_delimiter = ',')]
         zero: Vec<String>,
+        /// Feature set to train on: senlet2006-table5 (the thesis), optionally with +half
+        /// and/or +gain (frame conditioning, see README).
+        #[arg(long, default_value = "senlet2006-table5")]
+        features: String,
+        /// Reference refresh the model runs with (and its training features are computed with,
+        /// gated on the desired presence), e.g. `0.3:5`; off by default (the thesis).
+        #[arg(long, value_name = "BELOW:FRAMES")]
+        refresh_reference: Option<String>,
+        /// Presence = mean network output over this many frames (1 = none, the thesis).
+        #[arg(long, default_value_t = 1)]
+        smoothing: u32,
     },
 }
 
@@ -310,13 +321,40 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             report,
             plot,
             zero,
+            features,
+            refresh_reference,
+            smoothing,
         } => {
-            let groups = zero
+            let refresh = refresh_reference
+                .map(|r| odbot::cli::presence::parse_refresh(&r))
+                .transpose()
+                .bad_input()?;
+            if !(1..=odbot::perception::model::MAX_SMOOTHING_FRAMES).contains(&smoothing) {
+                return Err(odbot::cli::CliError::Input(anyhow::anyhow!(
+                    "--smoothing {smoothing}: expected 1 to {}",
+                    odbot::perception::model::MAX_SMOOTHING_FRAMES
+                )));
+            }
+            let zero = zero
                 .iter()
                 .map(|g| g.parse::<DescriptorGroup>())
                 .collect::<Result<Vec<_>, _>>()
                 .bad_input()?;
-            odbot::cli::train::run(&out, seed, report.as_deref(), plot.as_deref(), &groups)
+            let conditioning = odbot::perception::features::FeatureSettings::conditioning_of(&features)
+                .ok_or_else(|| anyhow::anyhow!("unknown feature set {features:?}: use senlet2006-table5, optionally with +half and/or +gain"))
+                .bad_input()?;
+            odbot::cli::train::run(&odbot::cli::train::TrainArgs {
+                out,
+                seed,
+                report,
+                plot,
+                zero,
+                conditioning,
+                stream: odbot::perception::model::StreamSettings {
+                    reference_refresh: refresh,
+                    smoothing_frames: smoothing,
+                },
+            })
         }
     }
 }

@@ -179,8 +179,13 @@ fn add_noise(img: &mut RgbImage, rng: &mut Rng) {
 pub fn dataset(
     kind: SynthKind,
     settings: crate::perception::features::FeatureSettings,
+    refresh: Option<crate::perception::model::RefreshPolicy>,
 ) -> Result<crate::perception::train::Dataset, crate::perception::features::FeatureError> {
-    crate::perception::dataset::from_frames(generate(kind).map(|f| (f.image, f.presence)), settings)
+    crate::perception::dataset::from_frames_refreshed(
+        generate(kind).map(|f| (f.image, f.presence)),
+        settings,
+        refresh,
+    )
 }
 
 /// Generates every frame of a synthetic video, in order.

@@ -277,3 +277,44 @@ fn a_model_with_non_finite_provenance_is_not_written() {
         Err(ModelError::NonFiniteProvenance("validation_mse"))
     ));
 }
+
+#[test]
+fn the_stream_section_round_trips_and_is_absent_for_the_thesis_rules() {
+    use odbot::perception::model::{RefreshPolicy, StreamSettings};
+    let thesis = small_model();
+    let text = thesis.to_json().expect("serialises");
+    assert!(
+        !text.contains("\"stream\""),
+        "the thesis' rules write no stream section, so older files stay byte-identical"
+    );
+    let mut robust = thesis.clone();
+    robust.stream = StreamSettings {
+        reference_refresh: Some(RefreshPolicy {
+            below: 0.3,
+            frames: 5,
+        }),
+        smoothing_frames: 3,
+    };
+    let text = robust.to_json().expect("serialises");
+    let loaded = Model::from_json(&text, None).expect("loads");
+    assert_eq!(loaded.stream, robust.stream);
+    assert_eq!(loaded.to_json().expect("serialises"), text);
+
+    for bad in [
+        serde_json::json!({"smoothing_frames": 0}),
+        serde_json::json!({"smoothing_frames": 9}),
+        serde_json::json!({"smoothing_frames": 2, "reference_refresh": {"below": 1.5, "frames": 5}}),
+        serde_json::json!({"smoothing_frames": 2, "reference_refresh": {"below": 0.3, "frames": 0}}),
+    ] {
+        let t = edited(&text, |v| v["stream"] = bad.clone());
+        assert!(
+            matches!(Model::from_json(&t, None), Err(ModelError::Stream(_))),
+            "{bad}"
+        );
+    }
+    let unknown = edited(&text, |v| v["stream"]["median"] = true.into());
+    assert!(matches!(
+        Model::from_json(&unknown, None),
+        Err(ModelError::Malformed(_))
+    ));
+}

@@ -8,16 +8,17 @@
 //! `config/model.json` is exactly `odbot train --out config/model.json` (the default seed),
 //! and `.ci/run` checks that it reproduces bit for bit.
 
+use crate::perception::condition::Conditioning;
 use crate::perception::dataset;
-use crate::perception::features::{FeatureSettings, FEATURE_SET};
+use crate::perception::features::FeatureSettings;
 use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
-use crate::perception::model::DescriptorSettings;
+use crate::perception::model::{DescriptorSettings, RefreshPolicy, StreamSettings};
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
 use crate::plot::{Dash, Figure, Panel, Series};
 use crate::synth::{self, SynthKind};
 use anyhow::Context;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::PathBuf;
 
 /// The seed of the shipped model.
 pub const DEFAULT_SEED: u64 = 2006;
@@ -32,11 +33,14 @@ pub struct TrainingData {
 
 /// Builds the datasets with the default feature settings: training on video C, validation
 /// on the three rendered approach sequences (each with its own first frame as reference).
-pub fn default_data(settings: FeatureSettings) -> anyhow::Result<TrainingData> {
-    let train = synth::dataset(SynthKind::C, settings).context("features of video C")?;
+pub fn default_data(
+    settings: FeatureSettings,
+    refresh: Option<RefreshPolicy>,
+) -> anyhow::Result<TrainingData> {
+    let train = synth::dataset(SynthKind::C, settings, refresh).context("features of video C")?;
     let parts = (1..=3)
         .map(|i| {
-            synth::dataset(SynthKind::Rendered(i), settings)
+            synth::dataset(SynthKind::Rendered(i), settings, refresh)
                 .with_context(|| format!("features of sequence r{i}"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
@@ -53,7 +57,7 @@ fn descriptor_settings(settings: FeatureSettings, data: &TrainingData) -> Descri
     extra.insert("training_set".to_string(), data.train_name.clone());
     extra.insert("validation_set".to_string(), data.validation_name.clone());
     DescriptorSettings {
-        feature_set: FEATURE_SET.to_string(),
+        feature_set: settings.feature_set_name(),
         htd_mode: settings.htd_mode_name().to_string(),
         dcd_variant: settings.dcd_variant_name().to_string(),
         zeroed_groups: Vec::new(),
@@ -61,36 +65,44 @@ fn descriptor_settings(settings: FeatureSettings, data: &TrainingData) -> Descri
     }
 }
 
-/// Training reads only the embedded videos, so every failure here is one at run time (exit 1):
-/// features that cannot be computed, an output that cannot be written.
-pub fn run(
-    out: &Path,
-    seed: u64,
-    report: Option<&Path>,
-    plot: Option<&Path>,
-    zero: &[DescriptorGroup],
-) -> Result<(), super::CliError> {
-    use super::Classify;
-    train(out, seed, report, plot, zero).failed()
+/// What `odbot train` was asked for.
+#[derive(Clone, Debug)]
+pub struct TrainArgs {
+    pub out: PathBuf,
+    pub seed: u64,
+    pub report: Option<PathBuf>,
+    pub plot: Option<PathBuf>,
+    /// Descriptor groups whose inputs are zeroed (ablation).
+    pub zero: Vec<DescriptorGroup>,
+    /// The frame conditioning of the feature set trained on.
+    pub conditioning: Conditioning,
+    /// How the model runs over a stream; the training features use its reference refresh.
+    pub stream: StreamSettings,
 }
 
-fn train(
-    out: &Path,
-    seed: u64,
-    report: Option<&Path>,
-    plot: Option<&Path>,
-    zero: &[DescriptorGroup],
-) -> anyhow::Result<()> {
+/// Training reads only the embedded videos, so every failure here is one at run time (exit 1):
+/// features that cannot be computed, an output that cannot be written.
+pub fn run(args: &TrainArgs) -> Result<(), super::CliError> {
+    use super::Classify;
+    train(args).failed()
+}
+
+fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    let (out, seed) = (args.out.as_path(), args.seed);
+    let (report, plot, zero) = (args.report.as_deref(), args.plot.as_deref(), &args.zero);
     // The output's directory first: a path that cannot be written fails now, not after the
     // minutes of training.
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("{}: cannot create", dir.display()))?;
     }
-    let settings = FeatureSettings::default();
+    let settings = FeatureSettings {
+        conditioning: args.conditioning,
+        ..FeatureSettings::default()
+    };
     eprintln!("odbot train: computing features of the training and validation videos ...");
     let t0 = std::time::Instant::now();
-    let data = default_data(settings)?;
+    let data = default_data(settings, args.stream.reference_refresh)?;
     eprintln!(
         "odbot train: {} training frames, {} validation frames ({:.1} s); training 4 hidden sizes x 16 restarts",
         data.train.len(),
@@ -99,6 +111,7 @@ fn train(
     );
     let mut config = TrainConfig::thesis(seed, descriptor_settings(settings, &data));
     config.zeroed_groups = zero.to_vec();
+    config.stream = args.stream;
     let t1 = std::time::Instant::now();
     let (model, rep) = train_and_select(&data.train, &data.validation, &config, |p: &Progress| {
         eprintln!(

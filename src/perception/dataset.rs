@@ -4,6 +4,7 @@
 //! depend on the simulator that renders them).
 
 use super::features::{FeatureError, FeatureExtractor, FeatureSettings};
+use super::model::RefreshPolicy;
 use super::train::Dataset;
 use crate::vision::RgbImage;
 
@@ -12,12 +13,37 @@ pub fn from_frames(
     frames: impl IntoIterator<Item = (RgbImage, f64)>,
     settings: FeatureSettings,
 ) -> Result<Dataset, FeatureError> {
+    from_frames_refreshed(frames, settings, None)
+}
+
+/// Like [`from_frames`], with the reference refreshed by `refresh` as the perception stage
+/// does at run time, except that the gate reads the desired presence instead of the
+/// network's (the network does not exist yet while its training data is computed; a trained
+/// network that tracks the desired presence gates the same frames).
+pub fn from_frames_refreshed(
+    frames: impl IntoIterator<Item = (RgbImage, f64)>,
+    settings: FeatureSettings,
+    refresh: Option<RefreshPolicy>,
+) -> Result<Dataset, FeatureError> {
     let mut fx = FeatureExtractor::new(settings);
     let mut inputs = Vec::new();
     let mut targets = Vec::new();
+    let mut clear_streak = 0;
     for (img, desired) in frames {
-        inputs.push(fx.features(&img)?);
+        let d = fx.describe(&img)?;
+        inputs.push(fx.features_of(&d)?);
         targets.push(desired);
+        if let Some(policy) = refresh {
+            if desired < policy.below {
+                clear_streak += 1;
+                if clear_streak >= policy.frames {
+                    fx.set_reference(d);
+                    clear_streak = 0;
+                }
+            } else {
+                clear_streak = 0;
+            }
+        }
     }
     Ok(Dataset { inputs, targets })
 }

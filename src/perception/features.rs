@@ -11,9 +11,15 @@
 //! | 4 | `ehd_amount` | amount of edges in the centre: sum of its 80 reconstructed local bins |
 //!
 //! The values are raw matching distances (the scaling to the network's input range belongs to
-//! the model). The DCD variant and the HTD mode are [`FeatureSettings`], recorded in every
-//! model file so a model is only ever fed features computed the way it was trained.
+//! the model). The DCD variant, the HTD mode and the frame conditioning are [`FeatureSettings`],
+//! recorded in every model file so a model is only ever fed features computed the way it was
+//! trained.
+//!
+//! Feature sets, by the name model files carry: `senlet2006-table5` is Table 5 on the raw frame
+//! (the thesis); a `+half` and/or `+gain` suffix means the same five values on the frame after
+//! [`super::condition`] halved its resolution and/or normalised its gain.
 
+use super::condition::{Conditioner, Conditioning};
 use crate::vision::htd::{HtdError, HtdMode};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
 use thiserror::Error;
@@ -29,13 +35,48 @@ pub struct FeatureSettings {
     pub htd_mode: HtdMode,
     /// DCD matching with the variance term (XM default when both carry variance) or without.
     pub dcd_variance: bool,
+    /// What is done to the frame before it is described.
+    pub conditioning: Conditioning,
 }
 
-/// Name of this feature vector definition, stored in model files: a model only runs on
-/// features computed the way it was trained.
+/// Name of the thesis' feature vector definition (Table 5 on the raw frame), stored in model
+/// files: a model only runs on features computed the way it was trained.
 pub const FEATURE_SET: &str = "senlet2006-table5";
+/// Feature-set suffix: the frame is described at half resolution.
+const HALF_SUFFIX: &str = "+half";
+/// Feature-set suffix: the frame's gain is normalised before it is described.
+const GAIN_SUFFIX: &str = "+gain";
 
 impl FeatureSettings {
+    /// The feature set's name as model files store it: [`FEATURE_SET`] plus one suffix per
+    /// conditioning step.
+    pub fn feature_set_name(&self) -> String {
+        let mut name = FEATURE_SET.to_string();
+        if self.conditioning.half_resolution {
+            name.push_str(HALF_SUFFIX);
+        }
+        if self.conditioning.normalize_gain {
+            name.push_str(GAIN_SUFFIX);
+        }
+        name
+    }
+
+    /// The conditioning a feature-set name asks for; `None` for a name this build does not
+    /// compute.
+    pub fn conditioning_of(feature_set: &str) -> Option<Conditioning> {
+        let mut rest = feature_set.strip_prefix(FEATURE_SET)?;
+        let mut c = Conditioning::NONE;
+        if let Some(r) = rest.strip_prefix(HALF_SUFFIX) {
+            c.half_resolution = true;
+            rest = r;
+        }
+        if let Some(r) = rest.strip_prefix(GAIN_SUFFIX) {
+            c.normalize_gain = true;
+            rest = r;
+        }
+        rest.is_empty().then_some(c)
+    }
+
     /// The HTD mode as model files name it.
     pub fn htd_mode_name(&self) -> &'static str {
         match self.htd_mode {
@@ -68,6 +109,17 @@ impl FeatureSettings {
         Some(Self {
             htd_mode,
             dcd_variance,
+            conditioning: Conditioning::NONE,
+        })
+    }
+
+    /// The settings a model file names (feature set, HTD mode, DCD variant); `None` when any
+    /// name is unknown to this build.
+    pub fn from_model_names(feature_set: &str, htd_mode: &str, dcd_variant: &str) -> Option<Self> {
+        let conditioning = Self::conditioning_of(feature_set)?;
+        Some(Self {
+            conditioning,
+            ..Self::from_names(htd_mode, dcd_variant)?
         })
     }
 }
@@ -77,6 +129,7 @@ impl Default for FeatureSettings {
         Self {
             htd_mode: HtdMode::Resample,
             dcd_variance: false,
+            conditioning: Conditioning::NONE,
         }
     }
 }
@@ -165,6 +218,7 @@ impl Extractors {
 /// descriptors and the extractors' scratch buffers.
 pub struct FeatureExtractor {
     settings: FeatureSettings,
+    conditioner: Conditioner,
     x: Extractors,
     reference: Option<FrameDescriptors>,
 }
@@ -173,6 +227,7 @@ impl FeatureExtractor {
     pub fn new(settings: FeatureSettings) -> Self {
         Self {
             settings,
+            conditioner: Conditioner::new(settings.conditioning),
             x: Extractors::new(settings),
             reference: None,
         }
@@ -182,11 +237,19 @@ impl FeatureExtractor {
         self.settings
     }
 
+    /// The frame the last [`FeatureExtractor::describe`] described, when conditioning changed
+    /// it (`None` without conditioning: then it is the frame given).
+    pub fn last_conditioned(&self) -> Option<&RgbImage> {
+        self.conditioner.last()
+    }
+
     /// Describes a frame (the per-frame descriptor set: DCD centre and whole, HTD and EHD
-    /// centre).
-    pub fn describe(&mut self, img: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
-        let (w, h) = (img.width(), img.height());
-        let centre_rect = Region::Center.rect(w, h);
+    /// centre), after the settings' conditioning. Sizes in the result are the camera frame's.
+    pub fn describe(&mut self, frame: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
+        let (w, h) = (frame.width(), frame.height());
+        let img = self.conditioner.apply(frame);
+        let (cw, ch) = (img.width(), img.height());
+        let centre_rect = Region::Center.rect(cw, ch);
         let centre = img.crop(centre_rect);
         let centre_htd = self.x.htd.extract(&centre)?;
         // Both DCDs from one grouping of the frame's colours.
@@ -267,6 +330,36 @@ pub fn smooth(series: &[f64], window: usize) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn feature_set_names_round_trip_and_unknown_ones_are_refused() {
+        for (half_resolution, normalize_gain) in
+            [(false, false), (true, false), (false, true), (true, true)]
+        {
+            let s = FeatureSettings {
+                conditioning: Conditioning {
+                    half_resolution,
+                    normalize_gain,
+                },
+                ..FeatureSettings::default()
+            };
+            let name = s.feature_set_name();
+            assert_eq!(
+                FeatureSettings::from_model_names(&name, "resample", "plain"),
+                Some(s),
+                "{name}"
+            );
+        }
+        assert_eq!(FeatureSettings::default().feature_set_name(), FEATURE_SET);
+        for bad in [
+            "table5",
+            "senlet2006-table5+gain+half",
+            "senlet2006-table5+half+half",
+            "senlet2006-table5+blur",
+        ] {
+            assert_eq!(FeatureSettings::conditioning_of(bad), None, "{bad}");
+        }
+    }
 
     #[test]
     fn smoothing_keeps_length_and_constant_series() {

@@ -2,6 +2,8 @@
 //! 8). Pure computation: frames in, features and presence out; no clock, no threads, no I/O
 //! besides reading and writing the model file.
 //!
+//! - [`condition`]: what the robust feature sets do to a frame before describing it (half
+//!   resolution, gain normalisation).
 //! - [`features`]: the Table 5 feature vector of a frame against the reference frame.
 //! - [`mlp`]: the presence network at inference time (forward pass, input scaling, ablation
 //!   mask); the perception stage calls it on every frame.
@@ -11,6 +13,7 @@
 //! - [`train`]: training of the candidate networks and the thesis' selection rule, called by
 //!   `odbot train`.
 
+pub mod condition;
 pub mod dataset;
 pub mod features;
 pub mod mlp;

@@ -103,12 +103,62 @@ pub struct Provenance {
     pub training: TrainingParameters,
 }
 
+/// When the perception stage takes a new reference frame (thesis future work): after
+/// `frames` consecutive frames whose presence stayed below `below`, the current frame becomes
+/// the reference, so slow changes of lighting and scenery do not accumulate into presence, while
+/// a frame with an obstacle in view never becomes the reference.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefreshPolicy {
+    /// Presence below which a frame counts as obstacle-free.
+    pub below: f64,
+    /// Consecutive obstacle-free frames before the current one becomes the reference.
+    pub frames: u32,
+}
+
+/// How a model is run over a stream of frames, recorded with it because it was selected that
+/// way. The thesis model has the thesis' rules (first frame = reference for ever, no smoothing)
+/// and its file has no `stream` section.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamSettings {
+    /// Presence-gated reference refresh; `None` keeps the first frame.
+    #[serde(default)]
+    pub reference_refresh: Option<RefreshPolicy>,
+    /// The presence is the mean of the network's outputs on the last `smoothing_frames`
+    /// frames (1 = the current frame's output only).
+    pub smoothing_frames: u32,
+}
+
+/// Most frames the presence may be averaged over (a longer window delays the reaction).
+pub const MAX_SMOOTHING_FRAMES: u32 = 8;
+
+impl StreamSettings {
+    /// The thesis' rules.
+    pub const THESIS: StreamSettings = StreamSettings {
+        reference_refresh: None,
+        smoothing_frames: 1,
+    };
+
+    fn is_thesis(&self) -> bool {
+        *self == Self::THESIS
+    }
+}
+
+impl Default for StreamSettings {
+    fn default() -> Self {
+        Self::THESIS
+    }
+}
+
 /// A loaded or freshly trained model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Model {
     pub net: PresenceNet,
     pub descriptors: DescriptorSettings,
     pub provenance: Provenance,
+    /// How it runs over a stream (reference refresh, smoothing).
+    pub stream: StreamSettings,
 }
 
 /// Why a model file could not be read or written.
@@ -146,6 +196,8 @@ pub enum ModelError {
         zeroed: [bool; INPUT_COUNT],
         groups: Vec<DescriptorGroup>,
     },
+    #[error("stream section: {0}")]
+    Stream(String),
     #[error("provenance field {0} is not a finite number")]
     NonFiniteProvenance(&'static str),
 }
@@ -174,6 +226,8 @@ struct ModelFile {
     inputs: InputsSection,
     descriptors: DescriptorSettings,
     provenance: Provenance,
+    #[serde(default, skip_serializing_if = "StreamSettings::is_thesis")]
+    stream: StreamSettings,
 }
 
 /// The shipped default model (`config/model.json`), built into the binary so every command
@@ -225,6 +279,7 @@ impl Model {
             },
             descriptors: self.descriptors.clone(),
             provenance: self.provenance.clone(),
+            stream: self.stream,
         };
         let mut text = serde_json::to_string_pretty(&file).map_err(ModelError::Malformed)?;
         text.push('\n');
@@ -289,10 +344,26 @@ impl Model {
                 groups: file.descriptors.zeroed_groups,
             });
         }
+        let stream = file.stream;
+        if !(1..=MAX_SMOOTHING_FRAMES).contains(&stream.smoothing_frames) {
+            return Err(ModelError::Stream(format!(
+                "smoothing_frames is {}, expected 1 to {MAX_SMOOTHING_FRAMES}",
+                stream.smoothing_frames
+            )));
+        }
+        if let Some(r) = stream.reference_refresh {
+            if !(r.below.is_finite() && (0.0..=1.0).contains(&r.below) && r.frames >= 1) {
+                return Err(ModelError::Stream(format!(
+                    "reference_refresh needs below in [0, 1] and frames >= 1, got {} and {}",
+                    r.below, r.frames
+                )));
+            }
+        }
         Ok(Self {
             net: PresenceNet { scaling, mask, mlp },
             descriptors: file.descriptors,
             provenance: file.provenance,
+            stream,
         })
     }
 

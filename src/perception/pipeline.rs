@@ -9,26 +9,17 @@
 
 use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET};
 use super::mlp::{InputMask, PresenceEstimator};
-use super::model::Model;
+use super::model::{Model, MAX_SMOOTHING_FRAMES};
 use super::sides::{SideExtractor, SidePresence};
 use crate::vision::dcd::DominantColor;
 use crate::vision::RgbImage;
-use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// When to take a new reference frame.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RefreshPolicy {
-    /// Presence below which a frame counts as obstacle-free.
-    pub below: f64,
-    /// Consecutive obstacle-free frames before the current one becomes the reference.
-    pub frames: u32,
-}
+pub use super::model::RefreshPolicy;
 
 #[derive(Debug, Error)]
 pub enum PerceptionError {
-    #[error("model was trained on feature set {0:?}; this build computes {FEATURE_SET:?}")]
+    #[error("model was trained on feature set {0:?}; this build computes {FEATURE_SET:?}, optionally with the suffixes +half and +gain (in that order)")]
     FeatureSet(String),
     #[error("model names descriptor settings this build does not know: HTD mode {htd:?}, DCD variant {dcd:?}")]
     Settings { htd: String, dcd: String },
@@ -39,8 +30,11 @@ pub enum PerceptionError {
 pub struct FrameResult {
     /// The raw Table 5 features.
     pub features: Features,
-    /// Obstacle presence in [0, 1].
+    /// Obstacle presence in [0, 1]: the network's output, averaged over the model's smoothing
+    /// window.
     pub presence: f64,
+    /// The network's output on this frame alone.
+    pub raw_presence: f64,
     /// Whether this frame became the reference.
     pub new_reference: bool,
 }
@@ -50,6 +44,10 @@ pub struct Perception {
     estimator: PresenceEstimator,
     refresh: Option<RefreshPolicy>,
     clear_streak: u32,
+    /// The centre's recent raw presences (the model's smoothing window).
+    recent: Window,
+    /// The sides' recent raw presences, left and right.
+    recent_sides: [Window; 2],
     /// Side presences, when enabled ([`Perception::enable_sides`]).
     sides: Option<SideState>,
 }
@@ -62,33 +60,35 @@ struct SideState {
 }
 
 impl Perception {
-    /// Perception with `model`'s descriptor settings; `zero` overrides the model's own
-    /// ablation mask when given (`odbot presence --zero`).
+    /// Perception with `model`'s descriptor and stream settings; `zero` overrides the model's
+    /// own ablation mask when given (`odbot presence --zero`), `refresh` its reference policy.
     pub fn new(
         model: &Model,
         zero: Option<InputMask>,
         refresh: Option<RefreshPolicy>,
     ) -> Result<Self, PerceptionError> {
         let d = &model.descriptors;
-        if d.feature_set != FEATURE_SET {
+        if FeatureSettings::conditioning_of(&d.feature_set).is_none() {
             return Err(PerceptionError::FeatureSet(d.feature_set.clone()));
         }
         let settings =
-            FeatureSettings::from_names(&d.htd_mode, &d.dcd_variant).ok_or_else(|| {
-                PerceptionError::Settings {
+            FeatureSettings::from_model_names(&d.feature_set, &d.htd_mode, &d.dcd_variant)
+                .ok_or_else(|| PerceptionError::Settings {
                     htd: d.htd_mode.clone(),
                     dcd: d.dcd_variant.clone(),
-                }
-            })?;
+                })?;
         let mut net = model.net.clone();
         if let Some(mask) = zero {
             net.mask = mask;
         }
+        let window = model.stream.smoothing_frames;
         Ok(Self {
             features: FeatureExtractor::new(settings),
             estimator: PresenceEstimator::new(net),
-            refresh,
+            refresh: refresh.or(model.stream.reference_refresh),
             clear_streak: 0,
+            recent: Window::new(window),
+            recent_sides: [Window::new(window), Window::new(window)],
             sides: None,
         })
     }
@@ -116,11 +116,14 @@ impl Perception {
     pub fn process_sides(&mut self, img: &RgbImage) -> Option<Result<SidePresence, FeatureError>> {
         let state = self.sides.as_mut()?;
         let whole = state.last_whole.as_ref()?;
+        // The sides are described on the frame the centre was: the conditioned one.
+        let img = self.features.last_conditioned().unwrap_or(img);
         let result = state.extractor.describe(img).and_then(|d| {
             let [lf, rf] = state.extractor.features_of(&d, whole)?;
+            let [wl, wr] = &mut self.recent_sides;
             Ok(SidePresence {
-                left: self.estimator.presence(&lf),
-                right: self.estimator.presence(&rf),
+                left: wl.push(self.estimator.presence(&lf)),
+                right: wr.push(self.estimator.presence(&rf)),
                 left_features: lf,
                 right_features: rf,
             })
@@ -136,6 +139,8 @@ impl Perception {
     pub fn reset_reference(&mut self) {
         self.features.clear_reference();
         self.clear_streak = 0;
+        self.recent.clear();
+        self.recent_sides.iter_mut().for_each(Window::clear);
         if let Some(s) = &mut self.sides {
             s.extractor.clear_reference();
             s.last_whole = None;
@@ -150,7 +155,8 @@ impl Perception {
         if let Some(s) = &mut self.sides {
             s.last_whole = Some(described.whole_dcd.clone());
         }
-        let presence = self.estimator.presence(&features);
+        let raw_presence = self.estimator.presence(&features);
+        let presence = self.recent.push(raw_presence);
         let mut new_reference = first;
         if let Some(policy) = self.refresh {
             if presence < policy.below {
@@ -171,17 +177,55 @@ impl Perception {
         Ok(FrameResult {
             features,
             presence,
+            raw_presence,
             new_reference,
         })
     }
 
-    /// With sides enabled, describes `img`'s side regions as the side reference.
+    /// With sides enabled, describes `img`'s side regions (after the conditioning the centre
+    /// went through) as the side reference.
     fn take_side_reference(&mut self, img: &RgbImage) -> Result<(), FeatureError> {
         if let Some(s) = &mut self.sides {
+            let img = self.features.last_conditioned().unwrap_or(img);
             let d = s.extractor.describe(img)?;
             s.extractor.set_reference(d);
         }
         Ok(())
+    }
+}
+
+/// The last `len` raw presences and their mean.
+#[derive(Clone, Debug)]
+struct Window {
+    values: [f64; MAX_SMOOTHING_FRAMES as usize],
+    len: usize,
+    next: usize,
+    filled: usize,
+}
+
+impl Window {
+    /// A window of `len` frames (clamped to 1..=[`MAX_SMOOTHING_FRAMES`]; the model file
+    /// loader has already refused other values).
+    fn new(len: u32) -> Self {
+        Self {
+            values: [0.0; MAX_SMOOTHING_FRAMES as usize],
+            len: (len.clamp(1, MAX_SMOOTHING_FRAMES)) as usize,
+            next: 0,
+            filled: 0,
+        }
+    }
+
+    /// Adds a value; returns the mean of the values in the window (fewer at the start).
+    fn push(&mut self, v: f64) -> f64 {
+        self.values[self.next] = v;
+        self.next = (self.next + 1) % self.len;
+        self.filled = (self.filled + 1).min(self.len);
+        self.values[..self.filled].iter().sum::<f64>() / self.filled as f64
+    }
+
+    fn clear(&mut self) {
+        self.next = 0;
+        self.filled = 0;
     }
 }
 
@@ -246,5 +290,41 @@ mod tests {
                 s.right
             );
         }
+    }
+
+    #[test]
+    fn presence_is_the_mean_of_the_smoothing_window_and_restarts_with_the_reference() {
+        let mut model = crate::perception::model::Model::builtin().expect("built-in model");
+        model.stream.smoothing_frames = 3;
+        let renderer = Renderer::new(
+            Camera::default(),
+            Backdrop::default_with_seed(11, GroundColors::default()),
+        );
+        let mut p = Perception::new(&model, None, None).expect("model");
+        let mut raw = Vec::new();
+        for (i, x) in [None, Some(0.0), Some(0.1), Some(-0.1), Some(0.0)]
+            .into_iter()
+            .enumerate()
+        {
+            let r = p.process(&frame(&renderer, x)).expect("features");
+            raw.push(r.raw_presence);
+            let window = &raw[raw.len().saturating_sub(3)..];
+            let mean = window.iter().sum::<f64>() / window.len() as f64;
+            assert!(
+                (r.presence - mean).abs() < 1e-12,
+                "frame {i}: {} vs {mean}",
+                r.presence
+            );
+        }
+        assert!(
+            raw[1] > raw[0] + 0.1,
+            "the barrel raises the raw presence: {raw:?}"
+        );
+        p.reset_reference();
+        let r = p.process(&frame(&renderer, None)).expect("features");
+        assert_eq!(
+            r.presence, r.raw_presence,
+            "a new reference starts a new window"
+        );
     }
 }

@@ -54,7 +54,9 @@ use super::mlp::{
     sigmoid, DescriptorGroup, InputMask, InputScaling, LayerParams, Mlp, MlpError, PresenceNet,
     INPUT_COUNT,
 };
-use super::model::{hash_samples, DescriptorSettings, Model, Provenance, TrainingParameters};
+use super::model::{
+    hash_samples, DescriptorSettings, Model, Provenance, StreamSettings, TrainingParameters,
+};
 use crate::rng::Rng;
 use nalgebra::{DMatrix, DVector};
 
@@ -182,6 +184,9 @@ pub struct TrainConfig {
     pub selection: SelectionRule,
     /// Stored in the model as given, except `zeroed_groups`, which is set from the field above.
     pub descriptors: DescriptorSettings,
+    /// How the model runs over a stream; stored in the model as given (the caller computed
+    /// the features with the same reference policy).
+    pub stream: StreamSettings,
 }
 
 impl TrainConfig {
@@ -201,6 +206,7 @@ impl TrainConfig {
             zeroed_groups: Vec::new(),
             selection: SelectionRule::default(),
             descriptors,
+            stream: StreamSettings::THESIS,
         }
     }
 
@@ -847,6 +853,7 @@ pub fn train_and_select(
         net,
         descriptors,
         provenance,
+        stream: config.stream,
     };
     let report = Report {
         candidates,
