@@ -187,6 +187,8 @@ pub struct TrainConfig {
     /// How the model runs over a stream; stored in the model as given (the caller computed
     /// the features with the same reference policy).
     pub stream: StreamSettings,
+    /// Threads training networks at once (the result does not depend on it).
+    pub threads: usize,
 }
 
 impl TrainConfig {
@@ -207,6 +209,7 @@ impl TrainConfig {
             selection: SelectionRule::default(),
             descriptors,
             stream: StreamSettings::THESIS,
+            threads: 1,
         }
     }
 
@@ -701,6 +704,60 @@ fn train_network(
     (trainer.layers(), epoch, stop)
 }
 
+/// Trains one candidate network and scores it on both sets.
+#[allow(clippy::too_many_arguments)]
+fn train_candidate(
+    x: &DMatrix<f64>,
+    t: &DVector<f64>,
+    train: &Dataset,
+    validation: &Dataset,
+    hidden: usize,
+    restart: usize,
+    config: &TrainConfig,
+    scaling: InputScaling,
+    mask: InputMask,
+) -> (Candidate, Option<PresenceNet>) {
+    let seed = restart_seed(config.seed, hidden, restart);
+    let (layers, epochs, stop) = train_network(x, t, hidden, seed, config);
+    // A diverged network (or one whose weights left the allowed range) has no usable
+    // weights: it stays in the report with NaN scores and is never selected.
+    let net = Mlp::from_layers(&layers)
+        .ok()
+        .map(|mlp| PresenceNet { scaling, mask, mlp });
+    let (train_mse, validation_mse, slope) = match &net {
+        Some(net) => {
+            let (_, train_mse) = evaluate(net, train);
+            let (outputs, validation_mse) = evaluate(net, validation);
+            let slope = slope_similarity(
+                &outputs,
+                &validation.targets,
+                config.selection.slope_smoothing_half_width,
+            );
+            (train_mse, validation_mse, slope)
+        }
+        None => (f64::NAN, f64::NAN, f64::NAN),
+    };
+    let stop = if net.is_none() {
+        StopReason::Diverged
+    } else {
+        stop
+    };
+    let candidate = Candidate {
+        hidden_neurons: hidden,
+        restart,
+        seed,
+        epochs,
+        stop,
+        train_mse,
+        validation_mse,
+        slope_similarity: slope,
+        passed_train: false,
+        passed_validation: false,
+        selected: false,
+    };
+    (candidate, net)
+}
+
 /// Network outputs over a data set and their MSE against its targets, through the same
 /// inference path the robot uses.
 fn evaluate(net: &PresenceNet, data: &Dataset) -> (Vec<f64>, f64) {
@@ -746,73 +803,71 @@ pub fn train_and_select(
     let x = DMatrix::from_fn(scaled.len(), INPUT_COUNT, |i, k| scaled[i][k]);
     let t = DVector::from_column_slice(&train.targets);
 
-    let network_count = config.hidden_sizes.len() * config.restarts;
-    let mut candidates = Vec::with_capacity(network_count);
-    let mut nets = Vec::with_capacity(network_count);
-    for &hidden in &config.hidden_sizes {
-        for restart in 0..config.restarts {
-            let seed = restart_seed(config.seed, hidden, restart);
-            let (layers, epochs, stop) = train_network(&x, &t, hidden, seed, config);
-            // A diverged network (or one whose weights left the allowed range) has no
-            // usable weights: it stays in the report with NaN scores and is never selected.
-            let net = Mlp::from_layers(&layers)
-                .ok()
-                .map(|mlp| PresenceNet { scaling, mask, mlp });
-            let (train_mse, validation_mse, slope) = match &net {
-                Some(net) => {
-                    let (_, train_mse) = evaluate(net, train);
-                    let (outputs, validation_mse) = evaluate(net, validation);
-                    let slope = slope_similarity(
-                        &outputs,
-                        &validation.targets,
-                        config.selection.slope_smoothing_half_width,
-                    );
-                    (train_mse, validation_mse, slope)
+    // Every network is trained from its own seed, so the result is the same whatever the
+    // number of threads and whatever order they finish in: workers take the next job index,
+    // the calling thread reports progress as results arrive and files them by index.
+    let jobs: Vec<(usize, usize)> = config
+        .hidden_sizes
+        .iter()
+        .flat_map(|&h| (0..config.restarts).map(move |r| (h, r)))
+        .collect();
+    let network_count = jobs.len();
+    let threads = config.threads.clamp(1, network_count);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut results: Vec<Option<(Candidate, Option<PresenceNet>)>> =
+        (0..network_count).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        for _ in 0..threads {
+            let (tx, next, jobs, x, t) = (tx.clone(), &next, &jobs, &x, &t);
+            scope.spawn(move || loop {
+                let index = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&(hidden, restart)) = jobs.get(index) else {
+                    break;
+                };
+                let trained = train_candidate(
+                    x, t, train, validation, hidden, restart, config, scaling, mask,
+                );
+                if tx.send((index, trained)).is_err() {
+                    break;
                 }
-                None => (f64::NAN, f64::NAN, f64::NAN),
-            };
-            let stop = if net.is_none() {
-                StopReason::Diverged
-            } else {
-                stop
-            };
+            });
+        }
+        drop(tx);
+        for (done, (index, (candidate, net))) in rx.iter().enumerate() {
             let p = Progress {
-                network_index: candidates.len(),
+                network_index: done,
                 network_count,
-                hidden_neurons: hidden,
-                restart,
-                epochs,
-                train_mse,
-                stop,
+                hidden_neurons: candidate.hidden_neurons,
+                restart: candidate.restart,
+                epochs: candidate.epochs,
+                train_mse: candidate.train_mse,
+                stop: candidate.stop,
             };
             tracing::debug!(
-                hidden_neurons = hidden,
-                restart,
-                epochs,
-                train_mse,
-                validation_mse,
-                slope_similarity = slope,
-                ?stop,
+                hidden_neurons = candidate.hidden_neurons,
+                restart = candidate.restart,
+                epochs = candidate.epochs,
+                train_mse = candidate.train_mse,
+                validation_mse = candidate.validation_mse,
+                slope_similarity = candidate.slope_similarity,
+                stop = ?candidate.stop,
                 "trained presence network {}/{}",
-                p.network_index + 1,
+                done + 1,
                 network_count
             );
             progress(&p);
-            candidates.push(Candidate {
-                hidden_neurons: hidden,
-                restart,
-                seed,
-                epochs,
-                stop,
-                train_mse,
-                validation_mse,
-                slope_similarity: slope,
-                passed_train: false,
-                passed_validation: false,
-                selected: false,
-            });
-            nets.push(net);
+            results[index] = Some((candidate, net));
         }
+    });
+    let mut candidates = Vec::with_capacity(network_count);
+    let mut nets = Vec::with_capacity(network_count);
+    for r in results {
+        // Every index was sent exactly once (a worker that panicked would have ended the
+        // scope with that panic first).
+        let (c, n) = r.ok_or(TrainError::NothingSelected)?;
+        candidates.push(c);
+        nets.push(n);
     }
 
     let selected = select(&mut candidates, &config.selection).ok_or(TrainError::NothingSelected)?;
@@ -1155,8 +1210,19 @@ mod tests {
             .expect("trains");
         let (b, rb) = train_and_select(&train, &val, &small_config(21), |_| {}).expect("trains");
         let (c, _) = train_and_select(&train, &val, &small_config(22), |_| {}).expect("trains");
+        let threaded = TrainConfig {
+            threads: 3,
+            ..small_config(21)
+        };
+        let (d, rd) = train_and_select(&train, &val, &threaded, |_| {}).expect("trains");
         assert_eq!(weight_bits(&a), weight_bits(&b));
         assert_eq!(ra, rb);
+        assert_eq!(
+            weight_bits(&a),
+            weight_bits(&d),
+            "threads do not change the model"
+        );
+        assert_eq!(ra, rd, "nor the report");
         assert_ne!(weight_bits(&a), weight_bits(&c));
         // One progress report per network, in training order.
         assert_eq!(seen.len(), 4);
