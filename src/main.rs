@@ -134,16 +134,28 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Writes one of the thesis' synthetic videos (c: training, d/e: test, v: validation stand-in).
+    /// Writes one of the thesis' synthetic videos (c: training, d/e: test, v: validation
+    /// stand-in, r1-r3: rendered approaches), or with `random` a randomised training set.
     Synth {
-        /// c, d, e or v.
+        /// c, d, e, v, r1, r2, r3, or random.
         kind: String,
-        /// A directory (numbered PNG frames, lossless) or a .y4m file (4:4:4).
+        /// A directory (numbered PNG frames, lossless) or a .y4m file (4:4:4); for `random`
+        /// the directory that gets one sub-directory per sequence.
         #[arg(long)]
         out: PathBuf,
-        /// CSV of the desired presence per frame.
+        /// CSV of the desired presence per frame (not with `random`: each sequence has its
+        /// own truth.csv).
         #[arg(long)]
-        truth: PathBuf,
+        truth: Option<PathBuf>,
+        /// `random`: the seed of the set (sequence i of a seed is the same whatever --count).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// `random`: number of sequences (60 cover every kind with every nuisance).
+        #[arg(long)]
+        count: Option<usize>,
+        /// `random`: sequences rendered at once (default: the available cores).
+        #[arg(long)]
+        jobs: Option<usize>,
     },
     /// Per-frame features and obstacle presence of a recorded video (first frame = reference).
     Presence {
@@ -276,7 +288,21 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             first,
         }),
         Command::Gps { source, baud, json } => odbot::cli::gps::run(&source, baud, json),
-        Command::Synth { kind, out, truth } => odbot::cli::synth::run(&kind, &out, &truth),
+        Command::Synth {
+            kind,
+            out,
+            truth,
+            seed,
+            count,
+            jobs,
+        } => odbot::cli::synth::run(odbot::cli::synth::SynthArgs {
+            kind: &kind,
+            out: &out,
+            truth: truth.as_deref(),
+            seed,
+            count,
+            jobs,
+        }),
         Command::Presence {
             input,
             model,

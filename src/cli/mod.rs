@@ -9,6 +9,7 @@ pub mod replay;
 pub mod run;
 pub mod simulate;
 pub mod synth;
+pub mod synth_random;
 pub mod train;
 
 /// How a command failed, which decides the exit status (interfaces.md): 2 for bad usage, a

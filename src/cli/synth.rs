@@ -1,6 +1,7 @@
 //! `odbot synth c|d|e|v --out VIDEO --truth CSV`: writes one of the thesis' synthetic videos
 //! (see [`crate::synth`]) as numbered PNG frames (a directory: lossless, what training uses)
-//! or as Y4M 4:4:4 (`.y4m`), and its desired presence per frame.
+//! or as Y4M 4:4:4 (`.y4m`), and its desired presence per frame. `odbot synth random` writes
+//! a randomised training set instead ([`super::synth_random`]).
 
 use super::{Classify, CliError};
 use crate::synth::{self, SynthKind};
@@ -11,13 +12,43 @@ use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
 
-/// An unknown video name is bad input (exit 2); an output that cannot be written is a failure
-/// at run time (exit 1).
-pub fn run(kind: &str, out: &Path, truth: &Path) -> Result<(), CliError> {
-    let kind = SynthKind::parse(kind)
-        .with_context(|| format!("unknown synthetic video {kind:?}: use c, d, e, v, r1, r2 or r3"))
+/// The arguments of `odbot synth`.
+#[derive(Clone, Copy, Debug)]
+pub struct SynthArgs<'a> {
+    pub kind: &'a str,
+    pub out: &'a Path,
+    pub truth: Option<&'a Path>,
+    pub seed: Option<u64>,
+    pub count: Option<usize>,
+    pub jobs: Option<usize>,
+}
+
+/// An unknown video name or arguments that do not go with it are bad input (exit 2); an
+/// output that cannot be written is a failure at run time (exit 1).
+pub fn run(args: SynthArgs<'_>) -> Result<(), CliError> {
+    if args.kind.eq_ignore_ascii_case("random") {
+        return super::synth_random::run(args);
+    }
+    let kind = SynthKind::parse(args.kind)
+        .with_context(|| {
+            format!(
+                "unknown synthetic video {:?}: use c, d, e, v, r1, r2, r3 or random",
+                args.kind
+            )
+        })
         .bad_input()?;
-    write(kind, out, truth).failed()
+    if args.seed.is_some() || args.count.is_some() || args.jobs.is_some() {
+        return Err(anyhow::anyhow!(
+            "--seed, --count and --jobs are for `odbot synth random`, not video {:?}",
+            args.kind
+        ))
+        .bad_input();
+    }
+    let truth = args
+        .truth
+        .with_context(|| format!("video {:?} needs --truth CSV", args.kind))
+        .bad_input()?;
+    write(kind, args.out, truth).failed()
 }
 
 fn write(kind: SynthKind, out: &Path, truth: &Path) -> anyhow::Result<()> {

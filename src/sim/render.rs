@@ -119,6 +119,52 @@ impl Default for SensorEffects {
     }
 }
 
+/// A shadow on the ground (of something out of view: a tree, a pole, a cloud), darkening the
+/// ground's light by `darkness` (0 = none, 1 = black) where it falls. Obstacles stay lit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroundShadow {
+    /// Centre of the shadow on the ground (local ENU metres).
+    pub x_m: f64,
+    pub y_m: f64,
+    pub shape: ShadowShape,
+    pub darkness: f64,
+    /// Width of the soft edge (penumbra), metres.
+    pub soft_m: f64,
+}
+
+/// The outline of a [`GroundShadow`].
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case", tag = "shape")]
+pub enum ShadowShape {
+    /// A straight band `width_m` wide through the centre along compass `bearing_deg` (the
+    /// shadow of a pole or a tree trunk): endless for the camera.
+    Band { width_m: f64, bearing_deg: f64 },
+    /// A round blob (the shadow of a bush or a cloud).
+    Blob { radius_m: f64 },
+}
+
+impl GroundShadow {
+    /// How much of the shadow covers the ground point (x, y): 1 inside, 0 outside, linear
+    /// across the soft edge.
+    pub fn cover(&self, x_m: f64, y_m: f64) -> f64 {
+        let (dx, dy) = (x_m - self.x_m, y_m - self.y_m);
+        // Signed distance outside the shadow's outline.
+        let outside_m = match self.shape {
+            ShadowShape::Band {
+                width_m,
+                bearing_deg,
+            } => {
+                let (s, c) = bearing_deg.to_radians().sin_cos();
+                // Distance across the band: the component along its normal (c, -s).
+                (dx * c - dy * s).abs() - width_m / 2.0
+            }
+            ShadowShape::Blob { radius_m } => dx.hypot(dy) - radius_m,
+        };
+        let soft = self.soft_m.max(1e-6);
+        (0.5 - outside_m / soft).clamp(0.0, 1.0)
+    }
+}
+
 /// Renders frames of a scene. Holds nothing per frame; cheap to share.
 #[derive(Clone, Debug)]
 pub struct Renderer {
@@ -168,6 +214,20 @@ impl Renderer {
         noise_rng: &mut Rng,
         out: &mut Vec<u8>,
     ) {
+        self.render_with_shadows_into(pose, obstacles, &[], effects, noise_rng, out);
+    }
+
+    /// [`Renderer::render_into`] with shadows cast on the ground (the randomised training
+    /// data's moving shadows). Without shadows the pixels are exactly `render_into`'s.
+    pub fn render_with_shadows_into(
+        &self,
+        pose: Pose,
+        obstacles: &[ObstacleLook],
+        shadows: &[GroundShadow],
+        effects: SensorEffects,
+        noise_rng: &mut Rng,
+        out: &mut Vec<u8>,
+    ) {
         let c = self.camera;
         out.clear();
         out.reserve(c.width_px * c.height_px * 3);
@@ -188,7 +248,7 @@ impl Renderer {
             for u in 0..c.width_px {
                 let xc = (u as f64 + 0.5 - cx) / c.focal_px;
                 let d: [f64; 3] = std::array::from_fn(|k| ax[k] * xc + ay[k] * yc + az[k]);
-                let rgb = self.shade(pose, &boards, d, pixel_rad);
+                let rgb = self.shade(pose, &boards, shadows, d, pixel_rad);
                 let noise = if effects.noise_sigma > 0.0 {
                     normal.four(noise_rng)
                 } else {
@@ -217,7 +277,14 @@ impl Renderer {
             .unwrap_or_else(|_| RgbImage::from_fn(1, 1, |_, _| [0, 0, 0]))
     }
 
-    fn shade(&self, pose: Pose, boards: &[Billboard], d: [f64; 3], pixel_rad: f64) -> [f32; 3] {
+    fn shade(
+        &self,
+        pose: Pose,
+        boards: &[Billboard],
+        shadows: &[GroundShadow],
+        d: [f64; 3],
+        pixel_rad: f64,
+    ) -> [f32; 3] {
         let cam_z = self.camera.height_m;
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         let ground_t = if d[2] < 0.0 {
@@ -265,7 +332,14 @@ impl Renderer {
             let grazing = (-d[2] / len).max(0.01);
             let footprint_m = dist * pixel_rad / grazing;
             let inv = 1.0 / bd.ground_texel_m;
-            return bd.ground.sample(gx * inv, -gy * inv, footprint_m * inv);
+            let rgb = bd.ground.sample(gx * inv, -gy * inv, footprint_m * inv);
+            if shadows.is_empty() {
+                return rgb;
+            }
+            let light = shadows
+                .iter()
+                .fold(1.0f64, |l, s| l * (1.0 - s.darkness * s.cover(gx, gy)));
+            return rgb.map(|c| (c as f64 * light) as f32);
         }
         // Sky panorama: azimuth clockwise from north across, elevation down the rows.
         let sky = &bd.sky;

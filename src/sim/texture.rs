@@ -277,6 +277,290 @@ pub fn default_barrel(seed: u64, color: [f64; 3]) -> RgbImage {
     })
 }
 
+/// The grounds of the randomised training data ([`crate::synth::random`]), each a tiling
+/// 512x512 texture laid at its own scale ([`GroundKind::texel_m`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundKind {
+    /// The project's default meadow ([`default_ground`]) in green: grass with tufts.
+    Grass,
+    /// Small stones with dark gaps between them.
+    Gravel,
+    /// Dark fine-grained tarmac with light specks.
+    Asphalt,
+    /// Brown earth with clods.
+    Soil,
+    /// Indoor floor: square tiles with grout lines.
+    Tiles,
+    /// Indoor floor: wooden planks with grain and staggered joints.
+    Wood,
+}
+
+impl GroundKind {
+    pub const ALL: [GroundKind; 6] = [
+        GroundKind::Grass,
+        GroundKind::Gravel,
+        GroundKind::Asphalt,
+        GroundKind::Soil,
+        GroundKind::Tiles,
+        GroundKind::Wood,
+    ];
+
+    /// Ground metres per texel: sets the size of the stones, tiles and planks.
+    pub fn texel_m(self) -> f64 {
+        match self {
+            GroundKind::Grass | GroundKind::Soil => 0.02,
+            GroundKind::Gravel | GroundKind::Asphalt => 0.005,
+            GroundKind::Tiles => 0.01,
+            GroundKind::Wood => 0.006,
+        }
+    }
+
+    /// Indoor floors get walls instead of a sky.
+    pub fn is_indoor(self) -> bool {
+        matches!(self, GroundKind::Tiles | GroundKind::Wood)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GroundKind::Grass => "grass",
+            GroundKind::Gravel => "gravel",
+            GroundKind::Asphalt => "asphalt",
+            GroundKind::Soil => "soil",
+            GroundKind::Tiles => "tiles",
+            GroundKind::Wood => "wood",
+        }
+    }
+}
+
+const GROUND_SIZE: usize = 512;
+
+fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
+    let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Cellular (Worley) noise on a tiling lattice of `cells` x `cells` jittered points over a
+/// `size`-texel square: the nearest point's cell and the distances to the nearest and the
+/// second nearest point, in texels.
+fn cellular(seed: u64, x: f64, y: f64, cells: i64, size: usize) -> ((i64, i64), f64, f64) {
+    let cell_px = size as f64 / cells as f64;
+    let (cx, cy) = ((x / cell_px).floor() as i64, (y / cell_px).floor() as i64);
+    let (mut f1, mut f2, mut best) = (f64::INFINITY, f64::INFINITY, (0, 0));
+    for j in -1..=1 {
+        for i in -1..=1 {
+            let (gi, gj) = (cx + i, cy + j);
+            let key = (gi.rem_euclid(cells), gj.rem_euclid(cells));
+            let px = (gi as f64 + 0.1 + 0.8 * lattice_hash(seed, key.0, key.1)) * cell_px;
+            let py = (gj as f64 + 0.1 + 0.8 * lattice_hash(seed ^ 0x77, key.0, key.1)) * cell_px;
+            let d = (px - x).hypot(py - y);
+            if d < f1 {
+                (f2, f1, best) = (f1, d, key);
+            } else if d < f2 {
+                f2 = d;
+            }
+        }
+    }
+    (best, f1, f2)
+}
+
+/// A procedural ground of one kind between two colours (tiles 512x512, seamless).
+pub fn ground(kind: GroundKind, seed: u64, colors: GroundColors) -> RgbImage {
+    let size = GROUND_SIZE;
+    let (dark, light) = (colors.dark, colors.light);
+    match kind {
+        GroundKind::Grass => default_ground(seed, colors),
+        GroundKind::Gravel => RgbImage::from_fn(size, size, |x, y| {
+            let (u, v) = (x as f64 + 0.5, y as f64 + 0.5);
+            let (cell, f1, f2) = cellular(seed, u, v, 80, size);
+            let tone = lattice_hash(seed ^ 0x6A, cell.0, cell.1);
+            // Dark gaps where two stones meet, a little shading towards each stone's rim.
+            let gap = 0.45 + 0.55 * smoothstep(0.0, 1.2, f2 - f1);
+            let rim = 1.0 - 0.12 * smoothstep(1.0, 4.0, f1);
+            let grain = 0.94 + 0.12 * lattice_hash(seed ^ 0x5EED, x as i64, y as i64);
+            to_u8(mix(dark, light, tone).map(|c| c * gap * rim * grain))
+        }),
+        GroundKind::Asphalt => RgbImage::from_fn(size, size, |x, y| {
+            let (u, v) = (x as f64, y as f64);
+            let broad = fbm(seed, u, v, 4, 3, size);
+            let speck = lattice_hash(seed ^ 0x5EED, x as i64, y as i64);
+            let stone = lattice_hash(seed ^ 0xB0B, x as i64 / 2, y as i64 / 2);
+            let t = 0.35 + 0.3 * (broad - 0.5) + 0.3 * (speck - 0.5);
+            let t = if stone > 0.97 { 0.9 } else { t.clamp(0.0, 1.0) };
+            to_u8(mix(dark, light, t))
+        }),
+        GroundKind::Soil => RgbImage::from_fn(size, size, |x, y| {
+            let (u, v) = (x as f64 + 0.5, y as f64 + 0.5);
+            let broad = fbm(seed, u, v, 4, 4, size);
+            let (_, f1, f2) = cellular(seed ^ 0xC10D, u, v, 48, size);
+            let clod = smoothstep(0.0, 3.0, f2 - f1);
+            let speck = lattice_hash(seed ^ 0x5EED, x as i64, y as i64);
+            let t = (0.6 * broad + 0.25 * clod + 0.15 * speck).clamp(0.0, 1.0);
+            to_u8(mix(dark, light, ((t - 0.5) * 1.6 + 0.5).clamp(0.0, 1.0)))
+        }),
+        GroundKind::Tiles => {
+            let tile = 32;
+            // Every other seed lays a checkerboard of the two colours, the others one colour.
+            let checker = seed % 2 == 0;
+            let grout = dark.map(|c| c * 0.55);
+            RgbImage::from_fn(size, size, |x, y| {
+                let (tx, ty) = ((x / tile) as i64, (y / tile) as i64);
+                let (ox, oy) = (x % tile, y % tile);
+                if ox < 2 || oy < 2 {
+                    return to_u8(grout);
+                }
+                let base = if checker && (tx + ty) % 2 == 0 {
+                    dark
+                } else {
+                    light
+                };
+                let tone = 0.95 + 0.1 * lattice_hash(seed, tx, ty);
+                let fine = 0.97 + 0.06 * fbm(seed ^ 0x7113, x as f64, y as f64, 32, 2, size);
+                to_u8(base.map(|c| c * tone * fine))
+            })
+        }
+        GroundKind::Wood => {
+            let plank_w = 32;
+            let plank_l = 256;
+            RgbImage::from_fn(size, size, |x, y| {
+                let row = (y / plank_w) as i64;
+                // Joints staggered by row; rows are planks running along x.
+                let shift = (lattice_hash(seed ^ 0x10, row, 0) * plank_l as f64) as usize;
+                let along = (x + shift) % size;
+                let plank = (row, (along / plank_l) as i64);
+                if y % plank_w == 0 || along % plank_l == 0 {
+                    return to_u8(dark.map(|c| c * 0.6));
+                }
+                let tone = lattice_hash(seed, plank.0, plank.1);
+                // Grain: noise stretched along the plank.
+                let grain = value_noise(
+                    seed ^ 0x6A1,
+                    x as f64 / 64.0,
+                    y as f64 / 2.0,
+                    (size / 64) as i64,
+                    (size / 2) as i64,
+                );
+                let t = (0.5 * tone + 0.5 * grain).clamp(0.0, 1.0);
+                to_u8(mix(dark, light, t))
+            })
+        }
+    }
+}
+
+/// The walls of an indoor scene as a panorama (in place of the sky): a plain wall colour with
+/// soft shading, doors and a dark skirting board just above the floor.
+pub fn indoor_walls(seed: u64, color: [f64; 3]) -> RgbImage {
+    let (w, h) = (1024usize, 256usize);
+    let skirting = color.map(|c| c * 0.45);
+    let door = color.map(|c| c * 0.7);
+    RgbImage::from_fn(w, h, |x, y| {
+        // The last rows are the few degrees above the horizon.
+        if y >= h - 6 {
+            return to_u8(skirting);
+        }
+        let in_door = {
+            let slot = x / 256;
+            let start = (lattice_hash(seed, slot as i64, 0) * 180.0) as usize;
+            let ox = x % 256;
+            ox >= start && ox < start + 60 && y >= h - 60
+        };
+        let shade = 0.85 + 0.15 * fbm(seed ^ 0xA11, x as f64, y as f64, 4, 2, w);
+        to_u8(if in_door { door } else { color }.map(|c| c * shade))
+    })
+}
+
+/// The body of an obstacle face.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaceShape {
+    /// A barrel: cylinder shading with two ribs ([`default_barrel`]).
+    Barrel,
+    /// A box or a board: a flat face, lit evenly, with darker edges.
+    Box,
+}
+
+/// What is printed on an obstacle face.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case", tag = "pattern")]
+pub enum FacePattern {
+    Plain,
+    /// Stripes of a second colour, `period` texels apart (half of each period striped).
+    Striped {
+        vertical: bool,
+        period_texels: u32,
+        color: [u8; 3],
+    },
+    /// A printed label: blotches of two further colours and lines of dark "text".
+    Printed {
+        colors: [[u8; 3]; 2],
+    },
+}
+
+/// An obstacle face, 128x128 texels, stretched by the renderer over the obstacle's width and
+/// height.
+pub fn obstacle_face(
+    seed: u64,
+    shape: FaceShape,
+    color: [u8; 3],
+    pattern: FacePattern,
+) -> RgbImage {
+    let size = 128;
+    let c = color.map(f64::from);
+    let body = match shape {
+        FaceShape::Barrel => default_barrel(seed, c),
+        FaceShape::Box => RgbImage::from_fn(size, size, |x, y| {
+            let edge = x < 3 || y < 3 || x >= size - 3 || y >= size - 3;
+            let light = 1.0 - 0.1 * (y as f64 / size as f64);
+            let grain = 0.95 + 0.1 * lattice_hash(seed, x as i64 / 2, y as i64 / 2);
+            let k = if edge { 0.65 } else { light * grain };
+            to_u8(c.map(|v| v * k))
+        }),
+    };
+    let (sx, sy) = (size as f64, size as f64);
+    let shade_of = |p: [u8; 3]| -> f64 {
+        // How much the body's shading darkens the base colour at this texel, so a pattern
+        // follows the barrel's shading.
+        let base = c.iter().sum::<f64>().max(1.0);
+        (p.iter().map(|&v| v as f64).sum::<f64>() / base).clamp(0.2, 1.5)
+    };
+    match pattern {
+        FacePattern::Plain => body,
+        FacePattern::Striped {
+            vertical,
+            period_texels,
+            color,
+        } => {
+            let period = period_texels.max(2) as usize;
+            RgbImage::from_fn(size, size, |x, y| {
+                let p = body.pixel(x, y);
+                let along = if vertical { x } else { y };
+                if along % period < period / 2 {
+                    to_u8(color.map(|v| v as f64 * shade_of(p)))
+                } else {
+                    p
+                }
+            })
+        }
+        FacePattern::Printed { colors } => RgbImage::from_fn(size, size, |x, y| {
+            let p = body.pixel(x, y);
+            let (u, v) = (x as f64, y as f64);
+            let n = fbm(seed ^ 0x9417, u, v, 4, 3, size);
+            let text_row = (y / 6) % 3 == 0 && (0.15..0.85).contains(&(v / sy));
+            let text = text_row && lattice_hash(seed ^ 0x7E, x as i64 / 5, y as i64 / 6) > 0.35;
+            let k = shade_of(p);
+            if text && (0.1..0.9).contains(&(u / sx)) {
+                to_u8([25.0 * k, 25.0 * k, 30.0 * k])
+            } else if n > 0.6 {
+                to_u8(colors[0].map(|c| c as f64 * k))
+            } else if n < 0.38 {
+                to_u8(colors[1].map(|c| c as f64 * k))
+            } else {
+                p
+            }
+        }),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,6 +4,7 @@
 //! another obstacle colour, background and noise seed) used until rendered approach sequences
 //! exist, and the simulator's rendered approach sequences r1, r2, r3
 //! ([`crate::sim::approach`]). `odbot synth` and the training command call [`generate`].
+//! [`random`] is the randomised training-data engine (`odbot synth random`).
 //!
 //! Where the thesis is vague, this module decides (documented for users in the README):
 //! - Frames are 320x240, horizon at row 120 (sky above, ground below), obstacle a square of
@@ -19,6 +20,9 @@
 //!   multiplicative factor uniform in [0.95, 1.05]; results rounded and clamped to 0..255.
 //!   The noise is drawn from the crate's own PRNG with a per-video seed, so every video is
 //!   reproducible bit for bit.
+
+pub mod effects;
+pub mod random;
 
 use crate::rng::Rng;
 use crate::vision::RgbImage;
