@@ -8,6 +8,7 @@
 //!   writers of synthetic videos.
 //! - [`perception`]: the Table 5 feature vector, the presence network (MLP), its model file
 //!   and its training.
+//! - [`recipe`]: the training recipes of the built-in models (data, feature set, stream rules).
 //! - [`control`]: navigation, avoidance, modes and failsafes (pure state machines).
 //! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
 //! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
@@ -22,6 +23,7 @@ pub mod daemon;
 pub mod io;
 pub mod perception;
 pub mod plot;
+pub mod recipe;
 pub mod rng;
 pub mod sim;
 pub mod synth;

@@ -198,17 +198,31 @@ enum Command {
         /// Descriptor groups to zero (ablation): color, texture, edge.
         #[arg(long, value_delimiter = ',')]
         zero: Vec<String>,
-        /// Feature set to train on: senlet2006-table5 (the thesis), optionally with +half
+        /// Recipe: thesis (video C, the thesis' rules; config/model.json) or robust
+        /// (randomised sequences, conditioned features, the robust model's stream rules).
+        #[arg(long, default_value = "thesis")]
+        recipe: String,
+        /// Override the recipe's feature set: senlet2006-table5, optionally with +half
         /// and/or +gain (frame conditioning, see README).
-        #[arg(long, default_value = "senlet2006-table5")]
-        features: String,
-        /// Reference refresh the model runs with (and its training features are computed with,
-        /// gated on the desired presence), e.g. `0.3:5`; off by default (the thesis).
+        #[arg(long)]
+        features: Option<String>,
+        /// Override the recipe's reference refresh (training features are computed with it,
+        /// gated on the desired presence), e.g. `0.3:5`, or `off`.
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
-        /// Presence = mean network output over this many frames (1 = none, the thesis).
-        #[arg(long, default_value_t = 1)]
-        smoothing: u32,
+        /// Override the recipe's smoothing: presence = mean network output over this many
+        /// frames (1 = none).
+        #[arg(long)]
+        smoothing: Option<u32>,
+        /// Override the robust recipe's number of training sequences (a quick check).
+        #[arg(long)]
+        train_sequences: Option<usize>,
+        /// Override the robust recipe's number of validation sequences.
+        #[arg(long)]
+        validation_sequences: Option<usize>,
+        /// Override the recipe's restarts per hidden size.
+        #[arg(long)]
+        restarts: Option<usize>,
     },
 }
 
@@ -347,39 +361,36 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             report,
             plot,
             zero,
+            recipe,
             features,
             refresh_reference,
             smoothing,
+            train_sequences,
+            validation_sequences,
+            restarts,
         } => {
-            let refresh = refresh_reference
-                .map(|r| odbot::cli::presence::parse_refresh(&r))
-                .transpose()
-                .bad_input()?;
-            if !(1..=odbot::perception::model::MAX_SMOOTHING_FRAMES).contains(&smoothing) {
-                return Err(odbot::cli::CliError::Input(anyhow::anyhow!(
-                    "--smoothing {smoothing}: expected 1 to {}",
-                    odbot::perception::model::MAX_SMOOTHING_FRAMES
-                )));
-            }
             let zero = zero
                 .iter()
                 .map(|g| g.parse::<DescriptorGroup>())
                 .collect::<Result<Vec<_>, _>>()
                 .bad_input()?;
-            let conditioning = odbot::perception::features::FeatureSettings::conditioning_of(&features)
-                .ok_or_else(|| anyhow::anyhow!("unknown feature set {features:?}: use senlet2006-table5, optionally with +half and/or +gain"))
-                .bad_input()?;
+            let recipe = odbot::cli::train::recipe_from_args(&odbot::cli::train::RecipeArgs {
+                recipe: &recipe,
+                features: features.as_deref(),
+                refresh_reference: refresh_reference.as_deref(),
+                smoothing,
+                train_sequences,
+                validation_sequences,
+                restarts,
+            })
+            .bad_input()?;
             odbot::cli::train::run(&odbot::cli::train::TrainArgs {
                 out,
                 seed,
                 report,
                 plot,
                 zero,
-                conditioning,
-                stream: odbot::perception::model::StreamSettings {
-                    reference_refresh: refresh,
-                    smoothing_frames: smoothing,
-                },
+                recipe,
             })
         }
     }

@@ -8,14 +8,12 @@
 //! `config/model.json` is exactly `odbot train --out config/model.json` (the default seed),
 //! and `.ci/run` checks that it reproduces bit for bit.
 
-use crate::perception::condition::Conditioning;
-use crate::perception::dataset;
 use crate::perception::features::FeatureSettings;
 use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
-use crate::perception::model::{DescriptorSettings, RefreshPolicy, StreamSettings};
+use crate::perception::model::{DescriptorSettings, MAX_SMOOTHING_FRAMES};
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
 use crate::plot::{Dash, Figure, Panel, Series};
-use crate::synth::{self, SynthKind};
+use crate::recipe::{self, DataPlan, Recipe, RecipeData, RecipeName};
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -23,37 +21,12 @@ use std::path::PathBuf;
 /// The seed of the shipped model.
 pub const DEFAULT_SEED: u64 = 2006;
 
-/// The training and validation sets and their names.
-pub struct TrainingData {
-    pub train: Dataset,
-    pub train_name: String,
-    pub validation: Dataset,
-    pub validation_name: String,
-}
-
-/// Builds the datasets with the default feature settings: training on video C, validation
-/// on the three rendered approach sequences (each with its own first frame as reference).
-pub fn default_data(
-    settings: FeatureSettings,
-    refresh: Option<RefreshPolicy>,
-) -> anyhow::Result<TrainingData> {
-    let train = synth::dataset(SynthKind::C, settings, refresh).context("features of video C")?;
-    let parts = (1..=3)
-        .map(|i| {
-            synth::dataset(SynthKind::Rendered(i), settings, refresh)
-                .with_context(|| format!("features of sequence r{i}"))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    Ok(TrainingData {
-        train,
-        train_name: "synthetic video C".into(),
-        validation: dataset::concat(&parts),
-        validation_name: "rendered approach sequences r1, r2, r3".into(),
-    })
-}
-
-fn descriptor_settings(settings: FeatureSettings, data: &TrainingData) -> DescriptorSettings {
+fn descriptor_settings(settings: FeatureSettings, data: &RecipeData, recipe: RecipeName) -> DescriptorSettings {
     let mut extra = BTreeMap::new();
+    // The thesis model's file predates recipes and stays byte-identical without the key.
+    if recipe != RecipeName::Thesis {
+        extra.insert("recipe".to_string(), recipe.name().to_string());
+    }
     extra.insert("training_set".to_string(), data.train_name.clone());
     extra.insert("validation_set".to_string(), data.validation_name.clone());
     DescriptorSettings {
@@ -74,10 +47,71 @@ pub struct TrainArgs {
     pub plot: Option<PathBuf>,
     /// Descriptor groups whose inputs are zeroed (ablation).
     pub zero: Vec<DescriptorGroup>,
-    /// The frame conditioning of the feature set trained on.
-    pub conditioning: Conditioning,
-    /// How the model runs over a stream; the training features use its reference refresh.
-    pub stream: StreamSettings,
+    /// Data, feature set, stream rules and network search (with any command-line overrides).
+    pub recipe: Recipe,
+}
+
+/// The recipe options of `odbot train` as given.
+pub struct RecipeArgs<'a> {
+    pub recipe: &'a str,
+    pub features: Option<&'a str>,
+    pub refresh_reference: Option<&'a str>,
+    pub smoothing: Option<u32>,
+    pub train_sequences: Option<usize>,
+    pub validation_sequences: Option<usize>,
+    pub restarts: Option<usize>,
+}
+
+/// The named recipe with the overrides applied; any bad value is an error naming the option.
+pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
+    let name = RecipeName::parse(a.recipe).with_context(|| {
+        format!("unknown recipe {:?}: use thesis or robust", a.recipe)
+    })?;
+    let mut r = Recipe::new(name);
+    if let Some(f) = a.features {
+        r.settings.conditioning = FeatureSettings::conditioning_of(f).with_context(|| {
+            format!("--features {f:?}: use senlet2006-table5, optionally with +half and/or +gain (in that order)")
+        })?;
+    }
+    match a.refresh_reference {
+        Some("off") => r.stream.reference_refresh = None,
+        Some(s) => r.stream.reference_refresh = Some(super::presence::parse_refresh(s)?),
+        None => {}
+    }
+    if let Some(n) = a.smoothing {
+        if !(1..=MAX_SMOOTHING_FRAMES).contains(&n) {
+            anyhow::bail!("--smoothing {n}: expected 1 to {MAX_SMOOTHING_FRAMES}");
+        }
+        r.stream.smoothing_frames = n;
+    }
+    if let Some(n) = a.restarts {
+        if n == 0 {
+            anyhow::bail!("--restarts must be at least 1");
+        }
+        r.restarts = n;
+    }
+    if a.train_sequences.is_some() || a.validation_sequences.is_some() {
+        let DataPlan::Random {
+            train_count,
+            validation_count,
+            ..
+        } = &mut r.data
+        else {
+            anyhow::bail!("--train-sequences and --validation-sequences are for --recipe robust");
+        };
+        for (n, slot, what) in [
+            (a.train_sequences, train_count, "--train-sequences"),
+            (a.validation_sequences, validation_count, "--validation-sequences"),
+        ] {
+            if let Some(n) = n {
+                if n == 0 {
+                    anyhow::bail!("{what} must be at least 1");
+                }
+                *slot = n;
+            }
+        }
+    }
+    Ok(r)
 }
 
 /// Training reads only the embedded videos, so every failure here is one at run time (exit 1):
@@ -96,22 +130,33 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("{}: cannot create", dir.display()))?;
     }
-    let settings = FeatureSettings {
-        conditioning: args.conditioning,
-        ..FeatureSettings::default()
-    };
-    eprintln!("odbot train: computing features of the training and validation videos ...");
-    let t0 = std::time::Instant::now();
-    let data = default_data(settings, args.stream.reference_refresh)?;
+    let r = &args.recipe;
+    let settings = r.settings;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     eprintln!(
-        "odbot train: {} training frames, {} validation frames ({:.1} s); training 4 hidden sizes x 16 restarts",
+        "odbot train: recipe {}, feature set {}: computing the features of the training and validation sets on {threads} threads ...",
+        r.name.name(),
+        settings.feature_set_name()
+    );
+    let t0 = std::time::Instant::now();
+    let progress = |done: usize, total: usize, what: &str| {
+        eprintln!("  [{done:>3}/{total}] described {what}");
+    };
+    let data = recipe::data(r, threads, &progress)?;
+    eprintln!(
+        "odbot train: {} training frames, {} validation frames ({:.1} s); training {} hidden sizes x {} restarts",
         data.train.len(),
         data.validation.len(),
-        t0.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64(),
+        r.hidden_sizes.len(),
+        r.restarts
     );
-    let mut config = TrainConfig::thesis(seed, descriptor_settings(settings, &data));
+    let mut config = TrainConfig::thesis(seed, descriptor_settings(settings, &data, r.name));
     config.zeroed_groups = zero.to_vec();
-    config.stream = args.stream;
+    config.stream = r.stream;
+    config.hidden_sizes = r.hidden_sizes.clone();
+    config.restarts = r.restarts;
+    config.threads = threads;
     let t1 = std::time::Instant::now();
     let (model, rep) = train_and_select(&data.train, &data.validation, &config, |p: &Progress| {
         eprintln!(

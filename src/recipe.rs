@@ -1,0 +1,278 @@
+//! The training recipes of the built-in models (`odbot train --recipe NAME`): which frames a
+//! network is trained and selected on, with which feature set, which stream rules and which
+//! search over networks. Two recipes:
+//!
+//! - **thesis**: the thesis' chapter 8 as `config/model.json` was made: Table 5 on the raw
+//!   frame, trained on the synthetic video C, selected on the rendered approaches r1-r3, 4
+//!   hidden sizes x 16 restarts, first frame = reference. Bit for bit reproducible.
+//! - **robust**: the same network and selection rule, with the departures the measurements
+//!   chose (docs/robust-model.md): the frame described at half resolution, the reference
+//!   refreshed after 5 frames below presence 0.3, presence averaged over 3 frames, trained on
+//!   randomised sequences of `odbot synth random` (seed [`ROBUST_TRAIN_SEED`]) plus video C and
+//!   selected on other randomised sequences (seed [`ROBUST_VALIDATION_SEED`]). The test seed
+//!   [`ROBUST_TEST_SEED`] is never read here.
+//!
+//! Every sequence's features are computed with its own first frame as reference; the
+//! sequences are described on all cores, each by one thread, and concatenated in index order,
+//! so the data (and its hash in the model) do not depend on the thread count.
+
+use crate::perception::condition::Conditioning;
+use crate::perception::dataset;
+use crate::perception::features::FeatureSettings;
+use crate::perception::model::{RefreshPolicy, StreamSettings};
+use crate::perception::train::Dataset;
+use crate::synth::random::{self, SequenceRenderer};
+use crate::synth::{self, SynthKind};
+use anyhow::Context;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// Seed of the robust recipe's training sequences.
+pub const ROBUST_TRAIN_SEED: u64 = 1501;
+/// Seed of the robust recipe's validation sequences.
+pub const ROBUST_VALIDATION_SEED: u64 = 1502;
+/// Seed of the randomised test set the robust model is reported on; never trained or
+/// selected on.
+pub const ROBUST_TEST_SEED: u64 = 1503;
+
+/// Which recipe.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RecipeName {
+    Thesis,
+    Robust,
+}
+
+impl RecipeName {
+    pub const ALL: [RecipeName; 2] = [RecipeName::Thesis, RecipeName::Robust];
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| r.name() == s)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RecipeName::Thesis => "thesis",
+            RecipeName::Robust => "robust",
+        }
+    }
+}
+
+/// Where a recipe's frames come from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DataPlan {
+    /// Video C for training, r1-r3 for validation.
+    Thesis,
+    /// Randomised sequences (`odbot synth random`) for both, video C added to training.
+    Random {
+        train_seed: u64,
+        train_count: usize,
+        validation_seed: u64,
+        validation_count: usize,
+        /// Every `stride`-th frame of a sequence becomes a sample (all frames are described,
+        /// in order, for the reference rules).
+        stride: usize,
+        with_video_c: bool,
+    },
+}
+
+/// Everything a recipe fixes besides the master seed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Recipe {
+    pub name: RecipeName,
+    pub settings: FeatureSettings,
+    pub stream: StreamSettings,
+    pub data: DataPlan,
+    pub hidden_sizes: Vec<usize>,
+    pub restarts: usize,
+}
+
+impl Recipe {
+    pub fn new(name: RecipeName) -> Self {
+        match name {
+            RecipeName::Thesis => Self {
+                name,
+                settings: FeatureSettings::default(),
+                stream: StreamSettings::THESIS,
+                data: DataPlan::Thesis,
+                hidden_sizes: vec![3, 4, 5, 6],
+                restarts: 16,
+            },
+            RecipeName::Robust => Self {
+                name,
+                settings: FeatureSettings {
+                    conditioning: Conditioning {
+                        half_resolution: true,
+                        normalize_gain: false,
+                    },
+                    ..FeatureSettings::default()
+                },
+                stream: StreamSettings {
+                    reference_refresh: Some(RefreshPolicy {
+                        below: 0.3,
+                        frames: 5,
+                    }),
+                    smoothing_frames: 3,
+                },
+                data: DataPlan::Random {
+                    train_seed: ROBUST_TRAIN_SEED,
+                    train_count: 120,
+                    validation_seed: ROBUST_VALIDATION_SEED,
+                    validation_count: 60,
+                    stride: 2,
+                    with_video_c: true,
+                },
+                hidden_sizes: vec![3, 4, 5, 6],
+                restarts: 8,
+            },
+        }
+    }
+}
+
+/// A recipe's training and validation sets and their names.
+pub struct RecipeData {
+    pub train: Dataset,
+    pub train_name: String,
+    pub validation: Dataset,
+    pub validation_name: String,
+}
+
+/// Progress of describing a set: (sequences done, total, name of the one just done).
+pub type DescribeProgress<'a> = &'a (dyn Fn(usize, usize, &str) + Sync);
+
+/// Computes a recipe's datasets on `threads` threads.
+pub fn data(
+    recipe: &Recipe,
+    threads: usize,
+    progress: DescribeProgress,
+) -> anyhow::Result<RecipeData> {
+    let (settings, refresh) = (recipe.settings, recipe.stream.reference_refresh);
+    match recipe.data {
+        DataPlan::Thesis => {
+            let train = synth::dataset(SynthKind::C, settings, refresh)
+                .context("features of video C")?;
+            let parts = (1..=3)
+                .map(|i| {
+                    synth::dataset(SynthKind::Rendered(i), settings, refresh)
+                        .with_context(|| format!("features of sequence r{i}"))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            Ok(RecipeData {
+                train,
+                train_name: "synthetic video C".into(),
+                validation: dataset::concat(&parts),
+                validation_name: "rendered approach sequences r1, r2, r3".into(),
+            })
+        }
+        DataPlan::Random {
+            train_seed,
+            train_count,
+            validation_seed,
+            validation_count,
+            stride,
+            with_video_c,
+        } => {
+            let mut train = random_set(train_seed, train_count, settings, refresh, stride, threads, progress)?;
+            if with_video_c {
+                let c = synth::dataset(SynthKind::C, settings, refresh)
+                    .context("features of video C")?;
+                train = dataset::concat(&[train, c]);
+            }
+            let validation = random_set(
+                validation_seed,
+                validation_count,
+                settings,
+                refresh,
+                stride,
+                threads,
+                progress,
+            )?;
+            Ok(RecipeData {
+                train,
+                train_name: format!(
+                    "synth random seed {train_seed} sequences 0..{train_count} (every {stride}. frame){}",
+                    if with_video_c { " + synthetic video C" } else { "" }
+                ),
+                validation,
+                validation_name: format!(
+                    "synth random seed {validation_seed} sequences 0..{validation_count} (every {stride}. frame)"
+                ),
+            })
+        }
+    }
+}
+
+/// The features of sequences `0..count` of `seed`, every `stride`-th frame, concatenated in
+/// index order.
+pub fn random_set(
+    seed: u64,
+    count: usize,
+    settings: FeatureSettings,
+    refresh: Option<RefreshPolicy>,
+    stride: usize,
+    threads: usize,
+    progress: DescribeProgress,
+) -> anyhow::Result<Dataset> {
+    let stride = stride.max(1);
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let parts: Mutex<Vec<Option<anyhow::Result<Dataset>>>> =
+        Mutex::new((0..count).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..threads.clamp(1, count.max(1)) {
+            scope.spawn(|| loop {
+                let index = next.fetch_add(1, Ordering::Relaxed);
+                if index >= count {
+                    break;
+                }
+                let result = sequence_set(seed, index, settings, refresh, stride);
+                let failed = result.is_err();
+                if let Ok(mut p) = parts.lock() {
+                    p[index] = Some(result);
+                }
+                let n = done.fetch_add(1, Ordering::Relaxed) + 1;
+                progress(n, count, &format!("seed {seed} sequence {index}"));
+                if failed {
+                    // Let the others finish their sequence; take no new ones.
+                    next.store(count, Ordering::Relaxed);
+                }
+            });
+        }
+    });
+    let parts = parts
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a describing thread panicked"))?;
+    let mut sets = Vec::with_capacity(count);
+    for (index, p) in parts.into_iter().enumerate() {
+        match p {
+            Some(r) => sets.push(r?),
+            None => anyhow::bail!("seed {seed} sequence {index} was not described"),
+        }
+    }
+    Ok(dataset::concat(&sets))
+}
+
+/// One randomised sequence's samples.
+fn sequence_set(
+    seed: u64,
+    index: usize,
+    settings: FeatureSettings,
+    refresh: Option<RefreshPolicy>,
+    stride: usize,
+) -> anyhow::Result<Dataset> {
+    let spec = random::spec(seed, index);
+    let r = SequenceRenderer::new(&spec)
+        .with_context(|| format!("seed {seed} sequence {index}"))?;
+    let mut frames = Vec::with_capacity(r.frame_count());
+    for i in 0..r.frame_count() {
+        let img = r
+            .frame(i)
+            .with_context(|| format!("seed {seed} sequence {index}"))?;
+        frames.push((img, r.truth(i).presence));
+    }
+    let all = dataset::from_frames_refreshed(frames, settings, refresh)
+        .with_context(|| format!("features of seed {seed} sequence {index}"))?;
+    Ok(Dataset {
+        inputs: all.inputs.iter().step_by(stride).copied().collect(),
+        targets: all.targets.iter().step_by(stride).copied().collect(),
+    })
+}
