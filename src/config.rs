@@ -206,8 +206,10 @@ pub struct MotorConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PerceptionConfig {
-    /// Model file; empty = the built-in model (config/model.json).
-    pub model: PathBuf,
+    /// Presence model: a built-in name (`thesis`, see
+    /// [`BUILTIN_MODELS`](crate::perception::model::BUILTIN_MODELS)) or a model file path;
+    /// "" = the default built-in model.
+    pub model: String,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -373,7 +375,7 @@ impl Default for Config {
                 command_max_age_ms: 150,
             },
             perception: PerceptionConfig {
-                model: PathBuf::new(),
+                model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
             },
             control: ControlConfig {
                 rate_hz: 20.0,

@@ -8,6 +8,8 @@
 //!   writers of synthetic videos.
 //! - [`perception`]: the Table 5 feature vector, the presence network (MLP), its model file
 //!   and its training.
+//! - [`eval`]: scores of a presence model against truth (ROC AUC, F1, MSE, trigger
+//!   analysis) over labelled sequences, for `odbot presence` and `odbot evaluate`.
 //! - [`control`]: navigation, avoidance, modes and failsafes (pure state machines).
 //! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
 //! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
@@ -19,6 +21,7 @@ pub mod cli;
 pub mod config;
 pub mod control;
 pub mod daemon;
+pub mod eval;
 pub mod io;
 pub mod perception;
 pub mod plot;

@@ -89,9 +89,8 @@ enum Command {
         /// Print the result as JSON.
         #[arg(long)]
         json: bool,
-        /// Presence model (default: the built-in model).
-        #[arg(long)]
-        model: Option<PathBuf>,
+        #[arg(long, value_name = "NAME|PATH", help = odbot::perception::model::model_option_help())]
+        model: Option<String>,
         /// Avoidance policy: `scenario` (as the scenario file says; the thesis' by default),
         /// `hysteresis` (turn until presence <= 0.35, then 1 m straight before navigating) or
         /// `freer-side` (left and right presence: turn away from the more obstructed side,
@@ -149,18 +148,22 @@ enum Command {
     Presence {
         /// Y4M file or `-` (stdin), MJPEG file, or a directory of frames.
         input: PathBuf,
-        /// Model file (default: the built-in model, identical to config/model.json).
-        #[arg(long)]
-        model: Option<PathBuf>,
+        #[arg(long, value_name = "NAME|PATH", help = odbot::perception::model::model_option_help())]
+        model: Option<String>,
         /// Write the per-frame CSV here instead of stdout.
         #[arg(long)]
         csv: Option<PathBuf>,
         /// Plot (SVG or PNG) of features, smoothed features and presence.
         #[arg(long)]
         plot: Option<PathBuf>,
-        /// CSV with columns frame and presence: prints the MSE and trend.
+        /// Truth: a CSV with columns frame and presence (prints the MSE and trend), or a
+        /// `.txt` file with one 0/1 label per frame (prints ROC AUC, F1, accuracy, best F1).
+        /// Default: the frame directory's own labels.txt, when it has one.
         #[arg(long)]
         truth: Option<PathBuf>,
+        /// Decision threshold of the binary scores (avoidance.threshold).
+        #[arg(long, default_value_t = odbot::eval::metrics::DEFAULT_THRESHOLD)]
+        threshold: f64,
         /// Descriptor groups whose network inputs are zeroed: color, texture, edge.
         #[arg(long)]
         zero: Option<String>,
@@ -168,6 +171,35 @@ enum Command {
         /// BELOW (thesis future work; off by default), e.g. `0.1:30`.
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
+    },
+    /// Runs one model over many labelled sequences in parallel: a per-sequence table and
+    /// totals over all frames (ROC AUC, F1, accuracy, best F1, MSE, trigger error, false
+    /// triggers).
+    ///
+    /// INPUT: a frame directory (truth: labels.txt and/or truth.csv inside it), a NAME.y4m /
+    /// NAME.mjpeg file (truth: NAME.truth.csv and/or NAME.labels.txt beside it), or a
+    /// directory of such sequences (each sub-directory with frames and each video file in it).
+    Evaluate {
+        /// Sequences or directories of sequences.
+        #[arg(required = true, value_name = "INPUT")]
+        inputs: Vec<PathBuf>,
+        #[arg(long, value_name = "NAME|PATH", help = odbot::perception::model::model_option_help())]
+        model: Option<String>,
+        /// Print the table and totals as one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Write one CSV row per sequence here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        /// Write SVG plots here: roc.svg and presence_NAME.svg per sequence.
+        #[arg(long)]
+        plot_dir: Option<PathBuf>,
+        /// Sequences evaluated at once (default: one per core).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// Decision threshold (avoidance.threshold).
+        #[arg(long, default_value_t = odbot::eval::metrics::DEFAULT_THRESHOLD)]
+        threshold: f64,
     },
     /// Trains and selects the presence network (thesis chapter 8) and writes the model file.
     Train {
@@ -285,6 +317,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             truth,
             zero,
             refresh_reference,
+            threshold,
         } => {
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
@@ -302,8 +335,26 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 truth: truth.as_deref(),
                 zero,
                 refresh,
+                threshold,
             })
         }
+        Command::Evaluate {
+            inputs,
+            model,
+            json,
+            csv,
+            plot_dir,
+            jobs,
+            threshold,
+        } => odbot::cli::evaluate::run(odbot::cli::evaluate::EvaluateArgs {
+            inputs: &inputs,
+            model: model.as_deref(),
+            json,
+            csv: csv.as_deref(),
+            plot_dir: plot_dir.as_deref(),
+            jobs,
+            threshold,
+        }),
         Command::Train {
             out,
             seed,

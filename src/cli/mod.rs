@@ -2,6 +2,7 @@
 //! calls the library for the work. `main.rs` only parses and dispatches.
 
 pub mod descriptors;
+pub mod evaluate;
 pub mod gps;
 pub mod presence;
 pub mod record;

@@ -1,29 +1,94 @@
-//! `odbot presence INPUT [--model PATH] [--csv FILE] [--plot FILE] [--truth CSV]
+//! `odbot presence INPUT [--model NAME|PATH] [--csv FILE] [--plot FILE] [--truth CSV|labels.txt]
 //! [--zero color,texture,edge]`: the per-frame features and obstacle presence of a recorded
 //! video (first frame = reference), as CSV (to `--csv FILE`, or to stdout), with the MSE
 //! against a truth CSV and a plot like the thesis' figures 52-54.
+//!
+//! Binary truth (`labels.txt`, one 0/1 per frame: `--truth DIR/labels.txt`, or found in the
+//! frame directory without `--truth`) prints ROC AUC, F1, accuracy, precision and recall at
+//! the threshold, and the best F1 ([`crate::eval`]). A label count that differs from the
+//! frame count, or a label other than 0/1, is bad input naming the file (and line).
 //!
 //! A corrupt or truncated frame stops the run: the rows of the frames before it are written,
 //! the message names the frame, and the exit status is 2.
 
 use super::{Classify, CliError};
+use crate::eval::sequence::BinaryScores;
+use crate::eval::truth::{read_labels, Labels};
 use crate::perception::features::{smooth, Features, FEATURE_NAMES};
 use crate::perception::mlp::InputMask;
-use crate::perception::model::Model;
+use crate::perception::model::{self, Model};
 use crate::perception::pipeline::{Perception, RefreshPolicy};
 use crate::perception::train::slope_similarity;
 use crate::plot::{Dash, Figure, Panel, Series};
+use crate::video::frames_dir::FrameDir;
 use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
 
-/// Loads `--model PATH` or the built-in default ([`Model::builtin`]).
-pub fn load_model(path: Option<&Path>) -> anyhow::Result<Model> {
-    match path {
-        Some(p) => {
-            Model::load(p, None).with_context(|| format!("{}: cannot load model", p.display()))
+/// Loads `--model NAME|PATH` ([`model::resolve`]), or without one the default built-in
+/// model ([`model::DEFAULT_MODEL_NAME`]).
+pub fn load_model(spec: Option<&str>) -> anyhow::Result<Model> {
+    let spec = spec.unwrap_or(model::DEFAULT_MODEL_NAME);
+    model::resolve(spec).with_context(|| format!("--model {spec}: cannot load model"))
+}
+
+/// Truth read by `--truth`, or found in the frame directory.
+enum Truth {
+    /// A truth CSV: desired presence per frame.
+    Csv(Vec<(u64, f64)>),
+    /// `labels.txt`: one 0/1 per frame.
+    Labels(Labels),
+}
+
+/// `--truth FILE`: a `.txt` file is a `labels.txt` (one 0/1 per frame), anything else a truth
+/// CSV. Without `--truth`, a frame directory's own `labels.txt` (said on stderr).
+fn find_truth(input: &Path, truth: Option<&Path>) -> anyhow::Result<Option<Truth>> {
+    let is_labels = |p: &Path| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("txt"));
+    let path = match truth {
+        Some(p) if is_labels(p) => p.to_path_buf(),
+        Some(p) => return Ok(Some(Truth::Csv(read_truth(p)?))),
+        None => {
+            let beside = input.join("labels.txt");
+            if !(input.is_dir() && beside.is_file()) {
+                return Ok(None);
+            }
+            eprintln!(
+                "odbot presence: scoring against {} (found in the frame directory; --truth overrides)",
+                beside.display()
+            );
+            beside
         }
-        None => Model::builtin().context("built-in default model"),
+    };
+    let labels = read_labels(&path)?;
+    // A frame directory is counted now, before any frame is processed; a stream when it ends.
+    if input.is_dir() {
+        let frames = FrameDir::open(input)?.files().len();
+        labels.check_count(frames, input)?;
+    }
+    Ok(Some(Truth::Labels(labels)))
+}
+
+/// Prints the binary scores of `presence` against `labels` at `threshold`.
+pub fn print_binary_scores(labels: &Labels, presence: &[f64], threshold: f64) {
+    let s = BinaryScores::of(presence, &labels.labels, threshold);
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    println!(
+        "labels {}: {} frames, {} labelled 1",
+        labels.path.display(),
+        s.frames,
+        s.positives
+    );
+    println!(
+        "ROC AUC {}  F1 {}  accuracy {}  precision {}  recall {}  (presence > {threshold})",
+        f(s.auc),
+        f(s.f1),
+        f(s.accuracy),
+        f(s.precision),
+        f(s.recall)
+    );
+    match s.best_f1 {
+        Some(b) => println!("best F1 {:.3} at presence > {:.4}", b.f1, b.threshold),
+        None => println!("best F1 - (no frame labelled 1)"),
     }
 }
 
@@ -107,13 +172,16 @@ pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
 
 pub struct PresenceArgs<'a> {
     pub input: &'a Path,
-    pub model: Option<&'a Path>,
+    /// `--model NAME|PATH`; `None` = the default built-in model.
+    pub model: Option<&'a str>,
     pub csv: Option<&'a Path>,
     pub plot: Option<&'a Path>,
     pub truth: Option<&'a Path>,
     pub zero: Option<InputMask>,
     /// Refresh the reference from frames believed obstacle-free (off by default).
     pub refresh: Option<RefreshPolicy>,
+    /// Decision threshold of the binary scores (`avoidance.threshold`, 0.55).
+    pub threshold: f64,
 }
 
 /// Parses `--refresh-reference BELOW:FRAMES`, e.g. `0.1:30`.
@@ -137,7 +205,7 @@ pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
 
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let model = load_model(args.model).bad_input()?;
-    let truth = args.truth.map(read_truth).transpose().bad_input()?;
+    let truth = find_truth(args.input, args.truth).bad_input()?;
     let mut perception = Perception::new(&model, args.zero, args.refresh).bad_input()?;
     let source = crate::video::open(args.input).bad_input()?;
     let mut csv: Box<dyn Write> = match args.csv {
@@ -192,7 +260,11 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
         secs,
         presence.len() as f64 / secs.max(1e-9)
     );
-    let desired: Option<Vec<f64>> = truth.as_ref().map(|t| {
+    let csv_truth = match &truth {
+        Some(Truth::Csv(t)) => Some(t),
+        _ => None,
+    };
+    let desired: Option<Vec<f64>> = csv_truth.map(|t| {
         let map: std::collections::HashMap<u64, f64> = t.iter().copied().collect();
         (0..presence.len() as u64)
             .map(|i| map.get(&i).copied().unwrap_or(f64::NAN))
@@ -224,13 +296,25 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
             slope_des
         );
     }
+    let labels = match (&truth, &failure) {
+        (Some(Truth::Labels(l)), None) => {
+            l.check_count(presence.len(), args.input).bad_input()?;
+            print_binary_scores(l, &presence, args.threshold);
+            Some(l)
+        }
+        _ => None,
+    };
     if let Some(path) = args.plot {
         plot(
             path,
             &model,
             &features,
             &presence,
-            desired.as_deref(),
+            PlotTruth {
+                desired: desired.as_deref(),
+                labels: labels.map(|l| l.labels.as_slice()),
+                threshold: args.threshold,
+            },
             args.input,
         )
         .failed()?;
@@ -242,14 +326,26 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     }
 }
 
+/// What the presence panel draws the estimate against.
+struct PlotTruth<'a> {
+    desired: Option<&'a [f64]>,
+    labels: Option<&'a [bool]>,
+    threshold: f64,
+}
+
 fn plot(
     path: &Path,
     model: &Model,
     features: &[Features],
     presence: &[f64],
-    desired: Option<&[f64]>,
+    truth: PlotTruth,
     input: &Path,
 ) -> anyhow::Result<()> {
+    let PlotTruth {
+        desired,
+        labels,
+        threshold,
+    } = truth;
     // Raw features span eight orders of magnitude (DCD is scaled by 1e9 in the XM); plot them
     // as the network sees them, after the model's min-max input scaling.
     let no_mask = InputMask::none();
@@ -279,7 +375,11 @@ fn plot(
     if let Some(d) = desired {
         pres = pres.series(Series::line_y("desired", d).dash(Dash::Dashed));
     }
-    pres = pres.series(Series::hline("threshold 0.55", 0.55).dash(Dash::Dotted));
+    if let Some(l) = labels {
+        pres = pres.series(label_series(l));
+    }
+    pres =
+        pres.series(Series::hline(&format!("threshold {threshold}"), threshold).dash(Dash::Dotted));
     let name = input
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -291,4 +391,14 @@ fn plot(
         .panel(pres)
         .save(path)?;
     Ok(())
+}
+
+/// Binary labels drawn as a step line at 0 and 1 (each label held over its frame), so they
+/// read against the presence on the same axis.
+pub fn label_series(labels: &[bool]) -> Series {
+    let points = labels.iter().enumerate().flat_map(|(i, &l)| {
+        let y = if l { 1.0 } else { 0.0 };
+        [(i as f64 - 0.5, y), (i as f64 + 0.5, y)]
+    });
+    Series::line("label (1 = collision)", points).dash(Dash::Dashed)
 }

@@ -28,7 +28,8 @@ pub struct SimulateArgs {
     pub plot: Option<PathBuf>,
     pub csv: Option<PathBuf>,
     pub json: bool,
-    pub model: Option<PathBuf>,
+    /// `--model NAME|PATH`; `None` = the default built-in model.
+    pub model: Option<String>,
     pub policy: Policy,
     /// `--random`: per-scenario outcomes CSV.
     pub outcomes: Option<PathBuf>,

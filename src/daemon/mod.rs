@@ -53,7 +53,6 @@ use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::{Command, Enu, Event, LocalFrame, MotorCommand, Perceived};
 use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
 use crate::io::remote::telemetry::Telemetry;
-use crate::perception::model::Model;
 use crate::perception::pipeline::Perception;
 use std::io::Write;
 use std::sync::Arc;
@@ -279,12 +278,12 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
 /// model with the same settings).
 pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     let setup = DaemonError::Setup;
-    let model = if cfg.perception.model.as_os_str().is_empty() {
-        Model::builtin().map_err(|e| setup(format!("built-in model: {e}")))?
-    } else {
-        Model::load(&cfg.perception.model, None)
-            .map_err(|e| setup(format!("perception.model: {e}")))?
+    let spec = match cfg.perception.model.as_str() {
+        "" => crate::perception::model::DEFAULT_MODEL_NAME,
+        s => s,
     };
+    let model = crate::perception::model::resolve(spec)
+        .map_err(|e| setup(format!("perception.model: {e}")))?;
     Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
 }
 

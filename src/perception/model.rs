@@ -146,6 +146,8 @@ pub enum ModelError {
         zeroed: [bool; INPUT_COUNT],
         groups: Vec<DescriptorGroup>,
     },
+    #[error("{name:?} is neither a built-in model ({names}) nor a model file")]
+    UnknownName { name: String, names: String },
     #[error("provenance field {0} is not a finite number")]
     NonFiniteProvenance(&'static str),
 }
@@ -179,6 +181,69 @@ struct ModelFile {
 /// The shipped default model (`config/model.json`), built into the binary so every command
 /// works on a fresh machine from any directory.
 pub const BUILTIN_MODEL_JSON: &str = include_str!("../../config/model.json");
+
+/// The built-in models, selectable by name (`--model NAME`, `perception.model = "NAME"`):
+/// name, model file text, one line for `--help`. A new built-in is one more line here.
+pub const BUILTIN_MODELS: &[(&str, &str, &str)] = &[(
+    "thesis",
+    BUILTIN_MODEL_JSON,
+    "the thesis reproduction, config/model.json",
+)];
+
+/// The model a command runs when none is named (the `perception.model` default).
+pub const DEFAULT_MODEL_NAME: &str = "thesis";
+
+/// The names of the built-in models, comma-separated, for messages and `--help`.
+pub fn builtin_names() -> String {
+    BUILTIN_MODELS
+        .iter()
+        .map(|(name, _, _)| *name)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The help text of a `--model` option: the built-in names with what each is, the default.
+pub fn model_option_help() -> String {
+    let names: Vec<String> = BUILTIN_MODELS
+        .iter()
+        .map(|(name, _, what)| format!("`{name}` ({what})"))
+        .collect();
+    format!(
+        "Presence model: a built-in name, {}, or a model file path. Default: `{DEFAULT_MODEL_NAME}`.",
+        names.join(", ")
+    )
+}
+
+/// The built-in model called `name`; `None` for a name that is not built in.
+pub fn builtin_by_name(name: &str) -> Option<Result<Model, ModelError>> {
+    BUILTIN_MODELS
+        .iter()
+        .find(|(n, _, _)| *n == name)
+        .map(|(_, json, _)| Model::from_json(json, None))
+}
+
+/// A model by name or path, as `--model` and `perception.model` take it: a built-in name
+/// first; otherwise a model file. A value that is neither a built-in name nor an existing
+/// file, and does not look like a path (no `/`, no `.json`), is [`ModelError::UnknownName`]
+/// (a mistyped name gets the list of names, not "file not found").
+pub fn resolve(spec: &str) -> Result<Model, ModelError> {
+    if let Some(model) = builtin_by_name(spec) {
+        return model;
+    }
+    let path = Path::new(spec);
+    let looks_like_path = spec.contains(std::path::MAIN_SEPARATOR)
+        || spec.contains('/')
+        || path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    if !path.exists() && !looks_like_path {
+        return Err(ModelError::UnknownName {
+            name: spec.to_string(),
+            names: builtin_names(),
+        });
+    }
+    Model::load(path, None)
+}
 
 impl Model {
     /// The built-in default model ([`BUILTIN_MODEL_JSON`]).
@@ -345,6 +410,35 @@ pub fn hash_samples(inputs: &[[f64; INPUT_COUNT]], targets: &[f64]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_built_in_model_loads_and_thesis_is_the_shipped_file() {
+        for (name, _, _) in BUILTIN_MODELS {
+            assert!(builtin_by_name(name).expect(name).is_ok(), "{name}");
+        }
+        let thesis = resolve("thesis").expect("thesis");
+        assert_eq!(thesis, Model::builtin().expect("builtin"));
+        assert_eq!(thesis.to_json().expect("json"), BUILTIN_MODEL_JSON);
+        assert!(builtin_by_name(DEFAULT_MODEL_NAME).is_some());
+        assert!(model_option_help().contains("`thesis`"));
+    }
+
+    #[test]
+    fn an_unknown_name_lists_the_built_in_names_and_a_path_is_loaded() {
+        let e = resolve("robsut").unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "\"robsut\" is neither a built-in model (thesis) nor a model file"
+        );
+        // Something that looks like a path is a file error naming the path.
+        let e = resolve("no/such/model.json").unwrap_err().to_string();
+        assert!(e.starts_with("no/such/model.json: "), "{e}");
+        let path = std::env::temp_dir().join(format!("odbot-resolve-{}.json", std::process::id()));
+        std::fs::write(&path, BUILTIN_MODEL_JSON).expect("write");
+        let loaded = resolve(path.to_str().expect("utf-8")).expect("load by path");
+        assert_eq!(loaded, Model::builtin().expect("builtin"));
+        let _ = std::fs::remove_file(&path);
+    }
 
     #[test]
     fn fnv1a_matches_the_reference_vectors() {
