@@ -462,7 +462,7 @@ fn write_plots(
             .title(&format!("{}: presence against truth", r.spec.name))
             .x_label("frame")
             .y_label("presence")
-            .y_range(0.0, 1.05)
+            .y_range(-0.05, 1.05)
             .series(Series::line_y("estimated", &r.presence).width(2.0));
         if let Some(d) = &r.desired {
             p = p.series(Series::line_y("desired", d).dash(Dash::Dashed));

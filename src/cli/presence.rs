@@ -376,7 +376,7 @@ fn plot(
         pres = pres.series(Series::line_y("desired", d).dash(Dash::Dashed));
     }
     if let Some(l) = labels {
-        pres = pres.series(label_series(l));
+        pres = pres.y_range(-0.05, 1.05).series(label_series(l));
     }
     pres =
         pres.series(Series::hline(&format!("threshold {threshold}"), threshold).dash(Dash::Dotted));
@@ -393,12 +393,15 @@ fn plot(
     Ok(())
 }
 
-/// Binary labels drawn as a step line at 0 and 1 (each label held over its frame), so they
-/// read against the presence on the same axis.
+/// Binary labels drawn as a step line at 0 and 1 (each label held over its frame, clipped to
+/// the frame range), so they read against the presence on the same axis. The panel's y range
+/// should start a little below 0 so that the 0 level is not hidden by the axis.
 pub fn label_series(labels: &[bool]) -> Series {
+    let last = labels.len().saturating_sub(1) as f64;
     let points = labels.iter().enumerate().flat_map(|(i, &l)| {
         let y = if l { 1.0 } else { 0.0 };
-        [(i as f64 - 0.5, y), (i as f64 + 0.5, y)]
+        let x = i as f64;
+        [((x - 0.5).max(0.0), y), ((x + 0.5).min(last), y)]
     });
     Series::line("label (1 = collision)", points).dash(Dash::Dashed)
 }

@@ -7,8 +7,9 @@
 //! - a `NAME.y4m`, `NAME.mjpeg` or `NAME.mjpg` file is one sequence, its truth
 //!   `NAME.truth.csv` and/or `NAME.labels.txt` beside it;
 //! - a directory without frame files is a directory of sequences: each sub-directory with
-//!   frames and each video file in it, in natural name order (`test_2` before `test_10`);
-//!   other entries (a README, a licence) are ignored.
+//!   frames and each video file in it;
+//!   other entries (a README, a licence) are ignored; in the order frames are ordered: by
+//!   the number in the name (`test_2` before `test_10`), names without a number last.
 //!
 //! Binary truth is `labels.txt` when there is one, else the truth CSV's `collision` column;
 //! continuous truth is the truth CSV's `presence` (and `distance_m` for trigger distances).
@@ -373,9 +374,10 @@ mod tests {
         touch(&root.join("a.truth.csv"), "frame,presence\n");
         let specs = expand(&root).unwrap();
         let names: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
-        assert_eq!(names, ["a.y4m", "test_2", "test_10"]);
-        assert_eq!(specs[0].truth_csv, Some(root.join("a.truth.csv")));
-        assert_eq!(specs[1].labels, Some(root.join("test_2/labels.txt")));
+        // Frame order: by the number in the name, names without one last.
+        assert_eq!(names, ["test_2", "test_10", "a.y4m"]);
+        assert_eq!(specs[2].truth_csv, Some(root.join("a.truth.csv")));
+        assert_eq!(specs[0].labels, Some(root.join("test_2/labels.txt")));
         // A sequence directory itself is one sequence.
         assert_eq!(expand(&root.join("test_2")).unwrap().len(), 1);
         // A video without truth is an error naming what was looked for.
