@@ -971,3 +971,26 @@ mod signals {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perception_model_takes_a_built_in_name_or_the_default_and_names_itself_when_wrong() {
+        let cfg = Config::load(None, &[]).expect("built-in default");
+        assert_eq!(cfg.perception.model, "thesis");
+        assert!(load_perception(&cfg).is_ok());
+        let cfg = Config::load(None, &["perception.model=".into()]).expect("empty = default");
+        assert!(load_perception(&cfg).is_ok());
+        let cfg = Config::load(None, &["perception.model=robsut".into()]).expect("a string");
+        let e = load_perception(&cfg)
+            .err()
+            .expect("unknown name")
+            .to_string();
+        assert!(
+            e.contains("perception.model") && e.contains("robsut") && e.contains("thesis"),
+            "{e}"
+        );
+    }
+}
