@@ -216,14 +216,27 @@ fn evaluate_scores_continuous_truth_of_frame_directories_and_y4m_files() {
         s(&frames.join("truth.csv")),
     ]);
     let y4m = root.join("e.y4m");
-    ok(&[
-        "synth",
-        "e",
-        "--out",
-        s(&y4m),
-        "--truth",
-        s(&root.join("e.truth.csv")),
-    ]);
+    let e_truth = root.join("e.truth.csv");
+    ok(&["synth", "e", "--out", s(&y4m), "--truth", s(&e_truth)]);
+    // The columns `odbot synth random` adds: the distance of a 0.60 m obstacle at this
+    // presence (p = 1.5 / d, interfaces.md) and the collision label (nearer than 2.75 m).
+    let plain = std::fs::read_to_string(&e_truth).expect("e truth");
+    let mut with_columns = String::from("frame,presence,side_px,distance_m,collision\n");
+    let mut distance = Vec::new();
+    let mut collision = Vec::new();
+    for line in plain.lines().skip(1) {
+        let p: f64 = line
+            .split(',')
+            .nth(1)
+            .expect("presence")
+            .parse()
+            .expect("number");
+        let d = 1.5 / p;
+        distance.push(d);
+        collision.push(d < 2.75);
+        with_columns.push_str(&format!("{line},{d},{}\n", u8::from(d < 2.75)));
+    }
+    std::fs::write(&e_truth, with_columns).expect("rewrite e truth");
     let json: serde_json::Value =
         serde_json::from_str(&ok(&["evaluate", s(&root), "--json"])).expect("json");
     let seqs = json["sequences"].as_array().expect("sequences");
@@ -249,8 +262,23 @@ fn evaluate_scores_continuous_truth_of_frame_directories_and_y4m_files() {
         );
         assert_eq!(c["trigger"]["error_frames"].as_i64(), tr.error_frames);
         assert_eq!(c["false_trigger"]["kind"], "not_applicable");
-        assert!(seq["binary"].is_null(), "no labels: no binary scores");
     }
+    // C has neither labels nor a collision column: no binary scores, no metres.
+    assert!(seqs[0]["binary"].is_null());
+    assert!(seqs[0]["continuous"]["trigger"]["error_m"].is_null());
+    // E's collision column is its binary truth, and its distances give the error in metres.
+    let p = presence_of(&y4m, "e-again");
+    let d = odbot::eval::truth::read_truth_csv(&e_truth)
+        .expect("truth")
+        .presence_by_frame(p.len());
+    assert_eq!(
+        seqs[1]["binary"]["auc"].as_f64(),
+        metrics::roc_auc(&p, &collision)
+    );
+    let tr = metrics::trigger(&p, &d, Some(&distance), 0.55);
+    let error_m = seqs[1]["continuous"]["trigger"]["error_m"].as_f64();
+    assert!(error_m.is_some());
+    assert_eq!(error_m, tr.error_m);
     // The thesis' bound for its training video C (chapter 10).
     assert!(seqs[0]["continuous"]["mse"].as_f64().expect("mse") <= 0.005);
 }
