@@ -86,3 +86,70 @@ impl Totals {
         t
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::sequence::{ContinuousScores, SequenceSpec};
+    use super::*;
+
+    fn result(
+        presence: &[f64],
+        labels: Option<&[bool]>,
+        desired: Option<&[f64]>,
+    ) -> SequenceResult {
+        let distance: Option<Vec<f64>> = desired.map(|d| {
+            d.iter()
+                .map(|&p| if p > 0.0 { 1.5 / p } else { f64::INFINITY })
+                .collect()
+        });
+        SequenceResult {
+            spec: SequenceSpec {
+                name: "s".into(),
+                video: "s".into(),
+                labels: None,
+                truth_csv: None,
+            },
+            presence: presence.to_vec(),
+            labels: labels.map(|l| (l.to_vec(), "s/labels.txt".into())),
+            desired: desired.map(<[f64]>::to_vec),
+            distance_m: distance.clone(),
+            binary: labels.map(|l| BinaryScores::of(presence, l, 0.55)),
+            continuous: desired
+                .map(|d| ContinuousScores::of(presence, d, distance.as_deref(), 0.55)),
+        }
+    }
+
+    #[test]
+    fn totals_pool_frames_and_summarise_triggers() {
+        let (t, f) = (true, false);
+        // Each sequence alone ranks perfectly, pooled they do not: the totals pool frames
+        // (AUC over the 6 frames: positives 0.6 and 0.9 against negatives 0.2, 0.7, 0.1,
+        // 0.3: 0.6 beats 3 of 4, 0.9 all 4: 7/8), not average the per-sequence AUCs (1.0).
+        let a = result(&[0.2, 0.6, 0.9], Some(&[f, t, t]), None);
+        let b = result(&[0.1, 0.3, 0.7], Some(&[f, f, f]), None);
+        // Continuous: an approach crossing at frame 2 (truth 0.6, 2.5 m) that the presence
+        // crosses at frame 1 (truth 0.5, 3 m): 1 frame, 0.5 m early; a clear sequence with two
+        // frames in a row above 0.55 (a false trigger); one that never crosses (missed).
+        let c = result(&[0.1, 0.7, 0.8], None, Some(&[0.3, 0.5, 0.6]));
+        let d = result(&[0.6, 0.6, 0.1], None, Some(&[0.0, 0.0, 0.0]));
+        let e = result(&[0.1, 0.1, 0.1], None, Some(&[0.3, 0.5, 0.6]));
+        let totals = Totals::of(&[a, b, c, d, e], 0.55);
+        assert_eq!((totals.sequences, totals.frames), (5, 15));
+        let binary = totals.binary.expect("labelled frames");
+        assert_eq!(binary.frames, 6);
+        assert_eq!(binary.auc, Some(7.0 / 8.0));
+        assert_eq!(totals.trigger_sequences, 2);
+        assert_eq!(totals.missed_triggers, 1);
+        assert_eq!(totals.median_trigger_error_frames, Some(-1.0));
+        let error_m = totals.median_trigger_error_m.expect("metres");
+        assert!((error_m - 0.5).abs() < 1e-12, "{error_m}");
+        assert_eq!((totals.clear_sequences, totals.false_triggers), (1, 1));
+        // Pooled MSE over the 9 frames with a desired presence.
+        let sq = |p: &[f64], d: &[f64]| p.iter().zip(d).map(|(p, d)| (p - d).powi(2)).sum::<f64>();
+        let expected = (sq(&[0.1, 0.7, 0.8], &[0.3, 0.5, 0.6])
+            + sq(&[0.6, 0.6, 0.1], &[0.0; 3])
+            + sq(&[0.1; 3], &[0.3, 0.5, 0.6]))
+            / 9.0;
+        assert!((totals.mse.expect("mse") - expected).abs() < 1e-12);
+    }
+}
