@@ -53,7 +53,6 @@ use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::{Command, Enu, Event, LocalFrame, MotorCommand, Perceived};
 use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
 use crate::io::remote::telemetry::Telemetry;
-use crate::perception::model::Model;
 use crate::perception::pipeline::Perception;
 use std::io::Write;
 use std::sync::Arc;
@@ -279,12 +278,12 @@ fn resolve(cfg: &Config, hooks: &mut Hooks, clock: Clock) -> Result<Resolved, Da
 /// model with the same settings).
 pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     let setup = DaemonError::Setup;
-    let model = if cfg.perception.model.as_os_str().is_empty() {
-        Model::builtin().map_err(|e| setup(format!("built-in model: {e}")))?
-    } else {
-        Model::load(&cfg.perception.model, None)
-            .map_err(|e| setup(format!("perception.model: {e}")))?
+    let spec = match cfg.perception.model.as_str() {
+        "" => crate::perception::model::DEFAULT_MODEL_NAME,
+        s => s,
     };
+    let model = crate::perception::model::resolve(spec)
+        .map_err(|e| setup(format!("perception.model: {e}")))?;
     Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
 }
 
@@ -970,5 +969,28 @@ mod signals {
                 _ = self.int.recv() => "SIGINT",
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perception_model_takes_a_built_in_name_or_the_default_and_names_itself_when_wrong() {
+        let cfg = Config::load(None, &[]).expect("built-in default");
+        assert_eq!(cfg.perception.model, "thesis");
+        assert!(load_perception(&cfg).is_ok());
+        let cfg = Config::load(None, &["perception.model=".into()]).expect("empty = default");
+        assert!(load_perception(&cfg).is_ok());
+        let cfg = Config::load(None, &["perception.model=robsut".into()]).expect("a string");
+        let e = load_perception(&cfg)
+            .err()
+            .expect("unknown name")
+            .to_string();
+        assert!(
+            e.contains("perception.model") && e.contains("robsut") && e.contains("thesis"),
+            "{e}"
+        );
     }
 }
