@@ -48,8 +48,7 @@ fn writes_labelled_sequences_that_match_the_library_and_presence_reads() {
     for (i, kind) in [(0, SequenceKind::Approach), (1, SequenceKind::PassBy)] {
         let seq = out.join(format!("seq_{i:04}"));
         let spec: SequenceSpec =
-            serde_json::from_str(&std::fs::read_to_string(seq.join("spec.json")).unwrap())
-                .unwrap();
+            serde_json::from_str(&std::fs::read_to_string(seq.join("spec.json")).unwrap()).unwrap();
         assert_eq!(spec, random::spec(11, i), "spec.json is the spec");
         assert_eq!(spec.kind, kind);
         let pngs = std::fs::read_dir(&seq)
@@ -118,9 +117,14 @@ fn bad_arguments_exit_2_and_an_unwritable_output_exits_1() {
     let dir = tmp("unused");
     let dir = dir.to_str().unwrap();
     for (args, names) in [
-        (vec!["synth", "random", "--count", "2", "--out", dir], "--seed"),
         (
-            vec!["synth", "random", "--seed", "1", "--count", "0", "--out", dir],
+            vec!["synth", "random", "--count", "2", "--out", dir],
+            "--seed",
+        ),
+        (
+            vec![
+                "synth", "random", "--seed", "1", "--count", "0", "--out", dir,
+            ],
             "--count",
         ),
         (
@@ -137,7 +141,9 @@ fn bad_arguments_exit_2_and_an_unwritable_output_exits_1() {
         ),
         (vec!["synth", "c", "--out", dir], "--truth"),
         (
-            vec!["synth", "c", "--out", dir, "--truth", "t.csv", "--count", "3"],
+            vec![
+                "synth", "c", "--out", dir, "--truth", "t.csv", "--count", "3",
+            ],
             "--count",
         ),
     ] {

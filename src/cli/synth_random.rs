@@ -13,7 +13,7 @@ use crate::synth::random::{self, SequenceRenderer, SequenceSpec, TruthRow};
 use crate::video::frames_dir::FrameDirWriter;
 use anyhow::{anyhow, Context};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
@@ -163,7 +163,7 @@ fn write_sequence(seed: u64, index: usize, out: &Path) -> anyhow::Result<Written
     })
 }
 
-fn write_text(path: &PathBuf, text: &str) -> anyhow::Result<()> {
+fn write_text(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::write(path, text).with_context(|| format!("{}: cannot write", path.display()))
 }
 

@@ -401,7 +401,7 @@ pub fn ground(kind: GroundKind, seed: u64, colors: GroundColors) -> RgbImage {
         GroundKind::Tiles => {
             let tile = 32;
             // Every other seed lays a checkerboard of the two colours, the others one colour.
-            let checker = seed % 2 == 0;
+            let checker = seed.is_multiple_of(2);
             let grout = dark.map(|c| c * 0.55);
             RgbImage::from_fn(size, size, |x, y| {
                 let (tx, ty) = ((x / tile) as i64, (y / tile) as i64);
@@ -428,7 +428,7 @@ pub fn ground(kind: GroundKind, seed: u64, colors: GroundColors) -> RgbImage {
                 let shift = (lattice_hash(seed ^ 0x10, row, 0) * plank_l as f64) as usize;
                 let along = (x + shift) % size;
                 let plank = (row, (along / plank_l) as i64);
-                if y % plank_w == 0 || along % plank_l == 0 {
+                if y.is_multiple_of(plank_w) || along.is_multiple_of(plank_l) {
                     return to_u8(dark.map(|c| c * 0.6));
                 }
                 let tone = lattice_hash(seed, plank.0, plank.1);
