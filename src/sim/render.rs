@@ -536,6 +536,63 @@ mod tests {
     }
 
     #[test]
+    fn a_ground_shadow_darkens_the_ground_where_it_falls_only() {
+        let r = renderer();
+        let mut rng = Rng::new(0);
+        let blob = GroundShadow {
+            x_m: 0.0,
+            y_m: 3.0,
+            shape: ShadowShape::Blob { radius_m: 0.5 },
+            darkness: 0.5,
+            soft_m: 0.1,
+        };
+        let render = |shadows: &[GroundShadow], rng: &mut Rng| {
+            let mut buf = Vec::new();
+            r.render_with_shadows_into(
+                Pose::default(),
+                &[],
+                shadows,
+                SensorEffects::default(),
+                rng,
+                &mut buf,
+            );
+            RgbImage::new(320, 240, buf).unwrap()
+        };
+        let lit = render(&[], &mut rng);
+        assert_eq!(
+            lit,
+            r.render(Pose::default(), &[], SensorEffects::default())
+        );
+        let dark = render(&[blob], &mut rng);
+        // The ground 3 m ahead is at row 120 + 80 / 3; the blob halves its light.
+        let (a, b) = (lit.pixel(160, 146), dark.pixel(160, 146));
+        for k in 0..3 {
+            assert!(
+                (b[k] as f64 - a[k] as f64 * 0.5).abs() <= 1.0,
+                "{a:?} {b:?}"
+            );
+        }
+        // Beside it (1.5 m to the right at 3 m: column 360, out of view; use 0.9 m: 280)
+        // and in the sky nothing changes.
+        assert_eq!(lit.pixel(280, 146), dark.pixel(280, 146));
+        assert_eq!(lit.pixel(160, 60), dark.pixel(160, 60));
+        let band = GroundShadow {
+            shape: ShadowShape::Band {
+                width_m: 0.4,
+                bearing_deg: 90.0,
+            },
+            ..blob
+        };
+        // An east-west band through (0, 3): covers the ground 3 m ahead across the view.
+        assert_eq!(band.cover(-5.0, 3.0), 1.0);
+        assert_eq!(band.cover(5.0, 3.5), 0.0);
+        assert!(
+            (band.cover(0.0, 3.2) - 0.5).abs() < 1e-9,
+            "half way across the soft edge"
+        );
+    }
+
+    #[test]
     fn gain_and_noise_are_applied() {
         let r = renderer();
         let plain = r.render(Pose::default(), &[], SensorEffects::default());

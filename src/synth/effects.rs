@@ -305,6 +305,41 @@ mod tests {
     }
 
     #[test]
+    fn fixed_pattern_noise_is_the_same_every_frame_and_jpeg_is_lossy_but_repeatable() {
+        let flat = RgbImage::from_fn(64, 48, |_, _| [100, 120, 140]);
+        let fpn = fixed_pattern(3, 64, 48, 5.0);
+        let fx = FrameEffects {
+            noise: NoiseSpec {
+                fixed_pattern_sigma: 5.0,
+                ..NoiseSpec::default()
+            },
+            fixed_pattern: Some(&fpn),
+            ..none()
+        };
+        let a = apply(&flat, &fx, &mut Rng::new(1)).unwrap();
+        let b = apply(&flat, &fx, &mut Rng::new(2)).unwrap();
+        assert_eq!(a, b, "fixed over frames whatever the frame's noise draws");
+        assert_ne!(a, flat);
+        let jpeg = FrameEffects {
+            jpeg_quality: Some(10),
+            ..none()
+        };
+        let img = gradient();
+        let c = apply(&img, &jpeg, &mut Rng::new(1)).unwrap();
+        assert_ne!(c, img);
+        assert_eq!(c, apply(&img, &jpeg, &mut Rng::new(9)).unwrap());
+        let wrong = fixed_pattern(3, 10, 10, 5.0);
+        let bad = FrameEffects {
+            fixed_pattern: Some(&wrong),
+            ..fx
+        };
+        assert!(matches!(
+            apply(&flat, &bad, &mut Rng::new(1)),
+            Err(EffectsError::FixedPatternSize { .. })
+        ));
+    }
+
+    #[test]
     fn blur_smooths_a_vertical_edge_only_across_it() {
         let edge = RgbImage::from_fn(32, 32, |x, _| if x < 16 { [0; 3] } else { [200; 3] });
         let fx = FrameEffects {

@@ -919,6 +919,12 @@ mod tests {
             .iter()
             .any(|o| matches!(o.pattern, FacePattern::Printed { .. })));
         assert!(faces.iter().any(|o| o.near_ground_color));
+        for s in &specs {
+            let mean = |k: usize| (s.ground.dark[k] as f64 + s.ground.light[k] as f64) / 2.0;
+            for o in s.obstacles.iter().filter(|o| o.near_ground_color) {
+                assert!((0..3).all(|k| (o.color[k] as f64 - mean(k)).abs() <= 16.0));
+            }
+        }
         assert!(faces.iter().all(|o| (0.4..=0.8).contains(&o.diameter_m)));
         // The strong nuisances are present where they are primary.
         for s in &specs {
