@@ -330,10 +330,12 @@ pub enum SynthError {
     Render { frame: usize },
 }
 
+/// A colour uniform per channel in [lo, hi].
 fn rgb(rng: &mut Rng, lo: [f64; 3], hi: [f64; 3]) -> [u8; 3] {
     std::array::from_fn(|k| rng.uniform(lo[k], hi[k]).round().clamp(0.0, 255.0) as u8)
 }
 
+/// -1 (left) or +1 (right), evenly.
 fn either_side(rng: &mut Rng) -> f64 {
     if rng.next_f64() < 0.5 {
         -1.0
@@ -390,6 +392,8 @@ fn ground_spec(kind: GroundKind, rng: &mut Rng) -> GroundSpec {
     }
 }
 
+/// An obstacle's size, colour and face, standing at the start distance on the line of travel
+/// (the kind places it).
 fn obstacle_look(
     rng: &mut Rng,
     ground: &GroundSpec,
@@ -1094,6 +1098,13 @@ mod tests {
             .count();
         let truth = with.truth(frame).presence * 160.0;
         assert!((cols as f64 - truth).abs() <= 3.0, "{cols} px vs {truth}");
+    }
+
+    #[test]
+    fn a_sequence_renderer_can_be_shared_by_threads() {
+        // The trainer renders frames of one sequence on several threads.
+        fn shareable<T: Send + Sync>(_: &T) {}
+        shareable(&SequenceRenderer::new(&spec(1, 2)).unwrap());
     }
 
     #[test]
