@@ -255,6 +255,12 @@ enum Command {
         /// Override the recipe's restarts per hidden size.
         #[arg(long)]
         restarts: Option<usize>,
+        /// Override the recipe's hidden sizes (both hidden layers get each size), e.g. 4,6,8.
+        #[arg(long, value_delimiter = ',')]
+        hidden_sizes: Vec<usize>,
+        /// Override the recipe's largest number of weight updates per network.
+        #[arg(long)]
+        max_epochs: Option<usize>,
     },
 }
 
@@ -419,6 +425,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             train_sequences,
             validation_sequences,
             restarts,
+            hidden_sizes,
+            max_epochs,
         } => {
             let zero = zero
                 .iter()
@@ -433,6 +441,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 train_sequences,
                 validation_sequences,
                 restarts,
+                hidden_sizes: &hidden_sizes,
+                max_epochs,
             })
             .bad_input()?;
             odbot::cli::train::run(&odbot::cli::train::TrainArgs {

@@ -84,6 +84,8 @@ pub struct Recipe {
     pub data: DataPlan,
     pub hidden_sizes: Vec<usize>,
     pub restarts: usize,
+    /// Largest number of weight updates per network.
+    pub max_epochs: usize,
 }
 
 impl Recipe {
@@ -96,6 +98,7 @@ impl Recipe {
                 data: DataPlan::Thesis,
                 hidden_sizes: vec![3, 4, 5, 6],
                 restarts: 16,
+                max_epochs: 5000,
             },
             RecipeName::Robust => Self {
                 name,
@@ -123,6 +126,7 @@ impl Recipe {
                 },
                 hidden_sizes: vec![3, 4, 5, 6],
                 restarts: 8,
+                max_epochs: 5000,
             },
         }
     }

@@ -60,6 +60,9 @@ pub struct RecipeArgs<'a> {
     pub train_sequences: Option<usize>,
     pub validation_sequences: Option<usize>,
     pub restarts: Option<usize>,
+    /// Empty: the recipe's.
+    pub hidden_sizes: &'a [usize],
+    pub max_epochs: Option<usize>,
 }
 
 /// The named recipe with the overrides applied; any bad value is an error naming the option.
@@ -89,6 +92,15 @@ pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
             anyhow::bail!("--restarts must be at least 1");
         }
         r.restarts = n;
+    }
+    if !a.hidden_sizes.is_empty() {
+        r.hidden_sizes = a.hidden_sizes.to_vec();
+    }
+    if let Some(n) = a.max_epochs {
+        if n == 0 {
+            anyhow::bail!("--max-epochs must be at least 1");
+        }
+        r.max_epochs = n;
     }
     if a.train_sequences.is_some() || a.validation_sequences.is_some() {
         let DataPlan::Random {
@@ -156,6 +168,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.stream = r.stream;
     config.hidden_sizes = r.hidden_sizes.clone();
     config.restarts = r.restarts;
+    config.max_epochs = r.max_epochs;
     config.threads = threads;
     let t1 = std::time::Instant::now();
     let (model, rep) = train_and_select(&data.train, &data.validation, &config, |p: &Progress| {
