@@ -5,12 +5,12 @@
 //! - **thesis**: the thesis' chapter 8 as `config/model.json` was made: Table 5 on the raw
 //!   frame, trained on the synthetic video C, selected on the rendered approaches r1-r3, 4
 //!   hidden sizes x 16 restarts, first frame = reference. Bit for bit reproducible.
-//! - **robust**: the same network and selection rule, with the departures the measurements
-//!   chose (docs/robust-model.md): the frame described at half resolution, the reference
-//!   refreshed after 5 frames below presence 0.3, presence averaged over 3 frames, trained on
-//!   randomised sequences of `odbot synth random` (seed [`ROBUST_TRAIN_SEED`]) plus video C and
-//!   selected on other randomised sequences (seed [`ROBUST_VALIDATION_SEED`]). The test seed
-//!   [`ROBUST_TEST_SEED`] is never read here.
+//! - **robust**: the same network, features and selection rule, with the departures the
+//!   measurements chose (docs/robust-model.md): the frame described at half resolution and
+//!   with its gain normalised (feature set `senlet2006-table5+half+gain`), trained on 120
+//!   randomised sequences of `odbot synth random` (seed [`ROBUST_TRAIN_SEED`], every second
+//!   frame) plus video C, selected on 60 others (seed [`ROBUST_VALIDATION_SEED`]), 4 hidden
+//!   sizes x 6 restarts. The test seed [`ROBUST_TEST_SEED`] is never read here.
 //!
 //! Every sequence's features are computed with its own first frame as reference; the
 //! sequences are described on all cores, each by one thread, and concatenated in index order,
@@ -105,17 +105,14 @@ impl Recipe {
                 settings: FeatureSettings {
                     conditioning: Conditioning {
                         half_resolution: true,
-                        normalize_gain: false,
+                        normalize_gain: true,
                     },
                     ..FeatureSettings::default()
                 },
-                stream: StreamSettings {
-                    reference_refresh: Some(RefreshPolicy {
-                        below: 0.3,
-                        frames: 5,
-                    }),
-                    smoothing_frames: 3,
-                },
+                // Measured (docs/robust-model.md): a presence-gated refresh is trained on
+                // truth-gated features and run on network-gated ones, and the mismatch cost
+                // more than it bought; smoothing delayed the trigger.
+                stream: StreamSettings::THESIS,
                 data: DataPlan::Random {
                     train_seed: ROBUST_TRAIN_SEED,
                     train_count: 120,
@@ -125,7 +122,7 @@ impl Recipe {
                     with_video_c: true,
                 },
                 hidden_sizes: vec![3, 4, 5, 6],
-                restarts: 8,
+                restarts: 6,
                 max_epochs: 5000,
             },
         }
@@ -193,12 +190,12 @@ pub fn data(
             Ok(RecipeData {
                 train,
                 train_name: format!(
-                    "synth random seed {train_seed} sequences 0..{train_count} (every {stride}. frame){}",
+                    "synth random seed {train_seed} sequences 0..{train_count} (one frame in {stride}){}",
                     if with_video_c { " + synthetic video C" } else { "" }
                 ),
                 validation,
                 validation_name: format!(
-                    "synth random seed {validation_seed} sequences 0..{validation_count} (every {stride}. frame)"
+                    "synth random seed {validation_seed} sequences 0..{validation_count} (one frame in {stride})"
                 ),
             })
         }

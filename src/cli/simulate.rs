@@ -120,9 +120,8 @@ fn load_world(path: Option<&Path>, policy: Policy) -> Result<(World, String), Cl
 }
 
 pub fn run(args: SimulateArgs) -> Result<(), CliError> {
-    let model = load_model(args.model.as_deref()).bad_input()?;
-    let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     if let Some(n) = args.random {
+        let model = load_model(args.model.as_deref()).bad_input()?;
         return run_random(
             &RandomArgs {
                 n,
@@ -138,6 +137,9 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
         );
     }
     let (world, name) = load_world(args.scenario.as_deref(), args.policy)?;
+    // The command's --model, else the scenario's own, else the default.
+    let model = load_model(args.model.as_deref().or(world.scenario.model.as_deref())).bad_input()?;
+    let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     let t0 = std::time::Instant::now();
     let mut vision = vision_for(&world, perception()?);
     let runs = vec![

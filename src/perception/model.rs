@@ -236,16 +236,27 @@ struct ModelFile {
 /// works on a fresh machine from any directory.
 pub const BUILTIN_MODEL_JSON: &str = include_str!("../../config/model.json");
 
+/// The robust model (`config/model-robust.json`, `odbot train --recipe robust`), built in.
+pub const ROBUST_MODEL_JSON: &str = include_str!("../../config/model-robust.json");
+
 /// The built-in models, selectable by name (`--model NAME`, `perception.model = "NAME"`):
 /// name, model file text, one line for `--help`. A new built-in is one more line here.
-pub const BUILTIN_MODELS: &[(&str, &str, &str)] = &[(
-    "thesis",
-    BUILTIN_MODEL_JSON,
-    "the thesis reproduction, config/model.json",
-)];
+pub const BUILTIN_MODELS: &[(&str, &str, &str)] = &[
+    (
+        "robust",
+        ROBUST_MODEL_JSON,
+        "trained on randomised scenes with nuisances, config/model-robust.json; the default",
+    ),
+    (
+        "thesis",
+        BUILTIN_MODEL_JSON,
+        "the thesis reproduction, config/model.json",
+    ),
+];
 
-/// The model a command runs when none is named (the `perception.model` default).
-pub const DEFAULT_MODEL_NAME: &str = "thesis";
+/// The model a command runs when none is named (the `perception.model` default): the robust
+/// model, which holds up under lighting changes and sensor noise (docs/robust-model.md).
+pub const DEFAULT_MODEL_NAME: &str = "robust";
 
 /// The names of the built-in models, comma-separated, for messages and `--help`.
 pub fn builtin_names() -> String {
@@ -300,7 +311,8 @@ pub fn resolve(spec: &str) -> Result<Model, ModelError> {
 }
 
 impl Model {
-    /// The built-in default model ([`BUILTIN_MODEL_JSON`]).
+    /// The built-in thesis model ([`BUILTIN_MODEL_JSON`]); the default model a command runs
+    /// is [`DEFAULT_MODEL_NAME`].
     pub fn builtin() -> Result<Self, ModelError> {
         Self::from_json(BUILTIN_MODEL_JSON, None)
     }

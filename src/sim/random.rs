@@ -89,6 +89,7 @@ pub fn scenario(seed: u64, index: usize) -> Scenario {
         gps: GpsSpec::default(),
         control: ControlSpec::default(),
         vehicle: VehicleParams::default(),
+        model: None,
         base_dir: Default::default(),
     }
 }

@@ -198,6 +198,11 @@ pub struct Scenario {
     pub control: ControlSpec,
     #[serde(default)]
     pub vehicle: VehicleParams,
+    /// The presence model the scenario is run with when the command names none (`odbot
+    /// simulate --model`): a built-in name or a model file. Table 6 names `thesis`: it is the
+    /// thesis' experiment, with the thesis' network and its one-step avoidance rule.
+    #[serde(default)]
+    pub model: Option<String>,
     /// Where relative image paths are resolved (the file's directory).
     #[serde(skip)]
     pub base_dir: PathBuf,
