@@ -261,7 +261,13 @@ pub fn fixture_toml(meta: &FixtureMeta, config: &Config) -> Result<String, Strin
         out.push_str(&format!("{k} = {}\n", toml_value(v)?));
     }
     out.push('\n');
-    let c = serde_json::to_value(config).map_err(|e| e.to_string())?;
+    // The fixture names the model it was recorded with, so a later change of the default
+    // model does not change what its replay means.
+    let mut config = config.clone();
+    if config.perception.model.is_empty() {
+        config.perception.model = crate::perception::model::DEFAULT_MODEL_NAME.to_string();
+    }
+    let c = serde_json::to_value(&config).map_err(|e| e.to_string())?;
     out.push_str(&toml_text(&c, Some("config"))?);
     Ok(out)
 }
