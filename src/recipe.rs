@@ -149,8 +149,8 @@ pub fn data(
     let (settings, refresh) = (recipe.settings, recipe.stream.reference_refresh);
     match recipe.data {
         DataPlan::Thesis => {
-            let train = synth::dataset(SynthKind::C, settings, refresh)
-                .context("features of video C")?;
+            let train =
+                synth::dataset(SynthKind::C, settings, refresh).context("features of video C")?;
             let parts = (1..=3)
                 .map(|i| {
                     synth::dataset(SynthKind::Rendered(i), settings, refresh)
@@ -172,7 +172,15 @@ pub fn data(
             stride,
             with_video_c,
         } => {
-            let mut train = random_set(train_seed, train_count, settings, refresh, stride, threads, progress)?;
+            let mut train = random_set(
+                train_seed,
+                train_count,
+                settings,
+                refresh,
+                stride,
+                threads,
+                progress,
+            )?;
             if with_video_c {
                 let c = synth::dataset(SynthKind::C, settings, refresh)
                     .context("features of video C")?;
@@ -261,8 +269,8 @@ fn sequence_set(
     stride: usize,
 ) -> anyhow::Result<Dataset> {
     let spec = random::spec(seed, index);
-    let r = SequenceRenderer::new(&spec)
-        .with_context(|| format!("seed {seed} sequence {index}"))?;
+    let r =
+        SequenceRenderer::new(&spec).with_context(|| format!("seed {seed} sequence {index}"))?;
     let mut frames = Vec::with_capacity(r.frame_count());
     for i in 0..r.frame_count() {
         let img = r

@@ -138,7 +138,8 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
     }
     let (world, name) = load_world(args.scenario.as_deref(), args.policy)?;
     // The command's --model, else the scenario's own, else the default.
-    let model = load_model(args.model.as_deref().or(world.scenario.model.as_deref())).bad_input()?;
+    let model =
+        load_model(args.model.as_deref().or(world.scenario.model.as_deref())).bad_input()?;
     let perception = || Perception::new(&model, None, None).map_err(|e| CliError::Input(e.into()));
     let t0 = std::time::Instant::now();
     let mut vision = vision_for(&world, perception()?);

@@ -21,7 +21,11 @@ use std::path::PathBuf;
 /// The seed of the shipped model.
 pub const DEFAULT_SEED: u64 = 2006;
 
-fn descriptor_settings(settings: FeatureSettings, data: &RecipeData, recipe: RecipeName) -> DescriptorSettings {
+fn descriptor_settings(
+    settings: FeatureSettings,
+    data: &RecipeData,
+    recipe: RecipeName,
+) -> DescriptorSettings {
     let mut extra = BTreeMap::new();
     // The thesis model's file predates recipes and stays byte-identical without the key.
     if recipe != RecipeName::Thesis {
@@ -67,9 +71,8 @@ pub struct RecipeArgs<'a> {
 
 /// The named recipe with the overrides applied; any bad value is an error naming the option.
 pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
-    let name = RecipeName::parse(a.recipe).with_context(|| {
-        format!("unknown recipe {:?}: use thesis or robust", a.recipe)
-    })?;
+    let name = RecipeName::parse(a.recipe)
+        .with_context(|| format!("unknown recipe {:?}: use thesis or robust", a.recipe))?;
     let mut r = Recipe::new(name);
     if let Some(f) = a.features {
         r.settings.conditioning = FeatureSettings::conditioning_of(f).with_context(|| {
@@ -113,7 +116,11 @@ pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
         };
         for (n, slot, what) in [
             (a.train_sequences, train_count, "--train-sequences"),
-            (a.validation_sequences, validation_count, "--validation-sequences"),
+            (
+                a.validation_sequences,
+                validation_count,
+                "--validation-sequences",
+            ),
         ] {
             if let Some(n) = n {
                 if n == 0 {
