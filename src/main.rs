@@ -184,9 +184,10 @@ enum Command {
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
     },
-    /// Runs one model over many labelled sequences in parallel: a per-sequence table and
-    /// totals over all frames (ROC AUC, F1, accuracy, best F1, MSE, trigger error, false
-    /// triggers).
+    /// Runs one model (or several: repeat `--model`) over many labelled sequences in
+    /// parallel: a per-sequence table and totals over all frames (ROC AUC, F1, accuracy,
+    /// best F1, MSE, trigger error, false triggers), with `--by` grouped by sequence kind
+    /// and nuisance.
     ///
     /// INPUT: a frame directory (truth: labels.txt and/or truth.csv inside it), a NAME.y4m /
     /// NAME.mjpeg file (truth: NAME.truth.csv and/or NAME.labels.txt beside it), or a
@@ -196,11 +197,21 @@ enum Command {
         #[arg(required = true, value_name = "INPUT")]
         inputs: Vec<PathBuf>,
         #[arg(long, value_name = "NAME|PATH", help = odbot::perception::model::model_option_help())]
-        model: Option<String>,
-        /// Print the table and totals as one JSON object.
+        model: Vec<String>,
+        /// Group tables after the totals: `kind`, `nuisance` or `kind,nuisance`, from the
+        /// index.csv that `odbot synth random` writes beside the sequences.
+        #[arg(long, value_name = "kind|nuisance|kind,nuisance")]
+        by: Option<String>,
+        /// Leave out the per-sequence table: print only the totals and the groups.
         #[arg(long)]
+        quiet_sequences: bool,
+        /// Print the table and totals as one JSON object.
+        #[arg(long, conflicts_with = "markdown")]
         json: bool,
-        /// Write one CSV row per sequence here.
+        /// Print the totals and group tables as Markdown tables.
+        #[arg(long)]
+        markdown: bool,
+        /// Write one CSV row per sequence (and model) here.
         #[arg(long)]
         csv: Option<PathBuf>,
         /// Write SVG plots here: roc.svg and presence_NAME.svg per sequence.
@@ -398,15 +409,21 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
         Command::Evaluate {
             inputs,
             model,
+            by,
+            quiet_sequences,
             json,
+            markdown,
             csv,
             plot_dir,
             jobs,
             threshold,
         } => odbot::cli::evaluate::run(odbot::cli::evaluate::EvaluateArgs {
             inputs: &inputs,
-            model: model.as_deref(),
+            models: &model,
+            by: by.as_deref(),
+            quiet_sequences,
             json,
+            markdown,
             csv: csv.as_deref(),
             plot_dir: plot_dir.as_deref(),
             jobs,

@@ -2,11 +2,14 @@
 //! `labels.txt`, `evaluate` scores many sequences (the real Himax collision set in
 //! tests/fixtures/himax, the thesis' synthetic videos with continuous truth), and every
 //! number it prints is checked against the metrics module applied to the per-frame presence
-//! `presence --csv` writes. Bad truth files exit 2 naming the file and line.
+//! `presence --csv` writes. Bad truth files exit 2 naming the file and line. A small
+//! randomised set from `odbot synth random` checks the groups by kind and nuisance and
+//! several models side by side.
 
 use odbot::eval::metrics;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::OnceLock;
 
 const HIMAX: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/himax");
 const SEQUENCES: [&str; 4] = ["test_2", "test_10", "test_15", "test_23"];
@@ -341,5 +344,278 @@ fn a_bad_labels_file_is_bad_input_naming_file_and_line() {
     assert_bad_input(
         &["evaluate", HIMAX, "--model", "robsut"],
         &["robsut", "thesis"],
+    );
+}
+
+/// `odbot synth random --seed 5 --count 10`: every kind twice, two primary nuisances. Rendered
+/// once per test binary run (~15 s) and shared by the tests that need it.
+fn random_set() -> &'static Path {
+    static SET: OnceLock<PathBuf> = OnceLock::new();
+    SET.get_or_init(|| {
+        let dir = tmp("random-seed-5");
+        ok(&[
+            "synth",
+            "random",
+            "--seed",
+            "5",
+            "--count",
+            "10",
+            "--out",
+            s(&dir),
+        ]);
+        dir
+    })
+}
+
+/// One `index.csv` row: name, kind, primary nuisance, frames.
+struct IndexRow {
+    name: String,
+    kind: String,
+    nuisance: String,
+    frames: usize,
+}
+
+fn index_rows(set: &Path) -> Vec<IndexRow> {
+    let text = std::fs::read_to_string(set.join("index.csv")).expect("index.csv");
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("name,kind,primary_nuisance,frames"));
+    lines
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            IndexRow {
+                name: c[0].into(),
+                kind: c[1].into(),
+                nuisance: c[2].into(),
+                frames: c[3].parse().expect("frames"),
+            }
+        })
+        .collect()
+}
+
+/// The distinct values in first-seen order.
+fn first_seen<'a>(values: impl IntoIterator<Item = &'a str>) -> Vec<&'a str> {
+    let mut out: Vec<&str> = Vec::new();
+    for v in values {
+        if !out.contains(&v) {
+            out.push(v);
+        }
+    }
+    out
+}
+
+/// The `presence` column of a truth CSV, by its `frame` column (NaN where a frame is absent).
+fn desired_presence(truth_csv: &Path, frames: usize) -> Vec<f64> {
+    let text = std::fs::read_to_string(truth_csv).expect("truth.csv");
+    let mut d = vec![f64::NAN; frames];
+    for line in text.lines().skip(1) {
+        let c: Vec<&str> = line.split(',').collect();
+        let frame: usize = c[0].parse().expect("frame");
+        if let Some(slot) = d.get_mut(frame) {
+            *slot = c[1].parse().expect("presence");
+        }
+    }
+    d
+}
+
+fn group_rows<'a>(json: &'a serde_json::Value, by: &str) -> &'a Vec<serde_json::Value> {
+    json["groups"][by].as_array().expect("group rows")
+}
+
+#[test]
+fn evaluate_by_kind_and_nuisance_scores_each_group_over_its_own_frames() {
+    let set = random_set();
+    let index = index_rows(set);
+    assert_eq!(index.len(), 10);
+    let json: serde_json::Value = serde_json::from_str(&ok(&[
+        "evaluate",
+        s(set),
+        "--by",
+        "kind,nuisance",
+        "--json",
+    ]))
+    .expect("json");
+    // Per-frame presence of every sequence as `presence --csv` computes it, and its truth.
+    let mut pooled: std::collections::HashMap<&str, (Vec<f64>, Vec<f64>)> = Default::default();
+    for row in &index {
+        let dir = set.join(&row.name);
+        let p = presence_of(&dir, &row.name);
+        assert_eq!(p.len(), row.frames, "{}", row.name);
+        let d = desired_presence(&dir.join("truth.csv"), p.len());
+        for key in [row.kind.as_str(), row.nuisance.as_str()] {
+            let e = pooled.entry(key).or_default();
+            for (p, d) in p.iter().zip(&d).filter(|(_, d)| !d.is_nan()) {
+                e.0.push(*p);
+                e.1.push(*d);
+            }
+        }
+    }
+    for (by, value_of) in [
+        (
+            "kind",
+            (|r: &IndexRow| r.kind.as_str()) as fn(&IndexRow) -> &str,
+        ),
+        ("nuisance", |r: &IndexRow| r.nuisance.as_str()),
+    ] {
+        let rows = group_rows(&json, by);
+        let values: Vec<&str> = rows
+            .iter()
+            .map(|g| g["value"].as_str().expect("value"))
+            .collect();
+        assert_eq!(values, first_seen(index.iter().map(value_of)), "--by {by}");
+        for g in rows {
+            let value = g["value"].as_str().expect("value");
+            let members: Vec<&IndexRow> = index.iter().filter(|r| value_of(r) == value).collect();
+            let t = &g["totals"];
+            assert_eq!(
+                t["sequences"].as_u64(),
+                Some(members.len() as u64),
+                "{value}"
+            );
+            let frames: usize = members.iter().map(|r| r.frames).sum();
+            assert_eq!(t["frames"].as_u64(), Some(frames as u64), "{value}");
+            let (p, d) = &pooled[value];
+            let expected = metrics::mse(p, d).expect("frames with truth");
+            let mse = t["mse"].as_f64().expect("group mse");
+            assert!(
+                (mse - expected).abs() <= 1e-12 * expected.max(1.0),
+                "{by} {value}: MSE {mse}, recomputed {expected}"
+            );
+        }
+    }
+    // Every kind twice and two nuisances five times each (the set the brief describes).
+    let counts = |by: &str| -> Vec<u64> {
+        group_rows(&json, by)
+            .iter()
+            .map(|g| g["totals"]["sequences"].as_u64().expect("count"))
+            .collect()
+    };
+    assert_eq!(counts("kind"), [2; 5]);
+    assert_eq!(counts("nuisance"), [5, 5]);
+    // A group's false triggers are those of its sequences, k of the n that stay clear.
+    let seqs = json["sequences"].as_array().expect("sequences");
+    for g in group_rows(&json, "kind") {
+        let value = g["value"].as_str().expect("value");
+        let members: Vec<&serde_json::Value> = seqs
+            .iter()
+            .filter(|q| {
+                let name = q["name"].as_str().expect("name");
+                index.iter().any(|r| r.name == name && r.kind == value)
+            })
+            .collect();
+        let kinds: Vec<&str> = members
+            .iter()
+            .filter_map(|q| q["continuous"]["false_trigger"]["kind"].as_str())
+            .collect();
+        let clear = kinds.iter().filter(|k| **k != "not_applicable").count();
+        let fired = kinds.iter().filter(|k| **k == "at").count();
+        assert_eq!(g["totals"]["clear_sequences"].as_u64(), Some(clear as u64));
+        assert_eq!(g["totals"]["false_triggers"].as_u64(), Some(fired as u64));
+    }
+    // The text report: --quiet-sequences leaves out the per-sequence rows, and the kind
+    // table has one row per kind naming its sequence count.
+    let text = ok(&["evaluate", s(set), "--by", "kind", "--quiet-sequences"]);
+    assert!(!text.contains("seq_0000"), "{text}");
+    let table = &text[text.find("By kind:").expect("kind table")..];
+    for kind in first_seen(index.iter().map(|r| r.kind.as_str())) {
+        let line = table
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(kind))
+            .unwrap_or_else(|| panic!("a {kind} row in {table}"));
+        let cells: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(&cells[1..4], ["thesis", "2", "182"], "{line}");
+    }
+}
+
+/// The thesis model with its output bias raised by 0.5: a second, different model file.
+fn shifted_model() -> PathBuf {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/model.json"))
+        .expect("model.json");
+    let mut m: serde_json::Value = serde_json::from_str(&text).expect("model json");
+    let bias = &mut m["network"]["layers"][2]["biases"][0];
+    *bias = serde_json::json!(bias.as_f64().expect("bias") + 0.5);
+    let path = tmp("shifted-model.json");
+    std::fs::write(&path, m.to_string()).expect("write model");
+    path
+}
+
+#[test]
+fn two_models_give_one_block_each_equal_to_their_single_runs() {
+    let set = random_set();
+    let shifted = shifted_model();
+    let both: serde_json::Value = serde_json::from_str(&ok(&[
+        "evaluate",
+        s(set),
+        "--model",
+        "thesis",
+        "--model",
+        s(&shifted),
+        "--by",
+        "kind",
+        "--json",
+    ]))
+    .expect("json");
+    assert_eq!(both["threshold"].as_f64(), Some(0.55));
+    let models = both["models"].as_array().expect("models");
+    assert_eq!(models.len(), 2);
+    for (block, model) in models.iter().zip(["thesis", s(&shifted)]) {
+        let mut single: serde_json::Value = serde_json::from_str(&ok(&[
+            "evaluate",
+            s(set),
+            "--model",
+            model,
+            "--by",
+            "kind",
+            "--json",
+        ]))
+        .expect("json");
+        // The single-model shape is the block plus the threshold.
+        assert_eq!(single["threshold"].as_f64(), Some(0.55));
+        single.as_object_mut().expect("object").remove("threshold");
+        assert_eq!(block, &single, "model {model}");
+    }
+    // Two different models, two different results.
+    assert_ne!(models[0]["totals"]["mse"], models[1]["totals"]["mse"]);
+    // Markdown: the totals table has a row per model, the kind table one per kind and model.
+    let md = ok(&[
+        "evaluate",
+        s(set),
+        "--model",
+        "thesis",
+        "--model",
+        s(&shifted),
+        "--by",
+        "kind",
+        "--markdown",
+    ]);
+    let mse_cell = |v: &serde_json::Value| format!("{:.5}", v.as_f64().expect("mse"));
+    for (i, model) in ["thesis", s(&shifted)].into_iter().enumerate() {
+        let total = format!(
+            "| {model} | 10 | 910 | {} |",
+            mse_cell(&models[i]["totals"]["mse"])
+        );
+        assert!(md.contains(&total), "{total:?} in {md}");
+        for g in group_rows(&models[i], "kind") {
+            let row = format!(
+                "| {} | {model} | 2 | 182 | {} |",
+                g["value"].as_str().expect("value"),
+                mse_cell(&g["totals"]["mse"])
+            );
+            assert!(md.contains(&row), "{row:?} in {md}");
+        }
+    }
+    assert!(!md.contains("seq_0000"), "{md}");
+}
+
+#[test]
+fn bad_groupings_are_bad_input() {
+    assert_bad_input(
+        &["evaluate", HIMAX, "--by", "colour"],
+        &["--by colour", "kind", "nuisance"],
+    );
+    // The Himax set has no index.csv to group by.
+    assert_bad_input(&["evaluate", HIMAX, "--by", "kind"], &["index.csv", HIMAX]);
+    assert_bad_input(
+        &["evaluate", HIMAX, "--json", "--markdown"],
+        &["--markdown"],
     );
 }

@@ -1,7 +1,9 @@
 //! Evaluation of a presence model against truth: the metrics ([`metrics`]), the truth files
-//! ([`truth`]: `labels.txt`, truth CSV) and the sequences an input names ([`sequence`]).
+//! ([`truth`]: `labels.txt`, truth CSV), the sequences an input names ([`sequence`]) and
+//! scores grouped by sequence kind and nuisance ([`groups`]).
 //! `odbot presence` and `odbot evaluate` print what these compute.
 
+pub mod groups;
 pub mod metrics;
 pub mod sequence;
 pub mod truth;
@@ -34,13 +36,13 @@ pub struct Totals {
 }
 
 impl Totals {
-    pub fn of(results: &[SequenceResult], threshold: f64) -> Self {
+    pub fn of<'a>(results: impl IntoIterator<Item = &'a SequenceResult>, threshold: f64) -> Self {
         let (mut presence, mut labels) = (Vec::new(), Vec::new());
         let (mut p_known, mut d_known) = (Vec::new(), Vec::new());
         let (mut err_frames, mut err_m) = (Vec::new(), Vec::new());
         let mut t = Totals {
-            sequences: results.len(),
-            frames: results.iter().map(|r| r.presence.len()).sum(),
+            sequences: 0,
+            frames: 0,
             binary: None,
             mse: None,
             trigger_sequences: 0,
@@ -52,6 +54,8 @@ impl Totals {
             false_triggers: 0,
         };
         for r in results {
+            t.sequences += 1;
+            t.frames += r.presence.len();
             if let Some((l, _)) = &r.labels {
                 presence.extend_from_slice(&r.presence);
                 labels.extend_from_slice(l);
