@@ -619,3 +619,31 @@ fn bad_groupings_are_bad_input() {
         &["--markdown"],
     );
 }
+
+#[test]
+fn a_sequence_of_an_indexed_set_is_grouped_and_one_without_an_index_is_in_group_dash() {
+    let set = random_set();
+    let first = &index_rows(set)[0];
+    let json: serde_json::Value = serde_json::from_str(&ok(&[
+        "evaluate",
+        s(&set.join(&first.name)),
+        s(&Path::new(HIMAX).join("test_10")),
+        "--by",
+        "kind",
+        "--json",
+    ]))
+    .expect("json");
+    let rows: Vec<(&str, u64)> = group_rows(&json, "kind")
+        .iter()
+        .map(|g| {
+            (
+                g["value"].as_str().expect("value"),
+                g["totals"]["frames"].as_u64().expect("frames"),
+            )
+        })
+        .collect();
+    assert_eq!(
+        rows,
+        [(first.kind.as_str(), first.frames as u64), ("-", 32)]
+    );
+}
