@@ -56,10 +56,11 @@ fn presence_csv(path: &Path) -> Vec<f64> {
         .collect()
 }
 
-/// Per-frame presence of one video as `odbot presence --csv` computes it.
+/// Per-frame presence of one video as `odbot presence --csv` computes it with the thesis
+/// model (these tests check the scores against the thesis model's recorded numbers).
 fn presence_of(video: &Path, name: &str) -> Vec<f64> {
     let csv = tmp(&format!("{name}.presence.csv"));
-    ok(&["presence", s(video), "--csv", s(&csv)]);
+    ok(&["presence", s(video), "--csv", s(&csv), "--model", "thesis"]);
     presence_csv(&csv)
 }
 
@@ -86,7 +87,7 @@ fn number_after(text: &str, key: &str) -> f64 {
 #[test]
 fn presence_scores_the_labels_of_a_frame_directory() {
     let dir = Path::new(HIMAX).join("test_10");
-    let out = odbot(&["presence", s(&dir)]);
+    let out = odbot(&["presence", s(&dir), "--model", "thesis"]);
     assert!(out.status.success());
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -128,9 +129,11 @@ fn presence_scores_the_labels_of_a_frame_directory() {
 
 #[test]
 fn evaluate_himax_prints_a_row_per_sequence_and_pooled_totals_from_the_frames() {
-    let text = ok(&["evaluate", HIMAX]);
-    let json: serde_json::Value =
-        serde_json::from_str(&ok(&["evaluate", HIMAX, "--json", "--jobs", "3"])).expect("json");
+    let text = ok(&["evaluate", HIMAX, "--model", "thesis"]);
+    let json: serde_json::Value = serde_json::from_str(&ok(&[
+        "evaluate", HIMAX, "--json", "--jobs", "3", "--model", "thesis",
+    ]))
+    .expect("json");
     let (mut all_p, mut all_l) = (Vec::new(), Vec::new());
     let seqs = json["sequences"].as_array().expect("sequences");
     assert_eq!(seqs.len(), SEQUENCES.len());
@@ -176,6 +179,8 @@ fn evaluate_writes_a_per_sequence_csv_and_svg_plots() {
     let plots = tmp("plots");
     ok(&[
         "evaluate",
+        "--model",
+        "thesis",
         &format!("{HIMAX}/test_2"),
         &format!("{HIMAX}/test_10"),
         "--csv",
@@ -241,7 +246,8 @@ fn evaluate_scores_continuous_truth_of_frame_directories_and_y4m_files() {
     }
     std::fs::write(&e_truth, with_columns).expect("rewrite e truth");
     let json: serde_json::Value =
-        serde_json::from_str(&ok(&["evaluate", s(&root), "--json"])).expect("json");
+        serde_json::from_str(&ok(&["evaluate", s(&root), "--json", "--model", "thesis"]))
+            .expect("json");
     let seqs = json["sequences"].as_array().expect("sequences");
     let names: Vec<&str> = seqs
         .iter()
@@ -432,6 +438,8 @@ fn evaluate_by_kind_and_nuisance_scores_each_group_over_its_own_frames() {
         "--by",
         "kind,nuisance",
         "--json",
+        "--model",
+        "thesis",
     ]))
     .expect("json");
     // Per-frame presence of every sequence as `presence --csv` computes it, and its truth.
@@ -513,7 +521,15 @@ fn evaluate_by_kind_and_nuisance_scores_each_group_over_its_own_frames() {
     }
     // The text report: --quiet-sequences leaves out the per-sequence rows, and the kind
     // table has one row per kind naming its sequence count.
-    let text = ok(&["evaluate", s(set), "--by", "kind", "--quiet-sequences"]);
+    let text = ok(&[
+        "evaluate",
+        s(set),
+        "--by",
+        "kind",
+        "--quiet-sequences",
+        "--model",
+        "thesis",
+    ]);
     assert!(!text.contains("seq_0000"), "{text}");
     let table = &text[text.find("By kind:").expect("kind table")..];
     for kind in first_seen(index.iter().map(|r| r.kind.as_str())) {

@@ -44,6 +44,8 @@ fn presence_of(kind: &str) -> (f64, f64, PathBuf) {
         truth.to_str().unwrap(),
         "--csv",
         csv.to_str().unwrap(),
+        "--model",
+        "thesis",
     ]);
     assert!(
         out.status.success(),
