@@ -663,3 +663,38 @@ fn a_sequence_of_an_indexed_set_is_grouped_and_one_without_an_index_is_in_group_
         [(first.kind.as_str(), first.frames as u64), ("-", 32)]
     );
 }
+
+/// The default model on real footage: docs/robust-model.md records pooled AUC 0.933 and F1
+/// 0.748 at 0.55 for the shipped robust model, against 0.871 and 0.528 for the thesis model.
+#[test]
+fn the_default_model_separates_the_himax_collisions_better_than_the_thesis_model() {
+    let totals = |model: Option<&str>| {
+        let mut args = vec!["evaluate", HIMAX, "--json"];
+        if let Some(m) = model {
+            args.extend(["--model", m]);
+        }
+        let json: serde_json::Value = serde_json::from_str(&ok(&args)).expect("json");
+        let b = &json["totals"]["binary"];
+        (
+            b["auc"].as_f64().expect("auc"),
+            b["f1"].as_f64().expect("f1"),
+        )
+    };
+    let (auc_default, f1_default) = totals(None);
+    let (auc_robust, f1_robust) = totals(Some("robust"));
+    let (auc_thesis, f1_thesis) = totals(Some("thesis"));
+    assert_eq!(
+        (auc_default, f1_default),
+        (auc_robust, f1_robust),
+        "robust is the default"
+    );
+    assert!(auc_robust >= 0.92, "AUC {auc_robust} (thesis {auc_thesis})");
+    assert!(
+        auc_robust > auc_thesis + 0.04,
+        "AUC {auc_robust} vs {auc_thesis}"
+    );
+    assert!(
+        f1_robust > f1_thesis + 0.15,
+        "F1 {f1_robust} vs {f1_thesis}"
+    );
+}
