@@ -1,9 +1,10 @@
 //! Criterion benchmark of `presence` throughput: a 320x240 Y4M video (the synthetic training
-//! video C, 4:4:4, held in memory) decoded and turned into per-frame obstacle presence with
-//! the default model, single thread. Throughput is reported in frames per second.
+//! video C, 4:4:4, held in memory) decoded and turned into per-frame obstacle presence, single
+//! thread, with each built-in model in one group (`robust`, the default, conditions the frame
+//! first; `thesis` describes the raw frame), so their ratio is measured in one run.
+//! Throughput is reported in frames per second.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use odbot::perception::model::Model;
 use odbot::perception::pipeline::Perception;
 use odbot::synth::{self, SynthKind};
 use odbot::video::y4m::{WriteChroma, Y4mWriter};
@@ -28,23 +29,27 @@ fn video_bytes() -> (Vec<u8>, u64) {
 
 fn presence_throughput(c: &mut Criterion) {
     let (bytes, frames) = video_bytes();
-    let model = Model::builtin().expect("built-in model");
     let mut g = c.benchmark_group("presence");
     g.sample_size(10);
     g.throughput(Throughput::Elements(frames));
-    g.bench_function("y4m_320x240_decode_to_presence", |b| {
-        b.iter(|| {
-            let mut p = Perception::new(&model, None, None).expect("model");
-            let src =
-                VideoSource::y4m(std::io::Cursor::new(bytes.clone()), "bench.y4m").expect("y4m");
-            let mut sum = 0.0;
-            for f in src {
-                let f = f.expect("frame");
-                sum += p.process(&f.image).expect("features").presence;
-            }
-            black_box(sum)
-        })
-    });
+    for name in ["robust", "thesis"] {
+        let model = odbot::perception::model::builtin_by_name(name)
+            .expect("a built-in name")
+            .expect("built-in model");
+        g.bench_function(format!("y4m_320x240_decode_to_presence/{name}"), |b| {
+            b.iter(|| {
+                let mut p = Perception::new(&model, None, None).expect("model");
+                let src = VideoSource::y4m(std::io::Cursor::new(bytes.clone()), "bench.y4m")
+                    .expect("y4m");
+                let mut sum = 0.0;
+                for f in src {
+                    let f = f.expect("frame");
+                    sum += p.process(&f.image).expect("features").presence;
+                }
+                black_box(sum)
+            })
+        });
+    }
     g.finish();
 }
 
