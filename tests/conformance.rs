@@ -1,5 +1,6 @@
 //! MPEG-7 conformance: `odbot descriptors IMG --json --htd-mode xm` must reproduce the golden
-//! reference descriptors of every region of every image in `tests/fixtures/mpeg7-golden/`, and
+//! reference descriptors of every region of every image in `tests/fixtures/mpeg7-golden/` and
+//! its `sizes/` folder, and
 //! the library's matching functions every XM distance of `distances.csv`.
 
 use odbot::vision::{dcd, ehd, htd, scd, Region, RgbImage};
@@ -11,12 +12,17 @@ fn golden_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mpeg7-golden")
 }
 
-const IMAGES: [&str; 5] = [
+/// The five 320 x 240 images, then the `sizes/` set: a 324 x 244 frame (sides that are not
+/// multiples of 4, 61 px high top and bottom regions that the EHD upsamples) and a noisy frame
+/// (DCD percentages next to a quantisation step).
+const IMAGES: [&str; 7] = [
     "corridor_320x240",
     "flat_green_320x240",
     "pinknoise_320x240",
     "texture_320x240",
     "two_colors_320x240",
+    "sizes/gravel_cardboard_box_216_324x244",
+    "sizes/cmos_noise_green_notebook_162",
 ];
 
 /// The fields the golden README marks as compared, per region.

@@ -50,7 +50,8 @@ pub struct ImageReport {
 
 /// Describes every region of `img`.
 pub fn describe(name: &str, img: &RgbImage, htd_mode: htd::HtdMode) -> ImageReport {
-    let mut dcd_x = dcd::DcdExtractor::new(dcd::DcdParams::default());
+    // The strict DCD (the XM's own f32 sums): this command is the conformance surface.
+    let dcd_params = dcd::DcdParams::default();
     let mut htd_x = htd::HtdExtractor::new(htd_mode);
     let mut ehd_x = ehd::EhdExtractor::new();
     let mut scd_x = scd::ScdExtractor::new();
@@ -59,7 +60,7 @@ pub fn describe(name: &str, img: &RgbImage, htd_mode: htd::HtdMode) -> ImageRepo
         .map(|&region| {
             let rect = region.rect(img.width(), img.height());
             let view = img.crop(rect);
-            let d = dcd_x.extract(&view);
+            let d = dcd::xm_f32::extract(&view, &dcd_params);
             let (htd, htd_note) = match htd_x.extract(&view) {
                 Ok(t) => (Some(t.values.to_vec()), None),
                 Err(e) => (None, Some(e.to_string())),

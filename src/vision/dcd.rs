@@ -69,6 +69,8 @@
 use super::color::{luv_to_rgb, rgb_to_luv};
 use super::{Rect, RgbView};
 
+pub mod xm_f32;
+
 /// Extraction settings.
 #[derive(Clone, Copy, Debug)]
 pub struct DcdParams {
@@ -1798,7 +1800,7 @@ mod tests {
         golden::load(name)
     }
 
-    fn from_json(v: &serde_json::Value) -> DominantColor {
+    pub(super) fn from_json(v: &serde_json::Value) -> DominantColor {
         let u8s = |a: &serde_json::Value| -> [u8; 3] {
             let a = a.as_array().expect("array");
             [0, 1, 2].map(|i| a[i].as_u64().expect("int") as u8)

@@ -21,12 +21,16 @@
 //!   top-left corner, so sub-images hold different block counts): reproduced.
 //! - 17 (an edge exactly on a block boundary is invisible): reproduced (it is what the block
 //!   grid does).
-//! - 18 (the upsampler reads one row and/or column past the grey image at the last output
-//!   row/column): deliberately fixed by clamping the neighbour index to the last row/column
-//!   (edge replication). For the last row the XM reads outside the buffer (undefined); for the
-//!   last column it actually reads the first pixel of the *next* row, which is not reproduced
-//!   either. No golden region is affected: for 320 x 60 (-> 373 x 70) the clamped row is not
-//!   covered by any block and no column is clamped.
+//! - 18 (the upsampler reads one pixel past the last column and one row past the last row):
+//!   the column neighbour is reproduced, the row neighbour is clamped. The XM indexes the grey
+//!   image linearly (`x + 1 + y * width`), so the "right neighbour" of the last column is the
+//!   first pixel of the *next* row; that is inside its buffer and defined, and the reference
+//!   output depends on it: the 324 x 244 golden frame's 61 px high top and bottom regions
+//!   (-> 372 x 70, every column covered by a block) differ from the reference in three
+//!   vertical/non-directional bins of the right sub-image column when the neighbour is
+//!   clamped instead (`docs/mpeg7.md`). Only reads outside the XM's buffer are decisions: the
+//!   row after the last one is the last row (edge replication) and the single pixel past the
+//!   end is the last pixel. For 320 x 60 (-> 373 x 70) neither is covered by any block.
 //! - Decisions where the XM divides 0 by 0: an empty view, and any sub-image that receives no
 //!   block (only for extremely elongated regions, e.g. 1 x 640 -> 70 x 44800 with 52 px blocks,
 //!   where three of the four sub-image columns get none), give local value 0 (index 0).
@@ -255,14 +259,26 @@ struct Tap {
     weight: f64,
 }
 
-/// The XM's `floor(i / scale)`, its `+ 1` neighbour (clamped: quirk 18) and the fraction.
-fn tap(i: usize, scale: f64, src_len: usize) -> Tap {
+/// The XM's `floor(i / scale)`, its `+ 1` neighbour and the fraction, for a row: the
+/// neighbour row past the last one (outside the XM's buffer) is clamped to the last row.
+fn row_tap(i: usize, scale: f64, src_len: usize) -> Tap {
+    let t = col_tap(i, scale, src_len);
+    Tap {
+        hi: t.hi.min(src_len - 1),
+        ..t
+    }
+}
+
+/// The same for a column, where the `+ 1` neighbour is *not* clamped: the XM indexes the
+/// grey image linearly (`x + 1 + y * width`), so at the last column it reads the first pixel
+/// of the next row. `hi == src_len` means exactly that (see [`EhdExtractor::extract_upsampled`]).
+fn col_tap(i: usize, scale: f64, src_len: usize) -> Tap {
     let f = i as f64 / scale;
     let fl = f.floor();
     let lo = (fl as usize).min(src_len - 1);
     Tap {
         lo,
-        hi: (lo + 1).min(src_len - 1),
+        hi: lo + 1,
         weight: f - fl,
     }
 }
@@ -391,9 +407,9 @@ impl EhdExtractor {
         self.prepare(&grid);
         let used = grid.used_width();
         if self.taps_for != (w, h) {
-            self.col_taps = (0..used).map(|i| tap(i, scale, w)).collect();
+            self.col_taps = (0..used).map(|i| col_tap(i, scale, w)).collect();
             self.row_taps = (0..grid.rows * grid.block)
-                .map(|j| tap(j, scale, h))
+                .map(|j| row_tap(j, scale, h))
                 .collect();
             self.taps_for = (w, h);
         }
@@ -402,13 +418,19 @@ impl EhdExtractor {
             self.gray
                 .extend(view.row(y).chunks_exact(3).map(|p| gray3(p) as u8));
         }
+        // The XM's last-column neighbour of the last row lies one past its buffer
+        // (undefined); this pad repeats the last pixel there, the edge replication of quirk 18.
+        let last = self.gray[w * h - 1];
+        self.gray.push(last);
         let mut tally = Tally::new();
         for by in 0..grid.rows {
             let y0 = by * grid.block;
             for dy in 0..grid.block {
                 let rt = self.row_taps[y0 + dy];
-                let north = &self.gray[rt.lo * w..(rt.lo + 1) * w];
-                let south = &self.gray[rt.hi * w..(rt.hi + 1) * w];
+                // One pixel more than the row: a column tap's `hi == w` is the next row's
+                // first pixel, as in the XM's linear indexing.
+                let north = &self.gray[rt.lo * w..(rt.lo + 1) * w + 1];
+                let south = &self.gray[rt.hi * w..(rt.hi + 1) * w + 1];
                 for (out, ct) in self.row.iter_mut().zip(&self.col_taps) {
                     *out = bilinear(north, south, ct, rt.weight);
                 }
@@ -525,7 +547,7 @@ mod tests {
     use crate::vision::{color, Rect, Region, RgbImage};
     use proptest::prelude::*;
 
-    use crate::vision::golden::{self, IMAGES};
+    use crate::vision::golden::{self, IMAGES, SIZES};
 
     // ---- naive reference: the XM C code transcribed pixel by pixel ----
 
@@ -541,7 +563,13 @@ mod tests {
             let scale = 70.0 / min_size as f64;
             let re_x = (xsize as f64 * scale + 0.5) as usize;
             let re_y = (ysize as f64 * scale + 0.5) as usize;
-            let at = |x: usize, y: usize| gray.get(x.min(xsize - 1), y.min(ysize - 1)) as i32;
+            // The XM's linear indexing `x + y * xsize`: x == xsize is the next row's first
+            // pixel. Decisions where it reads outside the buffer: a row past the last is the
+            // last row, and the one pixel past the end is the last pixel.
+            let at = |x: usize, y: usize| {
+                let i = x + y.min(ysize - 1) * xsize;
+                gray.data[i.min(xsize * ysize - 1)] as i32
+            };
             let mut out = vec![0u8; re_x * re_y];
             for j in 0..re_y {
                 for i in 0..re_x {
@@ -685,7 +713,7 @@ mod tests {
     fn golden_descriptors_match_exactly() {
         let mut ex = EhdExtractor::new();
         let mut failures = Vec::new();
-        for image in IMAGES {
+        for image in IMAGES.into_iter().chain(SIZES) {
             let (img, json) = golden::load(image);
             let regions = json["regions"].as_array().unwrap();
             assert_eq!(regions.len(), 6);

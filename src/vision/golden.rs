@@ -16,6 +16,14 @@ pub const IMAGES: [&str; 5] = [
     "two_colors_320x240",
 ];
 
+/// The second reference set (`sizes/`): a 324 x 244 frame (regions whose sides are not
+/// multiples of 4, 61 px high top and bottom regions that the EHD upsamples) and a noisy
+/// 320 x 240 frame (DCD percentages near a quantisation step). Same JSON layout.
+pub const SIZES: [&str; 2] = [
+    "sizes/gravel_cardboard_box_216_324x244",
+    "sizes/cmos_noise_green_notebook_162",
+];
+
 /// A golden image and its reference descriptors.
 pub fn load(image: &str) -> (RgbImage, serde_json::Value) {
     let img =
