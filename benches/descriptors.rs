@@ -81,5 +81,56 @@ fn robot_describe(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, per_descriptor, per_frame_set, robot_describe);
+/// The per-frame set on both DCD paths in one group, so their ratio comes from one run on
+/// this noisy machine: `exact` (the conformance extractor, the default) and `fast` (the
+/// colour-histogram clustering of `dcd::fast`), plus the parts that do not depend on the
+/// path (HTD resample and EHD of the centre) to show what is left once the DCD is fast.
+///
+/// Run: `cargo bench --bench descriptors -- robot_describe_path`
+fn robot_describe_path(c: &mut Criterion) {
+    use odbot::perception::features::{FeatureExtractor, FeatureSettings};
+    use odbot::vision::dcd::fast::{DcdPath, FastDcd};
+    let mut g = c.benchmark_group("robot_describe_path");
+    for (name, img) in frames() {
+        for path in [DcdPath::Exact, DcdPath::Fast] {
+            let mut fx = FeatureExtractor::new(FeatureSettings {
+                dcd_path: path,
+                ..Default::default()
+            });
+            g.bench_function(BenchmarkId::new(path.name(), name), |b| {
+                b.iter(|| black_box(fx.describe(black_box(&img)).is_ok()))
+            });
+        }
+        let rect = Region::Center.rect(320, 240);
+        let centre = img.crop(rect);
+        let mut exact = dcd::DcdExtractor::new(dcd::DcdParams {
+            spatial_coherency: false,
+            ..Default::default()
+        });
+        g.bench_function(BenchmarkId::new("dcd_exact", name), |b| {
+            b.iter(|| black_box(exact.extract_frame(black_box(&img.view()), rect)))
+        });
+        let mut fast = FastDcd::default();
+        g.bench_function(BenchmarkId::new("dcd_fast", name), |b| {
+            b.iter(|| black_box(fast.extract_frame(black_box(&img.view()), rect)))
+        });
+        let mut htd_x = htd::HtdExtractor::new(htd::HtdMode::Resample);
+        g.bench_function(BenchmarkId::new("htd_centre", name), |b| {
+            b.iter(|| black_box(htd_x.extract(black_box(&centre)).is_ok()))
+        });
+        let mut ehd_x = ehd::EhdExtractor::new();
+        g.bench_function(BenchmarkId::new("ehd_centre", name), |b| {
+            b.iter(|| black_box(ehd_x.extract(black_box(&centre))))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(
+    benches,
+    per_descriptor,
+    per_frame_set,
+    robot_describe,
+    robot_describe_path
+);
 criterion_main!(benches);

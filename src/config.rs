@@ -208,6 +208,9 @@ pub struct MotorConfig {
 pub struct PerceptionConfig {
     /// Model file; empty = the built-in model (config/model.json).
     pub model: PathBuf,
+    /// DCD extractor of the per-frame features: exact (conformance) or fast (histogram).
+    #[serde(default)]
+    pub dcd_path: crate::vision::dcd::fast::DcdPath,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -374,6 +377,7 @@ impl Default for Config {
             },
             perception: PerceptionConfig {
                 model: PathBuf::new(),
+                dcd_path: crate::vision::dcd::fast::DcdPath::Exact,
             },
             control: ControlConfig {
                 rate_hz: 20.0,

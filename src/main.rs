@@ -168,6 +168,10 @@ enum Command {
         /// BELOW (thesis future work; off by default), e.g. `0.1:30`.
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
+        /// DCD extractor of the features: `exact` (conformance) or `fast` (colour histogram,
+        /// measured to leave the presence within 0.02); default: the path the model records.
+        #[arg(long, value_name = "PATH", value_parser = ["exact", "fast"])]
+        dcd_path: Option<String>,
     },
     /// Trains and selects the presence network (thesis chapter 8) and writes the model file.
     Train {
@@ -285,6 +289,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             truth,
             zero,
             refresh_reference,
+            dcd_path,
         } => {
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
@@ -302,6 +307,9 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 truth: truth.as_deref(),
                 zero,
                 refresh,
+                dcd_path: dcd_path
+                    .as_deref()
+                    .and_then(odbot::vision::dcd::fast::DcdPath::parse),
             })
         }
         Command::Train {

@@ -114,6 +114,8 @@ pub struct PresenceArgs<'a> {
     pub zero: Option<InputMask>,
     /// Refresh the reference from frames believed obstacle-free (off by default).
     pub refresh: Option<RefreshPolicy>,
+    /// DCD path of the features (`--dcd-path`); `None` = the one the model records.
+    pub dcd_path: Option<crate::vision::dcd::fast::DcdPath>,
 }
 
 /// Parses `--refresh-reference BELOW:FRAMES`, e.g. `0.1:30`.
@@ -138,7 +140,8 @@ pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let model = load_model(args.model).bad_input()?;
     let truth = args.truth.map(read_truth).transpose().bad_input()?;
-    let mut perception = Perception::new(&model, args.zero, args.refresh).bad_input()?;
+    let mut perception =
+        Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
     let source = crate::video::open(args.input).bad_input()?;
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(

@@ -15,6 +15,7 @@ use crate::perception::model::DescriptorSettings;
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
 use crate::plot::{Dash, Figure, Panel, Series};
 use crate::synth::{self, SynthKind};
+use crate::vision::dcd::fast::DcdPath;
 use anyhow::Context;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -52,6 +53,11 @@ fn descriptor_settings(settings: FeatureSettings, data: &TrainingData) -> Descri
     let mut extra = BTreeMap::new();
     extra.insert("training_set".to_string(), data.train_name.clone());
     extra.insert("validation_set".to_string(), data.validation_name.clone());
+    // Only a non-default path is written, so models trained on the exact path (the shipped
+    // config/model.json among them) stay byte for byte what they were.
+    if settings.dcd_path != DcdPath::Exact {
+        extra.insert("dcd_path".to_string(), settings.dcd_path.name().to_string());
+    }
     DescriptorSettings {
         feature_set: FEATURE_SET.to_string(),
         htd_mode: settings.htd_mode_name().to_string(),

@@ -285,7 +285,8 @@ pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
         Model::load(&cfg.perception.model, None)
             .map_err(|e| setup(format!("perception.model: {e}")))?
     };
-    Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
+    Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path))
+        .map_err(|e| setup(format!("perception.model: {e}")))
 }
 
 /// Reads the e-stop latch from `robot.state_dir`: the recorder that keeps the file current

@@ -14,6 +14,7 @@
 //! the model). The DCD variant and the HTD mode are [`FeatureSettings`], recorded in every
 //! model file so a model is only ever fed features computed the way it was trained.
 
+use crate::vision::dcd::fast::DcdPath;
 use crate::vision::htd::{HtdError, HtdMode};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
 use thiserror::Error;
@@ -22,13 +23,16 @@ use thiserror::Error;
 pub const FEATURE_NAMES: [&str; 5] = ["dcd_ref", "dcd_whole", "htd_ref", "ehd_ref", "ehd_amount"];
 
 /// How the descriptors behind the features are computed. Model files record these by name
-/// ([`FeatureSettings::htd_mode_name`], [`FeatureSettings::dcd_variant_name`]).
+/// ([`FeatureSettings::htd_mode_name`], [`FeatureSettings::dcd_variant_name`], and
+/// `descriptors.extra["dcd_path"]` when the DCD path is not `exact`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FeatureSettings {
     /// HTD mode; `resample` describes the whole 160x120 centre (the XM mode refuses it).
     pub htd_mode: HtdMode,
     /// DCD matching with the variance term (XM default when both carry variance) or without.
     pub dcd_variance: bool,
+    /// Which DCD extractor: the exact (conformance) one or the fast histogram clustering.
+    pub dcd_path: DcdPath,
 }
 
 /// Name of this feature vector definition, stored in model files: a model only runs on
@@ -68,6 +72,7 @@ impl FeatureSettings {
         Some(Self {
             htd_mode,
             dcd_variance,
+            dcd_path: DcdPath::Exact,
         })
     }
 }
@@ -77,6 +82,7 @@ impl Default for FeatureSettings {
         Self {
             htd_mode: HtdMode::Resample,
             dcd_variance: false,
+            dcd_path: DcdPath::Exact,
         }
     }
 }
@@ -142,7 +148,7 @@ pub fn region_features(
 /// The three extractors (with their scratch buffers) the Table 5 features read, set up as
 /// the features use them; shared by the centre features and the side regions.
 pub(crate) struct Extractors {
-    pub(crate) dcd: dcd::DcdExtractor,
+    pub(crate) dcd: dcd::fast::PathDcd,
     pub(crate) htd: htd::HtdExtractor,
     pub(crate) ehd: ehd::EhdExtractor,
 }
@@ -151,10 +157,7 @@ impl Extractors {
     pub(crate) fn new(settings: FeatureSettings) -> Self {
         Self {
             // The features match DCDs without spatial coherency, so none is computed.
-            dcd: dcd::DcdExtractor::new(dcd::DcdParams {
-                spatial_coherency: false,
-                ..dcd::DcdParams::default()
-            }),
+            dcd: dcd::fast::PathDcd::new(settings.dcd_path),
             htd: htd::HtdExtractor::new(settings.htd_mode),
             ehd: ehd::EhdExtractor::new(),
         }

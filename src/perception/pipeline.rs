@@ -11,6 +11,7 @@ use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features,
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::Model;
 use super::sides::{SideExtractor, SidePresence};
+use crate::vision::dcd::fast::DcdPath;
 use crate::vision::dcd::DominantColor;
 use crate::vision::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -32,6 +33,17 @@ pub enum PerceptionError {
     FeatureSet(String),
     #[error("model names descriptor settings this build does not know: HTD mode {htd:?}, DCD variant {dcd:?}")]
     Settings { htd: String, dcd: String },
+    #[error("model names DCD path {0:?}; this build knows \"exact\" and \"fast\"")]
+    DcdPath(String),
+}
+
+/// The DCD path a model's features were computed with: `descriptors.extra["dcd_path"]`,
+/// `exact` when absent (every model written before the fast path existed).
+pub fn model_dcd_path(model: &Model) -> Result<DcdPath, PerceptionError> {
+    match model.descriptors.extra.get("dcd_path") {
+        None => Ok(DcdPath::Exact),
+        Some(name) => DcdPath::parse(name).ok_or_else(|| PerceptionError::DcdPath(name.clone())),
+    }
 }
 
 /// The result of one frame.
@@ -69,17 +81,41 @@ impl Perception {
         zero: Option<InputMask>,
         refresh: Option<RefreshPolicy>,
     ) -> Result<Self, PerceptionError> {
+        Self::with_dcd_path(model, zero, refresh, None)
+    }
+
+    /// [`Perception::new`] with the DCD path chosen by the caller (config
+    /// `perception.dcd_path`, `--dcd-path`); `None` = the path the model records. Running a
+    /// model on the other path than it was trained on is allowed, with a warning: the
+    /// presence differs by at most 0.02 per frame on the test videos (`docs/performance.md`).
+    pub fn with_dcd_path(
+        model: &Model,
+        zero: Option<InputMask>,
+        refresh: Option<RefreshPolicy>,
+        dcd_path: Option<DcdPath>,
+    ) -> Result<Self, PerceptionError> {
         let d = &model.descriptors;
+        let trained = model_dcd_path(model)?;
+        let path = dcd_path.unwrap_or(trained);
+        if path != trained {
+            tracing::warn!(
+                "DCD path {:?} differs from the model's {:?} (features computed another way than in training)",
+                path.name(),
+                trained.name()
+            );
+        }
         if d.feature_set != FEATURE_SET {
             return Err(PerceptionError::FeatureSet(d.feature_set.clone()));
         }
-        let settings =
-            FeatureSettings::from_names(&d.htd_mode, &d.dcd_variant).ok_or_else(|| {
+        let settings = FeatureSettings {
+            dcd_path: path,
+            ..FeatureSettings::from_names(&d.htd_mode, &d.dcd_variant).ok_or_else(|| {
                 PerceptionError::Settings {
                     htd: d.htd_mode.clone(),
                     dcd: d.dcd_variant.clone(),
                 }
-            })?;
+            })?
+        };
         let mut net = model.net.clone();
         if let Some(mask) = zero {
             net.mask = mask;

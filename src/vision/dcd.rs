@@ -69,6 +69,7 @@
 use super::color::{luv_to_rgb, rgb_to_luv};
 use super::{Rect, RgbView};
 
+pub mod fast;
 pub mod xm_f32;
 
 /// Extraction settings.

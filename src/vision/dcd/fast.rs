@@ -1,0 +1,622 @@
+//! Fast approximate DCD for the robot's per-frame features: the same XM clustering (Lloyd
+//! passes with splitting, merging, quantisation) run on a colour histogram instead of on
+//! pixels. Conformance stays with the exact extractor ([`super::DcdExtractor`]) and the strict
+//! one ([`super::xm_f32`]); this path is selected only by the `dcd_path = "fast"` feature
+//! setting, and it is measured to leave the presence unchanged (see the equivalence test in
+//! `perception::pipeline` and `docs/performance.md`).
+//!
+//! How it differs from the exact extractor:
+//! - every pixel falls into one of 32^3 bins (the top 5 bits of R, G and B, the very
+//!   resolution at which the descriptor stores its colours); a bin stands for its pixels with
+//!   the L*u*v* of the bin's centre colour (`8 q + 4`) and, as its spread, the L*u*v*
+//!   variance of colours uniform over the bin, from a table computed once per process
+//!   (768 KiB, shared);
+//! - one pass over the frame fills two count arrays (inside and outside the centre), so the
+//!   whole frame and its centre come from one histogram; the bins in use are gathered (and
+//!   the counts zeroed for the next frame) in one sweep;
+//! - the Lloyd passes run over the occupied bins (a few hundred to a few thousand on camera
+//!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments, so a pass
+//!   costs O(bins x clusters) and every buffer is reused: no allocation per frame once the
+//!   buffers have grown to the scene's colour count.
+//!
+//! The working set is the 256 KiB count array, the 384 KiB table and the point lists, which
+//! fits the L2 cache, where the exact path streams 4.7 MB per frame.
+
+use super::{quantise, DcdRaw, DominantColor, DCNMAX, DSTMIN, EPSGLOB, EPSSPLT, SPLFCT};
+use crate::vision::color::{luv_to_rgb, rgb_to_luv};
+use crate::vision::{Rect, RgbView};
+use serde::{Deserialize, Serialize};
+
+/// Which DCD the per-frame features use. `exact` (the default) is the conformance extractor;
+/// `fast` is this module's histogram clustering.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DcdPath {
+    #[default]
+    Exact,
+    Fast,
+}
+
+impl DcdPath {
+    /// The name used by config files, the command line and model files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Exact => "exact",
+            Self::Fast => "fast",
+        }
+    }
+
+    /// Parses [`DcdPath::name`]; `None` for anything else.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "exact" => Some(Self::Exact),
+            "fast" => Some(Self::Fast),
+            _ => None,
+        }
+    }
+}
+
+/// Bits kept per channel.
+const BIN_BITS: u32 = 5;
+const BINS: usize = 1 << (3 * BIN_BITS);
+
+#[inline]
+fn bin_of(p: &[u8]) -> usize {
+    let s = 8 - BIN_BITS;
+    (((p[0] >> s) as usize) << (2 * BIN_BITS))
+        | (((p[1] >> s) as usize) << BIN_BITS)
+        | (p[2] >> s) as usize
+}
+
+/// Per bin: the L*u*v* of its centre colour and the local Jacobian of the conversion (central
+/// differences of one level), computed once per process (48 bytes per bin, 1.5 MiB, of which a
+/// frame touches only its occupied bins).
+///
+/// A bin stands for its pixels with the L*u*v* of their mean colour, linearised around the
+/// centre (`luv + J (mean - centre)`), and with the spread of colours uniform over the bin
+/// (`8² / 12` per channel through `J`). Both are needed (measured on video C): with the centre
+/// colour alone, or without the spread (which the XM's distortion and split vectors see), the
+/// split and stop decisions of the loop differ from the per-pixel ones on noisy frames and the
+/// presence moves by up to 0.15.
+fn luv_table() -> &'static [BinLuv] {
+    static TABLE: std::sync::OnceLock<Vec<BinLuv>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let step = 1i32 << (8 - BIN_BITS);
+        let mask = (1usize << BIN_BITS) - 1;
+        (0..BINS)
+            .map(|i| {
+                let lo = |shift: u32| (((i >> shift) & mask) as i32) * step;
+                let centre =
+                    [lo(2 * BIN_BITS), lo(BIN_BITS), lo(0)].map(|v| v + CENTRE_OFFSET as i32);
+                let at = |c: usize, d: i32| {
+                    let mut rgb = centre;
+                    rgb[c] = (rgb[c] + d).clamp(0, 255);
+                    (rgb[c], rgb_to_luv(rgb.map(|v| v as u8)))
+                };
+                let luv = at(0, 0).1;
+                let jac = std::array::from_fn(|c| {
+                    let ((x0, a), (x1, b)) = (at(c, -1), at(c, 1));
+                    std::array::from_fn(|q| (b[q] - a[q]) / (x1 - x0) as f32)
+                });
+                BinLuv { luv, jac }
+            })
+            .collect()
+    })
+}
+
+/// The colour a bin's table entry is taken at: `8 q + 4`.
+const CENTRE_OFFSET: u32 = 1 << (8 - BIN_BITS - 1);
+
+/// Variance of an integer uniform over the 8 levels of a bin, per channel.
+const BIN_VAR: f32 = ((1u32 << (2 * (8 - BIN_BITS))) - 1) as f32 / 12.0;
+
+/// One entry of [`luv_table`].
+#[derive(Clone, Copy)]
+struct BinLuv {
+    luv: [f32; 3],
+    /// `jac[c][q]`: change of component q per level of channel c.
+    jac: [[f32; 3]; 3],
+}
+
+impl BinLuv {
+    /// The point standing for `n` pixels whose channel offsets in the bin sum to `off`.
+    fn point(&self, n: u32, off: [u32; 3]) -> ([f32; 3], [f32; 3]) {
+        let inv = 1.0 / n as f64;
+        let d: [f32; 3] = off.map(|o| (o as f64 * inv) as f32 - CENTRE_OFFSET as f32);
+        let mut luv = self.luv;
+        let mut var = [0.0f32; 3];
+        for c in 0..3 {
+            for q in 0..3 {
+                luv[q] += self.jac[c][q] * d[c];
+                var[q] += self.jac[c][q] * self.jac[c][q] * BIN_VAR;
+            }
+        }
+        (luv, var)
+    }
+}
+
+/// Pixel counts and per-channel sums of the offsets within the bin (0..7), outside ([0]) and
+/// inside ([1]) the centre. u32 sums hold 613 M pixels of one bin.
+#[derive(Clone, Copy, Default, PartialEq, Eq, Debug)]
+struct Cell {
+    n: [u32; 2],
+    off: [[u32; 3]; 2],
+}
+
+/// Weighted points (one per occupied bin), structure of arrays.
+#[derive(Default)]
+struct Points {
+    x: [Vec<f32>; 3],
+    /// Spread of the bin's pixels per component (see [`luv_table`]).
+    var: [Vec<f32>; 3],
+    w: Vec<f32>,
+    label: Vec<u8>,
+}
+
+impl Points {
+    fn clear(&mut self) {
+        for v in self.x.iter_mut().chain(self.var.iter_mut()) {
+            v.clear();
+        }
+        self.w.clear();
+    }
+
+    fn push(&mut self, (luv, var): ([f32; 3], [f32; 3]), w: u32) {
+        for q in 0..3 {
+            self.x[q].push(luv[q]);
+            self.var[q].push(var[q]);
+        }
+        self.w.push(w as f32);
+    }
+}
+
+/// Weighted first and second moments of one cluster.
+#[derive(Clone, Copy, Default)]
+struct Moments {
+    n: f64,
+    s1: [f64; 3],
+    s2: [f64; 3],
+}
+
+impl Moments {
+    fn err(&self, c: [f64; 3]) -> [f64; 3] {
+        std::array::from_fn(|q| {
+            (self.s2[q] - 2.0 * c[q] * self.s1[q] + self.n * c[q] * c[q]).max(0.0)
+        })
+    }
+}
+
+/// The XM loop's state over weighted points.
+struct Lloyd<'a> {
+    pts: &'a mut Points,
+    k: usize,
+    c: [[f64; 3]; DCNMAX],
+    w: [f64; DCNMAX],
+    m: [Moments; DCNMAX],
+}
+
+impl Lloyd<'_> {
+    /// Nearest centroid of every point (strict `<`, lowest index on ties) and the moments of
+    /// that assignment.
+    fn assign(&mut self) {
+        let k = self.k;
+        let cf: [[f32; 3]; DCNMAX] = std::array::from_fn(|j| self.c[j].map(|v| v as f32));
+        let mut m = [Moments::default(); DCNMAX];
+        let [x0, x1, x2] = &self.pts.x;
+        self.pts.label.resize(x0.len(), 0);
+        for i in 0..x0.len() {
+            let p = [x0[i], x1[i], x2[i]];
+            let mut best = 0usize;
+            let mut best_d = f32::INFINITY;
+            for (j, c) in cf[..k].iter().enumerate() {
+                let (a, b, d) = (p[0] - c[0], p[1] - c[1], p[2] - c[2]);
+                let dist = a * a + b * b + d * d;
+                if dist < best_d {
+                    best_d = dist;
+                    best = j;
+                }
+            }
+            self.pts.label[i] = best as u8;
+            let w = self.pts.w[i] as f64;
+            let mj = &mut m[best];
+            mj.n += w;
+            for q in 0..3 {
+                let v = p[q] as f64;
+                mj.s1[q] += w * v;
+                mj.s2[q] += w * (v * v + self.pts.var[q][i] as f64);
+            }
+        }
+        self.m = m;
+    }
+
+    fn distortion(&self) -> f64 {
+        (0..self.k)
+            .map(|j| self.m[j].err(self.c[j]).iter().sum::<f64>())
+            .sum()
+    }
+
+    /// Means of the clusters; empty ones are removed (returns false then).
+    fn centroids(&mut self) -> bool {
+        let mut kept = 0;
+        let k = self.k;
+        for j in 0..k {
+            let m = self.m[j];
+            if m.n == 0.0 {
+                continue;
+            }
+            self.c[kept] = m.s1.map(|s| s / m.n);
+            self.w[kept] = m.n;
+            self.m[kept] = m;
+            kept += 1;
+        }
+        self.k = kept;
+        kept == k
+    }
+
+    fn split(&mut self) {
+        let mut jmax = 0;
+        let mut distmax = 0.0;
+        let mut errs = [[0.0f64; 3]; DCNMAX];
+        for j in 0..self.k {
+            errs[j] = self.m[j].err(self.c[j]);
+            let d: f64 = errs[j].iter().sum();
+            if d > distmax {
+                distmax = d;
+                jmax = j;
+            }
+        }
+        let w = self.w[jmax].max(1.0);
+        let c = self.c[jmax];
+        let kn = self.k;
+        for q in 0..3 {
+            let delta = SPLFCT * (errs[jmax][q] / w).sqrt();
+            self.c[kn][q] = c[q] + delta;
+            self.c[jmax][q] = c[q] - delta;
+        }
+        self.w[kn] = 0.0;
+        self.k += 1;
+    }
+
+    fn agglom(&mut self) {
+        loop {
+            let mut distmin = f64::MAX;
+            let (mut ja_min, mut jb_min) = (0, 0);
+            for ja in 0..self.k {
+                for jb in 0..ja {
+                    let d: f64 = (0..3)
+                        .map(|q| (self.c[ja][q] - self.c[jb][q]).powi(2))
+                        .sum();
+                    if d < distmin {
+                        distmin = d;
+                        ja_min = ja;
+                        jb_min = jb;
+                    }
+                }
+            }
+            if distmin > DSTMIN {
+                break;
+            }
+            let (w1, w2) = (self.w[ja_min], self.w[jb_min]);
+            let wt = (w1 + w2).max(f64::MIN_POSITIVE);
+            for q in 0..3 {
+                self.c[jb_min][q] = (w1 * self.c[ja_min][q] + w2 * self.c[jb_min][q]) / wt;
+            }
+            self.w[jb_min] += w1;
+            for t in ja_min..self.k - 1 {
+                self.c[t] = self.c[t + 1];
+                self.w[t] = self.w[t + 1];
+            }
+            self.k -= 1;
+            if !(self.k > 1 && distmin < DSTMIN) {
+                break;
+            }
+        }
+    }
+
+    /// The exact extractor's loop (`super::cluster`), step for step, on the weighted points.
+    fn run(mut self, npx: usize, max_colors: usize) -> DcdRaw {
+        let max_k = max_colors.clamp(1, DCNMAX);
+        self.assign();
+        let mut distold = f32::MAX as f64;
+        let mut eps = 1.0f64;
+        let mut i = 0usize;
+        while eps > EPSGLOB {
+            if !self.centroids() {
+                self.assign();
+                break;
+            }
+            self.assign();
+            let distnew = self.distortion() / npx as f64;
+            eps = if distold > 0.0 {
+                (distold - distnew) / distold
+            } else {
+                0.0
+            };
+            distold = distnew;
+            if distnew == 0.0 {
+                break;
+            }
+            if (i == 0 || (eps < EPSSPLT && self.k < max_k)) && self.k < DCNMAX {
+                self.split();
+                self.assign();
+                eps = 1.0;
+            }
+            i += 1;
+        }
+        self.agglom();
+        self.assign();
+        self.centroids();
+        self.assign();
+        let k = self.k;
+        let luv: Vec<[f32; 3]> = (0..k).map(|j| self.c[j].map(|v| v as f32)).collect();
+        DcdRaw {
+            rgb: luv.iter().map(|&c| luv_to_rgb(c)).collect(),
+            luv,
+            counts: self.w[..k].iter().map(|&w| w.round() as u64).collect(),
+            weights: self.w[..k]
+                .iter()
+                .map(|&w| (w / npx as f64) as f32)
+                .collect(),
+            variances: (0..k)
+                .map(|j| {
+                    let e = self.m[j].err(self.c[j]);
+                    let w = self.w[j].max(1.0);
+                    e.map(|v| v / w)
+                })
+                .collect(),
+            spatial_coherency: 0,
+        }
+    }
+}
+
+/// The fast DCD extractor (no spatial coherency: the features do not use it). Reuse one per
+/// camera: its buffers are kept between frames.
+pub struct FastDcd {
+    max_colors: usize,
+    /// Per bin: pixels outside and inside the centre rectangle; all zero between calls.
+    counts: Vec<Cell>,
+    whole: Points,
+    centre: Points,
+}
+
+impl Default for FastDcd {
+    fn default() -> Self {
+        Self::new(DCNMAX)
+    }
+}
+
+impl FastDcd {
+    pub fn new(max_colors: usize) -> Self {
+        Self {
+            max_colors,
+            counts: vec![Cell::default(); BINS],
+            whole: Points::default(),
+            centre: Points::default(),
+        }
+    }
+
+    /// The DCD of one view.
+    pub fn extract(&mut self, view: &RgbView) -> DominantColor {
+        self.histogram(view, None);
+        let (npx, max_colors) = (view.len(), self.max_colors);
+        quantise(&cluster(&mut self.whole, npx, max_colors))
+    }
+
+    /// The DCDs of a frame and of a rectangle of it, from one histogram.
+    pub fn extract_frame(&mut self, whole: &RgbView, rect: Rect) -> (DominantColor, DominantColor) {
+        let centre_px = whole.crop(rect).len();
+        self.histogram(whole, Some(rect));
+        let max_colors = self.max_colors;
+        let a = quantise(&cluster(&mut self.whole, whole.len(), max_colors));
+        let b = quantise(&cluster(&mut self.centre, centre_px, max_colors));
+        (a, b)
+    }
+
+    /// Counts the view's pixels per bin (split by the rectangle), then gathers the occupied
+    /// bins as points and zeroes the counts.
+    fn histogram(&mut self, view: &RgbView, rect: Option<Rect>) {
+        let (w, h) = (view.width(), view.height());
+        let r = rect.map(|r| {
+            let x0 = r.x.min(w);
+            let x1 = (r.x + r.w).min(w);
+            let y0 = r.y.min(h);
+            let y1 = (r.y + r.h).min(h);
+            (x0, x1, y0, y1)
+        });
+        let counts = &mut self.counts;
+        for y in 0..h {
+            let row = view.row(y);
+            match r {
+                Some((x0, x1, y0, y1)) if y >= y0 && y < y1 => {
+                    add_pixels(counts, &row[..3 * x0], 0);
+                    add_pixels(counts, &row[3 * x0..3 * x1], 1);
+                    add_pixels(counts, &row[3 * x1..], 0);
+                }
+                _ => add_pixels(counts, row, 0),
+            }
+        }
+        let table = luv_table();
+        self.whole.clear();
+        self.centre.clear();
+        for (i, c) in counts.iter_mut().enumerate() {
+            let [out, inside] = c.n;
+            if out | inside == 0 {
+                continue;
+            }
+            let t = &table[i];
+            let off: [u32; 3] = std::array::from_fn(|k| c.off[0][k] + c.off[1][k]);
+            self.whole.push(t.point(out + inside, off), out + inside);
+            if inside != 0 {
+                self.centre.push(t.point(inside, c.off[1]), inside);
+            }
+            *c = Cell::default();
+        }
+    }
+}
+
+/// Counts a run of pixels into their bins (`side`: 0 outside the centre, 1 inside).
+#[inline]
+fn add_pixels(counts: &mut [Cell], run: &[u8], side: usize) {
+    let m = (1u8 << (8 - BIN_BITS)) - 1;
+    for p in run.chunks_exact(3) {
+        let c = &mut counts[bin_of(p)];
+        c.n[side] += 1;
+        let o = &mut c.off[side];
+        o[0] += (p[0] & m) as u32;
+        o[1] += (p[1] & m) as u32;
+        o[2] += (p[2] & m) as u32;
+    }
+}
+
+fn cluster(pts: &mut Points, npx: usize, max_colors: usize) -> DcdRaw {
+    if npx == 0 || pts.w.is_empty() {
+        return DcdRaw::empty();
+    }
+    Lloyd {
+        pts,
+        k: 1,
+        c: [[0.0; 3]; DCNMAX],
+        w: [0.0; DCNMAX],
+        m: [Moments::default(); DCNMAX],
+    }
+    .run(npx, max_colors)
+}
+
+/// The DCD extractor the per-frame features use: exact or fast, by [`DcdPath`].
+pub enum PathDcd {
+    Exact(Box<super::DcdExtractor>),
+    Fast(Box<FastDcd>),
+}
+
+impl PathDcd {
+    /// An extractor without spatial coherency (what the features match on).
+    pub fn new(path: DcdPath) -> Self {
+        match path {
+            DcdPath::Exact => Self::Exact(Box::new(super::DcdExtractor::new(super::DcdParams {
+                spatial_coherency: false,
+                ..super::DcdParams::default()
+            }))),
+            DcdPath::Fast => Self::Fast(Box::default()),
+        }
+    }
+
+    pub fn path(&self) -> DcdPath {
+        match self {
+            Self::Exact(_) => DcdPath::Exact,
+            Self::Fast(_) => DcdPath::Fast,
+        }
+    }
+
+    pub fn extract(&mut self, view: &RgbView) -> DominantColor {
+        match self {
+            Self::Exact(x) => x.extract(view),
+            Self::Fast(x) => x.extract(view),
+        }
+    }
+
+    pub fn extract_frame(&mut self, whole: &RgbView, rect: Rect) -> (DominantColor, DominantColor) {
+        match self {
+            Self::Exact(x) => x.extract_frame(whole, rect),
+            Self::Fast(x) => x.extract_frame(whole, rect),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::{Region, RgbImage};
+
+    fn noisy_frame(seed: u64) -> RgbImage {
+        let mut s = seed | 1;
+        RgbImage::from_fn(320, 240, |x, y| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            let n = (s % 21) as i32 - 10;
+            let base: [i32; 3] = if y < 100 {
+                [120, 160, 220]
+            } else if (120..200).contains(&x) && y > 110 {
+                [40, 150, 60]
+            } else {
+                [110, 90, 60]
+            };
+            base.map(|b| (b + n).clamp(0, 255) as u8)
+        })
+    }
+
+    #[test]
+    fn frame_api_equals_separate_calls_and_counts_are_zeroed_between_frames() {
+        let img = noisy_frame(3);
+        let rect = Region::Center.rect(320, 240);
+        let mut fx = FastDcd::default();
+        let (whole, centre) = fx.extract_frame(&img.view(), rect);
+        assert!(fx.counts.iter().all(|c| *c == Cell::default()));
+        assert_eq!(whole, FastDcd::default().extract(&img.view()));
+        assert_eq!(centre, FastDcd::default().extract(&img.crop(rect)));
+        // Same frame again on the reused extractor: same result.
+        assert_eq!(fx.extract_frame(&img.view(), rect), (whole, centre));
+    }
+
+    #[test]
+    fn fast_finds_the_same_dominant_colours_as_exact_on_a_noisy_three_colour_frame() {
+        let img = noisy_frame(11);
+        let mut exact = super::super::DcdExtractor::new(super::super::DcdParams {
+            spatial_coherency: false,
+            ..Default::default()
+        });
+        let mut fast = FastDcd::default();
+        for region in [Region::Whole, Region::Center] {
+            let v = img.crop(region.rect(320, 240));
+            let (e, f) = (exact.extract(&v), fast.extract(&v));
+            let m = super::super::DcdMatch::default();
+            // The distance between the two descriptors is small against the distance to
+            // another scene (the same frame without its obstacle colour).
+            let d = super::super::distance(&e, &f, m);
+            let other = RgbImage::from_fn(320, 240, |_, y| {
+                if y < 100 {
+                    [120, 160, 220]
+                } else {
+                    [110, 90, 60]
+                }
+            });
+            let far =
+                super::super::distance(&e, &exact.extract(&other.crop(region.rect(320, 240))), m);
+            assert!(
+                d < 0.2 * far,
+                "{region}: fast vs exact {d}, vs other scene {far}"
+            );
+            let pe: u32 = e.colors.iter().map(|c| c.percentage as u32).sum();
+            let pf: u32 = f.colors.iter().map(|c| c.percentage as u32).sum();
+            assert!(pe.abs_diff(pf) <= 2, "{e:?} {f:?}");
+        }
+    }
+
+    #[test]
+    fn flat_tiny_and_empty_views() {
+        let flat = RgbImage::from_fn(40, 30, |_, _| [30, 140, 60]);
+        let mut fx = FastDcd::default();
+        let d = fx.extract(&flat.view());
+        assert_eq!(d.colors.len(), 1);
+        assert_eq!(d.colors[0].percentage, 31);
+        let img = noisy_frame(5);
+        for (w, h) in [(1, 1), (3, 1), (1, 4), (7, 5)] {
+            let d = fx.extract(&img.crop(Rect::new(2, 3, w, h)));
+            assert!(!d.colors.is_empty() && d.colors.len() <= DCNMAX);
+        }
+        let empty = img.crop(Rect::new(400, 0, 3, 3));
+        assert_eq!(fx.extract(&empty), DominantColor::default());
+        let (a, b) = fx.extract_frame(&img.view(), Rect::new(500, 500, 10, 10));
+        assert!(!a.colors.is_empty());
+        assert_eq!(b, DominantColor::default());
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for p in [DcdPath::Exact, DcdPath::Fast] {
+            assert_eq!(DcdPath::parse(p.name()), Some(p));
+        }
+        assert_eq!(DcdPath::parse("quick"), None);
+        assert_eq!(DcdPath::default(), DcdPath::Exact);
+    }
+}
