@@ -2,25 +2,28 @@
 //! passes with splitting, merging, quantisation) run on a colour histogram instead of on
 //! pixels. Conformance stays with the exact extractor ([`super::DcdExtractor`]) and the strict
 //! one ([`super::xm_f32`]); this path is selected only by the `dcd_path = "fast"` feature
-//! setting, and it is measured to leave the presence unchanged (see the equivalence test in
-//! `perception::pipeline` and `docs/performance.md`).
+//! setting, and its effect on the presence is measured by `tests/dcd_fast.rs`.
 //!
 //! How it differs from the exact extractor:
 //! - every pixel falls into one of 32^3 bins (the top 5 bits of R, G and B, the very
 //!   resolution at which the descriptor stores its colours); a bin stands for its pixels with
-//!   the L*u*v* of the bin's centre colour (`8 q + 4`) and, as its spread, the L*u*v*
-//!   variance of colours uniform over the bin, from a table computed once per process
-//!   (768 KiB, shared);
+//!   the L*u*v* of their mean colour, linearised around the bin's centre, and with the spread
+//!   of colours uniform over the bin (see [`luv_table`]);
 //! - one pass over the frame fills two count arrays (inside and outside the centre), so the
 //!   whole frame and its centre come from one histogram; the bins in use are gathered (and
 //!   the counts zeroed for the next frame) in one sweep;
 //! - the Lloyd passes run over the occupied bins (a few hundred to a few thousand on camera
-//!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments, so a pass
-//!   costs O(bins x clusters) and every buffer is reused: no allocation per frame once the
-//!   buffers have grown to the scene's colour count.
+//!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments; above
+//!   [`MAX_POINTS`] bins (pure noise: twenty thousand) they are first merged into coarser bins
+//!   that keep the exact moments. A pass costs O(bins x clusters) and every buffer is reused.
 //!
-//! The working set is the 256 KiB count array, the 384 KiB table and the point lists, which
-//! fits the L2 cache, where the exact path streams 4.7 MB per frame.
+//! Measured (`cargo bench --bench descriptors -- robot_describe_path`, `docs/performance.md`):
+//! the DCDs of frame and centre 7-9x faster than the exact path; on the synthetic and rendered
+//! videos the presence stays within 0.02 of the exact path's except on r1 (up to 0.089, see
+//! `tests/dcd_fast.rs`), which is why `exact` stays the default.
+//!
+//! The per-frame working set is the 1 MiB count array (32 bytes per bin), the occupied part
+//! of the 1.5 MiB table and the point lists; the exact path streams 4.7 MB per frame.
 
 use super::{quantise, DcdRaw, DominantColor, DCNMAX, DSTMIN, EPSGLOB, EPSSPLT, SPLFCT};
 use crate::vision::color::{luv_to_rgb, rgb_to_luv};
@@ -146,6 +149,8 @@ struct Cell {
 /// Weighted points (one per occupied bin), structure of arrays.
 #[derive(Default)]
 struct Points {
+    /// Bin index of each point (5 bits per channel, R high).
+    bin: Vec<u32>,
     x: [Vec<f32>; 3],
     /// Spread of the bin's pixels per component (see [`luv_table`]).
     var: [Vec<f32>; 3],
@@ -159,9 +164,15 @@ impl Points {
             v.clear();
         }
         self.w.clear();
+        self.bin.clear();
     }
 
-    fn push(&mut self, (luv, var): ([f32; 3], [f32; 3]), w: u32) {
+    fn len(&self) -> usize {
+        self.w.len()
+    }
+
+    fn push(&mut self, bin: u32, (luv, var): ([f32; 3], [f32; 3]), w: u32) {
+        self.bin.push(bin);
         for q in 0..3 {
             self.x[q].push(luv[q]);
             self.var[q].push(var[q]);
@@ -377,6 +388,9 @@ pub struct FastDcd {
     counts: Vec<Cell>,
     whole: Points,
     centre: Points,
+    /// The points merged to coarser bins when there are too many (see [`coarsen`]).
+    coarse: Points,
+    acc: Vec<Acc>,
 }
 
 impl Default for FastDcd {
@@ -392,6 +406,8 @@ impl FastDcd {
             counts: vec![Cell::default(); BINS],
             whole: Points::default(),
             centre: Points::default(),
+            coarse: Points::default(),
+            acc: Vec::new(),
         }
     }
 
@@ -399,7 +415,8 @@ impl FastDcd {
     pub fn extract(&mut self, view: &RgbView) -> DominantColor {
         self.histogram(view, None);
         let (npx, max_colors) = (view.len(), self.max_colors);
-        quantise(&cluster(&mut self.whole, npx, max_colors))
+        let pts = coarsen(&mut self.whole, &mut self.coarse, &mut self.acc);
+        quantise(&cluster(pts, npx, max_colors))
     }
 
     /// The DCDs of a frame and of a rectangle of it, from one histogram.
@@ -407,8 +424,10 @@ impl FastDcd {
         let centre_px = whole.crop(rect).len();
         self.histogram(whole, Some(rect));
         let max_colors = self.max_colors;
-        let a = quantise(&cluster(&mut self.whole, whole.len(), max_colors));
-        let b = quantise(&cluster(&mut self.centre, centre_px, max_colors));
+        let pts = coarsen(&mut self.whole, &mut self.coarse, &mut self.acc);
+        let a = quantise(&cluster(pts, whole.len(), max_colors));
+        let pts = coarsen(&mut self.centre, &mut self.coarse, &mut self.acc);
+        let b = quantise(&cluster(pts, centre_px, max_colors));
         (a, b)
     }
 
@@ -445,13 +464,74 @@ impl FastDcd {
             }
             let t = &table[i];
             let off: [u32; 3] = std::array::from_fn(|k| c.off[0][k] + c.off[1][k]);
-            self.whole.push(t.point(out + inside, off), out + inside);
+            self.whole
+                .push(i as u32, t.point(out + inside, off), out + inside);
             if inside != 0 {
-                self.centre.push(t.point(inside, c.off[1]), inside);
+                self.centre
+                    .push(i as u32, t.point(inside, c.off[1]), inside);
             }
             *c = Cell::default();
         }
     }
+}
+
+/// Most points a Lloyd pass visits: above this the bins are merged into coarser ones. A pass
+/// costs points x clusters; a noisy camera frame occupies a few thousand 5-bit bins, pure noise
+/// (the golden pink-noise image) twenty thousand.
+const MAX_POINTS: usize = 1024;
+
+/// Weighted moments of one coarse bin.
+#[derive(Clone, Copy, Default)]
+struct Acc {
+    n: f64,
+    s1: [f64; 3],
+    s2: [f64; 3],
+}
+
+/// The points to cluster: `fine` itself when it has at most [`MAX_POINTS`] points, otherwise
+/// its points merged into bins with 1, 2 or 3 bits fewer per channel (the first level that
+/// fits, at most 3), each keeping the exact weight, mean and second moments (spread included)
+/// of what it merges, so distortions and split vectors are those of the fine points for any
+/// assignment at the coarse level.
+fn coarsen<'a>(fine: &'a mut Points, coarse: &'a mut Points, acc: &mut Vec<Acc>) -> &'a mut Points {
+    if fine.len() <= MAX_POINTS {
+        return fine;
+    }
+    let mut drop = 1;
+    loop {
+        let bits = BIN_BITS - drop;
+        let key = |b: u32| {
+            let m = (1u32 << BIN_BITS) - 1;
+            let (r, g, bl) = ((b >> (2 * BIN_BITS)) & m, (b >> BIN_BITS) & m, b & m);
+            (((r >> drop) << (2 * bits)) | ((g >> drop) << bits) | (bl >> drop)) as usize
+        };
+        acc.clear();
+        acc.resize(1 << (3 * bits), Acc::default());
+        for i in 0..fine.len() {
+            let a = &mut acc[key(fine.bin[i])];
+            let w = fine.w[i] as f64;
+            a.n += w;
+            for q in 0..3 {
+                let x = fine.x[q][i] as f64;
+                a.s1[q] += w * x;
+                a.s2[q] += w * (x * x + fine.var[q][i] as f64);
+            }
+        }
+        let used = acc.iter().filter(|a| a.n > 0.0).count();
+        if used <= MAX_POINTS || drop == 3 {
+            break;
+        }
+        drop += 1;
+    }
+    coarse.clear();
+    for (k, a) in acc.iter().enumerate().filter(|(_, a)| a.n > 0.0) {
+        let mean: [f64; 3] = a.s1.map(|s| s / a.n);
+        let var: [f32; 3] =
+            std::array::from_fn(|q| (a.s2[q] / a.n - mean[q] * mean[q]).max(0.0) as f32);
+        coarse.push(k as u32, (mean.map(|v| v as f32), var), 0);
+        *coarse.w.last_mut().expect("just pushed") = a.n as f32;
+    }
+    coarse
 }
 
 /// Counts a run of pixels into their bins (`side`: 0 outside the centre, 1 inside).
