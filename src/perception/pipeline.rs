@@ -251,6 +251,33 @@ mod tests {
     }
 
     #[test]
+    fn the_model_records_the_dcd_path_absent_means_exact_and_unknown_names_are_refused() {
+        let mut model = crate::perception::model::Model::builtin().expect("built-in model");
+        // The shipped model predates the fast path and must stay byte for byte: no entry.
+        assert!(!model.descriptors.extra.contains_key("dcd_path"));
+        assert_eq!(model_dcd_path(&model).expect("known"), DcdPath::Exact);
+        let p = Perception::new(&model, None, None).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Exact);
+        // A model trained on the fast path runs on it unless the caller chooses otherwise.
+        model
+            .descriptors
+            .extra
+            .insert("dcd_path".into(), "fast".into());
+        let p = Perception::new(&model, None, None).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Fast);
+        let p = Perception::with_dcd_path(&model, None, None, Some(DcdPath::Exact)).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Exact);
+        model
+            .descriptors
+            .extra
+            .insert("dcd_path".into(), "turbo".into());
+        let err = Perception::new(&model, None, None)
+            .err()
+            .expect("unknown path refused");
+        assert!(err.to_string().contains("\"turbo\""), "{err}");
+    }
+
+    #[test]
     fn side_presence_is_higher_on_the_side_the_obstacle_stands() {
         let model = crate::perception::model::Model::builtin().expect("built-in model");
         let renderer = Renderer::new(
