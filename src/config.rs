@@ -210,6 +210,9 @@ pub struct PerceptionConfig {
     /// [`BUILTIN_MODELS`](crate::perception::model::BUILTIN_MODELS)) or a model file path;
     /// "" = the default built-in model.
     pub model: String,
+    /// DCD extractor of the per-frame features: exact (conformance) or fast (histogram).
+    #[serde(default)]
+    pub dcd_path: crate::vision::dcd::fast::DcdPath,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -376,6 +379,7 @@ impl Default for Config {
             },
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
+                dcd_path: crate::vision::dcd::fast::DcdPath::Exact,
             },
             control: ControlConfig {
                 rate_hz: 20.0,

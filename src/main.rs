@@ -183,6 +183,10 @@ enum Command {
         /// BELOW (thesis future work; off by default), e.g. `0.1:30`.
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
+        /// DCD extractor of the features: `exact` (conformance) or `fast` (colour histogram,
+        /// measured to leave the presence within 0.02); default: the path the model records.
+        #[arg(long, value_name = "PATH", value_parser = ["exact", "fast"])]
+        dcd_path: Option<String>,
     },
     /// Runs one model (or several: repeat `--model`) over many labelled sequences in
     /// parallel: a per-sequence table and totals over all frames (ROC AUC, F1, accuracy,
@@ -386,6 +390,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             zero,
             refresh_reference,
             threshold,
+            dcd_path,
         } => {
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
@@ -404,6 +409,9 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 zero,
                 refresh,
                 threshold,
+                dcd_path: dcd_path
+                    .as_deref()
+                    .and_then(odbot::vision::dcd::fast::DcdPath::parse),
             })
         }
         Command::Evaluate {

@@ -182,6 +182,8 @@ pub struct PresenceArgs<'a> {
     pub refresh: Option<RefreshPolicy>,
     /// Decision threshold of the binary scores (`avoidance.threshold`, 0.55).
     pub threshold: f64,
+    /// DCD path of the features (`--dcd-path`); `None` = the one the model records.
+    pub dcd_path: Option<crate::vision::dcd::fast::DcdPath>,
 }
 
 /// Parses `--refresh-reference BELOW:FRAMES`, e.g. `0.1:30`.
@@ -206,7 +208,7 @@ pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let model = load_model(args.model).bad_input()?;
     let truth = find_truth(args.input, args.truth).bad_input()?;
-    let mut perception = Perception::new(&model, args.zero, args.refresh).bad_input()?;
+    let mut perception = Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
     let source = crate::video::open(args.input).bad_input()?;
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(

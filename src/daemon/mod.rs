@@ -284,7 +284,7 @@ pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     };
     let model = crate::perception::model::resolve(spec)
         .map_err(|e| setup(format!("perception.model: {e}")))?;
-    Perception::new(&model, None, None).map_err(|e| setup(format!("perception.model: {e}")))
+    Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path)).map_err(|e| setup(format!("perception.model: {e}")))
 }
 
 /// Reads the e-stop latch from `robot.state_dir`: the recorder that keeps the file current

@@ -20,6 +20,7 @@
 //! [`super::condition`] halved its resolution and/or normalised its gain.
 
 use super::condition::{Conditioner, Conditioning};
+use crate::vision::dcd::fast::DcdPath;
 use crate::vision::htd::{HtdError, HtdMode};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
 use thiserror::Error;
@@ -28,7 +29,8 @@ use thiserror::Error;
 pub const FEATURE_NAMES: [&str; 5] = ["dcd_ref", "dcd_whole", "htd_ref", "ehd_ref", "ehd_amount"];
 
 /// How the descriptors behind the features are computed. Model files record these by name
-/// ([`FeatureSettings::htd_mode_name`], [`FeatureSettings::dcd_variant_name`]).
+/// ([`FeatureSettings::htd_mode_name`], [`FeatureSettings::dcd_variant_name`], and
+/// `descriptors.extra["dcd_path"]` when the DCD path is not `exact`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FeatureSettings {
     /// HTD mode; `resample` describes the whole 160x120 centre (the XM mode refuses it).
@@ -37,6 +39,8 @@ pub struct FeatureSettings {
     pub dcd_variance: bool,
     /// What is done to the frame before it is described.
     pub conditioning: Conditioning,
+    /// Which DCD extractor: the exact (conformance) one or the fast histogram clustering.
+    pub dcd_path: DcdPath,
 }
 
 /// Name of the thesis' feature vector definition (Table 5 on the raw frame), stored in model
@@ -110,6 +114,7 @@ impl FeatureSettings {
             htd_mode,
             dcd_variance,
             conditioning: Conditioning::NONE,
+            dcd_path: DcdPath::Exact,
         })
     }
 
@@ -130,6 +135,7 @@ impl Default for FeatureSettings {
             htd_mode: HtdMode::Resample,
             dcd_variance: false,
             conditioning: Conditioning::NONE,
+            dcd_path: DcdPath::Exact,
         }
     }
 }
@@ -195,7 +201,7 @@ pub fn region_features(
 /// The three extractors (with their scratch buffers) the Table 5 features read, set up as
 /// the features use them; shared by the centre features and the side regions.
 pub(crate) struct Extractors {
-    pub(crate) dcd: dcd::DcdExtractor,
+    pub(crate) dcd: dcd::fast::PathDcd,
     pub(crate) htd: htd::HtdExtractor,
     pub(crate) ehd: ehd::EhdExtractor,
 }
@@ -204,10 +210,7 @@ impl Extractors {
     pub(crate) fn new(settings: FeatureSettings) -> Self {
         Self {
             // The features match DCDs without spatial coherency, so none is computed.
-            dcd: dcd::DcdExtractor::new(dcd::DcdParams {
-                spatial_coherency: false,
-                ..dcd::DcdParams::default()
-            }),
+            dcd: dcd::fast::PathDcd::new(settings.dcd_path),
             htd: htd::HtdExtractor::new(settings.htd_mode),
             ehd: ehd::EhdExtractor::new(),
         }

@@ -11,6 +11,7 @@ use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features,
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::{Model, MAX_SMOOTHING_FRAMES};
 use super::sides::{SideExtractor, SidePresence};
+use crate::vision::dcd::fast::DcdPath;
 use crate::vision::dcd::DominantColor;
 use crate::vision::RgbImage;
 use thiserror::Error;
@@ -23,6 +24,17 @@ pub enum PerceptionError {
     FeatureSet(String),
     #[error("model names descriptor settings this build does not know: HTD mode {htd:?}, DCD variant {dcd:?}")]
     Settings { htd: String, dcd: String },
+    #[error("model names DCD path {0:?}; this build knows \"exact\" and \"fast\"")]
+    DcdPath(String),
+}
+
+/// The DCD path a model's features were computed with: `descriptors.extra["dcd_path"]`,
+/// `exact` when absent (every model written before the fast path existed).
+pub fn model_dcd_path(model: &Model) -> Result<DcdPath, PerceptionError> {
+    match model.descriptors.extra.get("dcd_path") {
+        None => Ok(DcdPath::Exact),
+        Some(name) => DcdPath::parse(name).ok_or_else(|| PerceptionError::DcdPath(name.clone())),
+    }
 }
 
 /// The result of one frame.
@@ -67,16 +79,40 @@ impl Perception {
         zero: Option<InputMask>,
         refresh: Option<RefreshPolicy>,
     ) -> Result<Self, PerceptionError> {
+        Self::with_dcd_path(model, zero, refresh, None)
+    }
+
+    /// [`Perception::new`] with the DCD path chosen by the caller (config
+    /// `perception.dcd_path`, `--dcd-path`); `None` = the path the model records. Running a
+    /// model on the other path than it was trained on is allowed, with a warning: the
+    /// presence differs by at most 0.02 per frame on the test videos (`docs/performance.md`).
+    pub fn with_dcd_path(
+        model: &Model,
+        zero: Option<InputMask>,
+        refresh: Option<RefreshPolicy>,
+        dcd_path: Option<DcdPath>,
+    ) -> Result<Self, PerceptionError> {
         let d = &model.descriptors;
+        let trained = model_dcd_path(model)?;
+        let path = dcd_path.unwrap_or(trained);
+        if path != trained {
+            tracing::warn!(
+                "DCD path {:?} differs from the model's {:?} (features computed another way than in training)",
+                path.name(),
+                trained.name()
+            );
+        }
         if FeatureSettings::conditioning_of(&d.feature_set).is_none() {
             return Err(PerceptionError::FeatureSet(d.feature_set.clone()));
         }
-        let settings =
-            FeatureSettings::from_model_names(&d.feature_set, &d.htd_mode, &d.dcd_variant)
+        let settings = FeatureSettings {
+            dcd_path: path,
+            ..FeatureSettings::from_model_names(&d.feature_set, &d.htd_mode, &d.dcd_variant)
                 .ok_or_else(|| PerceptionError::Settings {
                     htd: d.htd_mode.clone(),
                     dcd: d.dcd_variant.clone(),
-                })?;
+                })?
+        };
         let mut net = model.net.clone();
         if let Some(mask) = zero {
             net.mask = mask;
@@ -256,6 +292,33 @@ mod tests {
         let mut rng = crate::rng::Rng::new(3);
         renderer.render_into(Pose::default(), &obstacles, effects, &mut rng, &mut buf);
         RgbImage::new(320, 240, buf).expect("rendered frame")
+    }
+
+    #[test]
+    fn the_model_records_the_dcd_path_absent_means_exact_and_unknown_names_are_refused() {
+        let mut model = crate::perception::model::Model::builtin().expect("built-in model");
+        // The shipped model predates the fast path and must stay byte for byte: no entry.
+        assert!(!model.descriptors.extra.contains_key("dcd_path"));
+        assert_eq!(model_dcd_path(&model).expect("known"), DcdPath::Exact);
+        let p = Perception::new(&model, None, None).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Exact);
+        // A model trained on the fast path runs on it unless the caller chooses otherwise.
+        model
+            .descriptors
+            .extra
+            .insert("dcd_path".into(), "fast".into());
+        let p = Perception::new(&model, None, None).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Fast);
+        let p = Perception::with_dcd_path(&model, None, None, Some(DcdPath::Exact)).expect("model");
+        assert_eq!(p.settings().dcd_path, DcdPath::Exact);
+        model
+            .descriptors
+            .extra
+            .insert("dcd_path".into(), "turbo".into());
+        let err = Perception::new(&model, None, None)
+            .err()
+            .expect("unknown path refused");
+        assert!(err.to_string().contains("\"turbo\""), "{err}");
     }
 
     #[test]
