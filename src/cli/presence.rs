@@ -208,7 +208,8 @@ pub fn parse_refresh(s: &str) -> anyhow::Result<RefreshPolicy> {
 pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let model = load_model(args.model).bad_input()?;
     let truth = find_truth(args.input, args.truth).bad_input()?;
-    let mut perception = Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
+    let mut perception =
+        Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
     let source = crate::video::open(args.input).bad_input()?;
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(

@@ -284,7 +284,8 @@ pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     };
     let model = crate::perception::model::resolve(spec)
         .map_err(|e| setup(format!("perception.model: {e}")))?;
-    Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path)).map_err(|e| setup(format!("perception.model: {e}")))
+    Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path))
+        .map_err(|e| setup(format!("perception.model: {e}")))
 }
 
 /// Reads the e-stop latch from `robot.state_dir`: the recorder that keeps the file current
@@ -979,7 +980,7 @@ mod tests {
     #[test]
     fn perception_model_takes_a_built_in_name_or_the_default_and_names_itself_when_wrong() {
         let cfg = Config::load(None, &[]).expect("built-in default");
-        assert_eq!(cfg.perception.model, "thesis");
+        assert_eq!(cfg.perception.model, "robust");
         assert!(load_perception(&cfg).is_ok());
         let cfg = Config::load(None, &["perception.model=".into()]).expect("empty = default");
         assert!(load_perception(&cfg).is_ok());

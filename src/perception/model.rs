@@ -504,6 +504,13 @@ mod tests {
         assert_eq!(thesis.to_json().expect("json"), BUILTIN_MODEL_JSON);
         assert!(builtin_by_name(DEFAULT_MODEL_NAME).is_some());
         assert!(model_option_help().contains("`thesis`"));
+        // The default is the robust model, with its conditioned feature set.
+        let robust = resolve(DEFAULT_MODEL_NAME).expect("default");
+        assert_eq!(
+            robust.descriptors.feature_set,
+            "senlet2006-table5+half+gain"
+        );
+        assert_eq!(robust.to_json().expect("json"), ROBUST_MODEL_JSON);
     }
 
     #[test]
@@ -511,7 +518,7 @@ mod tests {
         let e = resolve("robsut").unwrap_err().to_string();
         assert_eq!(
             e,
-            "\"robsut\" is neither a built-in model (thesis) nor a model file"
+            "\"robsut\" is neither a built-in model (robust, thesis) nor a model file"
         );
         // Something that looks like a path is a file error naming the path.
         let e = resolve("no/such/model.json").unwrap_err().to_string();
