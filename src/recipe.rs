@@ -10,7 +10,7 @@
 //!   with its gain normalised (feature set `senlet2006-table5+half+gain`), trained on 120
 //!   randomised sequences of `odbot synth random` (seed [`ROBUST_TRAIN_SEED`], every second
 //!   frame) plus video C, selected on 60 others (seed [`ROBUST_VALIDATION_SEED`]), 4 hidden
-//!   sizes x 6 restarts. The test seed [`ROBUST_TEST_SEED`] is never read here.
+//!   sizes x 6 restarts of up to 15000 epochs. The test seed [`ROBUST_TEST_SEED`] is never read here.
 //!
 //! Every sequence's features are computed with its own first frame as reference; the
 //! sequences are described on all cores, each by one thread, and concatenated in index order,
@@ -123,7 +123,9 @@ impl Recipe {
                 },
                 hidden_sizes: vec![3, 4, 5, 6],
                 restarts: 6,
-                max_epochs: 5000,
+                // Measured: at 5000 every network stopped on the epoch cap; 15000 lowered the
+                // validation MSE from 0.0216 to 0.0192 (docs/robust-model.md, run L).
+                max_epochs: 15000,
             },
         }
     }
