@@ -664,8 +664,8 @@ fn a_sequence_of_an_indexed_set_is_grouped_and_one_without_an_index_is_in_group_
     );
 }
 
-/// The default model on real footage: docs/robust-model.md records pooled AUC 0.933 and F1
-/// 0.748 at 0.55 for the shipped robust model, against 0.871 and 0.528 for the thesis model.
+/// The default model on real footage: docs/robust-model.md records pooled AUC 0.935 and F1
+/// 0.761 at 0.55 for the shipped robust model, against 0.871 and 0.528 for the thesis model.
 #[test]
 fn the_default_model_separates_the_himax_collisions_better_than_the_thesis_model() {
     let totals = |model: Option<&str>| {
