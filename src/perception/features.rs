@@ -209,8 +209,17 @@ pub(crate) struct Extractors {
 impl Extractors {
     pub(crate) fn new(settings: FeatureSettings) -> Self {
         Self {
-            // The features match DCDs without spatial coherency, so none is computed.
-            dcd: dcd::fast::PathDcd::new(settings.dcd_path),
+            // The features match DCDs without spatial coherency, so none is computed. A
+            // half-resolution frame has a quarter of the pixels and far fewer colours: a
+            // quarter of the L*u*v* cache (1 MiB) holds them (the values are exact either way).
+            dcd: dcd::fast::PathDcd::with_cache_bits(
+                settings.dcd_path,
+                if settings.conditioning.half_resolution {
+                    dcd::CACHE_BITS - 2
+                } else {
+                    dcd::CACHE_BITS
+                },
+            ),
             htd: htd::HtdExtractor::new(settings.htd_mode),
             ehd: ehd::EhdExtractor::new(),
         }

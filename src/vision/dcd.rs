@@ -171,11 +171,15 @@ const VAR_RECH: f32 = 90.0;
 const GRID: f64 = 4_294_967_296.0;
 /// 2^-64: squared grid units to L*u*v*².
 const GRID2_INV: f64 = 1.0 / (GRID * GRID);
-/// Sets of the 4-way L*u*v* cache (2^16 sets, 256K colours, 4 MiB). A noisy camera shows
-/// many more colours over a few frames than in one: the thesis' video C has 41K per frame
-/// and misses 15.2K of them per frame with 1 MiB, 4.0K with 2 MiB and 0.9K with 4 MiB (a
-/// lookup that goes past L2 still costs less than `rgb_to_luv`).
-const CACHE_BITS: u32 = 16;
+/// Sets of the 4-way L*u*v* cache by default (2^16 sets, 256K colours, 4 MiB). A noisy
+/// camera shows many more colours over a few frames than in one: the thesis' video C has 41K
+/// per frame and misses 15.2K of them per frame with 1 MiB, 4.0K with 2 MiB and 0.9K with
+/// 4 MiB (a lookup that goes past L2 still costs less than `rgb_to_luv`). The cache holds
+/// exact values, so its size changes the speed, never a descriptor
+/// ([`DcdExtractor::with_cache_bits`]).
+pub const CACHE_BITS: u32 = 16;
+/// Smallest cache [`DcdExtractor::with_cache_bits`] makes (2^8 sets, 16 KiB).
+pub const MIN_CACHE_BITS: u32 = 8;
 /// Ways per set: with 2 ways the colours of sets that overflow miss again every frame (first
 /// in, first out); on the simulator's scene (24K colours, 1 MiB) 4 ways miss 1251 colours per
 /// frame where 2 ways miss 3453.
@@ -940,6 +944,8 @@ pub struct DcdExtractor {
     rank: Vec<u32>,
     tree: Tree,
     cache: Vec<CacheSet>,
+    /// log2 of the cache's set count.
+    cache_bits: u32,
 }
 
 /// A distinct colour of the grouping, in packed-RGB order: its exact L*u*v* and its pixel
@@ -984,8 +990,8 @@ fn prefetch<T>(r: &T) {
 }
 
 #[inline]
-fn cache_set(code: u32) -> usize {
-    (code.wrapping_mul(0x9E37_79B1) >> (32 - CACHE_BITS)) as usize
+fn cache_set(code: u32, bits: u32) -> usize {
+    (code.wrapping_mul(0x9E37_79B1) >> (32 - bits)) as usize
 }
 
 impl Default for DcdExtractor {
@@ -1008,8 +1014,18 @@ const RADIX_LO: u32 = 13;
 
 impl DcdExtractor {
     pub fn new(params: DcdParams) -> Self {
+        Self::with_cache_bits(params, CACHE_BITS)
+    }
+
+    /// An extractor whose L*u*v* cache has 2^`cache_bits` sets of 4 colours (64 bytes each),
+    /// `cache_bits` clamped to [`MIN_CACHE_BITS`]..=[`CACHE_BITS`]: a smaller cache for views
+    /// with fewer colours (a half-resolution frame has a quarter of the pixels). Results are
+    /// the same bit for bit whatever the size.
+    pub fn with_cache_bits(params: DcdParams, cache_bits: u32) -> Self {
+        let cache_bits = cache_bits.clamp(MIN_CACHE_BITS, CACHE_BITS);
         Self {
             params,
+            cache_bits,
             morton: std::array::from_fn(|v| spread3(v as u32)),
             keys: Vec::new(),
             keys_b: Vec::new(),
@@ -1031,7 +1047,7 @@ impl DcdExtractor {
             luv_keys_b: Vec::new(),
             rank: Vec::new(),
             tree: Tree::default(),
-            cache: vec![CACHE_EMPTY; 1 << CACHE_BITS],
+            cache: vec![CACHE_EMPTY; 1 << cache_bits],
         }
     }
 
@@ -1121,9 +1137,9 @@ impl DcdExtractor {
         let (lo, scale) = luv_key_scale();
         for (i, (&c, &n)) in codes.iter().zip(counts).enumerate() {
             if let Some(&ahead) = codes.get(i + PREFETCH_AHEAD) {
-                prefetch(&self.cache[cache_set(ahead)]);
+                prefetch(&self.cache[cache_set(ahead, self.cache_bits)]);
             }
-            let set = &mut self.cache[cache_set(c)];
+            let set = &mut self.cache[cache_set(c, self.cache_bits)];
             // The way that holds `c`, by selects: which way hits is anyone's guess, and a
             // search loop would mispredict its exit at most colours.
             let mut way = CACHE_WAYS;
@@ -2156,6 +2172,10 @@ mod tests {
             prop_assert_eq!(&fast, &naive_raw(&v, &ex.params));
             // A second call (warm cache, reused buffers) gives the same bits.
             prop_assert_eq!(&ex.extract_raw(&v), &fast);
+            // So does the smallest cache, whose sets overflow and evict all the time.
+            let mut small = DcdExtractor::with_cache_bits(DcdParams::default(), MIN_CACHE_BITS);
+            prop_assert_eq!(&small.extract_raw(&v), &fast);
+            prop_assert_eq!(&small.extract_raw(&v), &fast);
         }
 
         #[test]

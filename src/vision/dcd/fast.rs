@@ -571,11 +571,20 @@ pub enum PathDcd {
 impl PathDcd {
     /// An extractor without spatial coherency (what the features match on).
     pub fn new(path: DcdPath) -> Self {
+        Self::with_cache_bits(path, super::CACHE_BITS)
+    }
+
+    /// Like [`PathDcd::new`], the exact path's L*u*v* cache with 2^`cache_bits` sets (see
+    /// [`super::DcdExtractor::with_cache_bits`]; the fast path has no such cache).
+    pub fn with_cache_bits(path: DcdPath, cache_bits: u32) -> Self {
         match path {
-            DcdPath::Exact => Self::Exact(Box::new(super::DcdExtractor::new(super::DcdParams {
-                spatial_coherency: false,
-                ..super::DcdParams::default()
-            }))),
+            DcdPath::Exact => Self::Exact(Box::new(super::DcdExtractor::with_cache_bits(
+                super::DcdParams {
+                    spatial_coherency: false,
+                    ..super::DcdParams::default()
+                },
+                cache_bits,
+            ))),
             DcdPath::Fast => Self::Fast(Box::default()),
         }
     }
