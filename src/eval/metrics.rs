@@ -103,6 +103,38 @@ pub fn roc_auc(presence: &[f64], labels: &[bool]) -> Option<f64> {
     Some(u / (p * negatives as f64))
 }
 
+/// One step of a decision threshold swept down through the distinct presence values: the
+/// frames `order[..end]` (presence descending) are decided positive, `tp` of them labelled 1
+/// and `fp` labelled 0. Tied frames move together.
+struct SweepStep {
+    end: usize,
+    tp: usize,
+    fp: usize,
+}
+
+/// The first `n` frames in descending presence, and one [`SweepStep`] per distinct value.
+fn sweep_down(presence: &[f64], labels: &[bool], n: usize) -> (Vec<usize>, Vec<SweepStep>) {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| presence[b].total_cmp(&presence[a]));
+    let mut steps = Vec::new();
+    let (mut tp, mut fp) = (0usize, 0usize);
+    let mut i = 0;
+    while i < n {
+        let mut j = i;
+        while j < n && presence[order[j]].total_cmp(&presence[order[i]]).is_eq() {
+            if labels[order[j]] {
+                tp += 1;
+            } else {
+                fp += 1;
+            }
+            j += 1;
+        }
+        steps.push(SweepStep { end: j, tp, fp });
+        i = j;
+    }
+    (order, steps)
+}
+
 /// One point of a ROC curve: false and true positive rates.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct RocPoint {
@@ -121,27 +153,12 @@ pub fn roc_curve(presence: &[f64], labels: &[bool]) -> Option<Vec<RocPoint>> {
     if positives == 0 || negatives == 0 {
         return None;
     }
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| presence[b].total_cmp(&presence[a]));
-    let mut points = vec![RocPoint { fpr: 0.0, tpr: 0.0 }];
-    let (mut tp, mut fp) = (0usize, 0usize);
-    let mut i = 0;
-    while i < n {
-        let mut j = i;
-        while j < n && presence[order[j]].total_cmp(&presence[order[i]]).is_eq() {
-            if labels[order[j]] {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-            j += 1;
-        }
-        points.push(RocPoint {
-            fpr: fp as f64 / negatives as f64,
-            tpr: tp as f64 / positives as f64,
-        });
-        i = j;
-    }
+    let points = std::iter::once(RocPoint { fpr: 0.0, tpr: 0.0 })
+        .chain(sweep_down(presence, labels, n).1.iter().map(|s| RocPoint {
+            fpr: s.fp as f64 / negatives as f64,
+            tpr: s.tp as f64 / positives as f64,
+        }))
+        .collect();
     Some(points)
 }
 
@@ -172,32 +189,19 @@ pub fn best_f1(presence: &[f64], labels: &[bool]) -> Option<BestF1> {
     if positives == 0 {
         return None;
     }
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| presence[b].total_cmp(&presence[a]));
+    let (order, steps) = sweep_down(presence, labels, n);
     let mut best: Option<BestF1> = None;
-    let (mut tp, mut fp) = (0usize, 0usize);
-    let mut i = 0;
-    while i < n {
-        let mut j = i;
-        while j < n && presence[order[j]].total_cmp(&presence[order[i]]).is_eq() {
-            if labels[order[j]] {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-            j += 1;
-        }
-        // Frames order[..j] decided positive.
-        let f1 = 2.0 * tp as f64 / (tp + positives + fp) as f64;
-        let lowest_positive = presence[order[j - 1]];
-        let threshold = match order.get(j) {
+    for s in steps {
+        // Frames order[..s.end] decided positive.
+        let f1 = 2.0 * s.tp as f64 / (s.tp + positives + s.fp) as f64;
+        let lowest_positive = presence[order[s.end - 1]];
+        let threshold = match order.get(s.end) {
             Some(&k) => (lowest_positive + presence[k]) / 2.0,
             None => lowest_positive - 1e-6,
         };
         if best.is_none_or(|b| f1 > b.f1) {
             best = Some(BestF1 { f1, threshold });
         }
-        i = j;
     }
     best
 }

@@ -77,12 +77,11 @@ impl Conditioner {
         let halve =
             self.steps.half_resolution && w >= MIN_SIDE_TO_HALVE_PX && h >= MIN_SIDE_TO_HALVE_PX;
         let (ow, oh) = if halve { (w / 2, h / 2) } else { (w, h) };
-        let out = match self.out.take() {
+        let mut out = match self.out.take() {
             Some(o) if (o.width(), o.height()) == (ow, oh) => o,
             // The stream's first frame (or a new size): the one allocation.
             _ => RgbImage::from_fn(ow, oh, |_, _| [0, 0, 0]),
         };
-        let mut out = out;
         if halve {
             halve_into(img, &mut out);
         } else {

@@ -117,16 +117,6 @@ impl FeatureSettings {
             dcd_path: DcdPath::Exact,
         })
     }
-
-    /// The settings a model file names (feature set, HTD mode, DCD variant); `None` when any
-    /// name is unknown to this build.
-    pub fn from_model_names(feature_set: &str, htd_mode: &str, dcd_variant: &str) -> Option<Self> {
-        let conditioning = Self::conditioning_of(feature_set)?;
-        Some(Self {
-            conditioning,
-            ..Self::from_names(htd_mode, dcd_variant)?
-        })
-    }
 }
 
 impl Default for FeatureSettings {
@@ -357,8 +347,8 @@ mod tests {
             };
             let name = s.feature_set_name();
             assert_eq!(
-                FeatureSettings::from_model_names(&name, "resample", "plain"),
-                Some(s),
+                FeatureSettings::conditioning_of(&name),
+                Some(s.conditioning),
                 "{name}"
             );
         }

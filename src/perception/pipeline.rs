@@ -102,16 +102,17 @@ impl Perception {
                 trained.name()
             );
         }
-        if FeatureSettings::conditioning_of(&d.feature_set).is_none() {
-            return Err(PerceptionError::FeatureSet(d.feature_set.clone()));
-        }
+        let conditioning = FeatureSettings::conditioning_of(&d.feature_set)
+            .ok_or_else(|| PerceptionError::FeatureSet(d.feature_set.clone()))?;
         let settings = FeatureSettings {
             dcd_path: path,
-            ..FeatureSettings::from_model_names(&d.feature_set, &d.htd_mode, &d.dcd_variant)
-                .ok_or_else(|| PerceptionError::Settings {
+            conditioning,
+            ..FeatureSettings::from_names(&d.htd_mode, &d.dcd_variant).ok_or_else(|| {
+                PerceptionError::Settings {
                     htd: d.htd_mode.clone(),
                     dcd: d.dcd_variant.clone(),
-                })?
+                }
+            })?
         };
         let mut net = model.net.clone();
         if let Some(mask) = zero {
