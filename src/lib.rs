@@ -14,6 +14,7 @@
 //! - [`control`]: navigation, avoidance, modes and failsafes (pure state machines).
 //! - [`sim`]: the OdBot 2 simulator (vehicle, scene renderer, GPS, scenarios, closed loop).
 //! - [`io`]: sans-IO codecs and device shells (NMEA GPS, motor line protocol).
+//! - [`par`]: index-ordered work on a few threads (recipes, evaluation).
 //! - [`plot`]: SVG/PNG figures for the tools.
 //! - [`daemon`]: the on-robot daemon (`odbot run`) and its systemd integration.
 //! - [`cli`]: the `odbot` sub-commands that are thin wrappers around the library.
@@ -24,6 +25,7 @@ pub mod control;
 pub mod daemon;
 pub mod eval;
 pub mod io;
+pub mod par;
 pub mod perception;
 pub mod plot;
 pub mod recipe;

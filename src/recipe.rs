@@ -24,8 +24,6 @@ use crate::perception::train::Dataset;
 use crate::synth::random::{self, SequenceRenderer};
 use crate::synth::{self, SynthKind};
 use anyhow::Context;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 /// Seed of the robust recipe's training sequences.
 pub const ROBUST_TRAIN_SEED: u64 = 1501;
@@ -224,34 +222,12 @@ pub fn random_set(
     progress: DescribeProgress,
 ) -> anyhow::Result<Dataset> {
     let stride = stride.max(1);
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let parts: Mutex<Vec<Option<anyhow::Result<Dataset>>>> =
-        Mutex::new((0..count).map(|_| None).collect());
-    std::thread::scope(|scope| {
-        for _ in 0..threads.clamp(1, count.max(1)) {
-            scope.spawn(|| loop {
-                let index = next.fetch_add(1, Ordering::Relaxed);
-                if index >= count {
-                    break;
-                }
-                let result = sequence_set(seed, index, settings, refresh, stride);
-                let failed = result.is_err();
-                if let Ok(mut p) = parts.lock() {
-                    p[index] = Some(result);
-                }
-                let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-                progress(n, count, &format!("seed {seed} sequence {index}"));
-                if failed {
-                    // Let the others finish their sequence; take no new ones.
-                    next.store(count, Ordering::Relaxed);
-                }
-            });
-        }
-    });
-    let parts = parts
-        .into_inner()
-        .map_err(|_| anyhow::anyhow!("a describing thread panicked"))?;
+    let parts = crate::par::map_indexed(
+        count,
+        threads,
+        |index| sequence_set(seed, index, settings, refresh, stride),
+        |done, index, _| progress(done, count, &format!("seed {seed} sequence {index}")),
+    )?;
     let mut sets = Vec::with_capacity(count);
     for (index, p) in parts.into_iter().enumerate() {
         match p {

@@ -13,7 +13,7 @@ use super::presence::{label_series, load_model};
 use super::{Classify, CliError};
 use crate::eval::groups::{self, Group, GroupError, Grouping, SequenceClass, SequenceIndex};
 use crate::eval::metrics::{self, FalseTrigger};
-use crate::eval::sequence::{self, EvalError, SequenceResult, SequenceSpec, SequenceTruth};
+use crate::eval::sequence::{self, SequenceResult, SequenceSpec, SequenceTruth};
 use crate::eval::Totals;
 use crate::perception::model::{Model, DEFAULT_MODEL_NAME};
 use crate::plot::{Color, Dash, Figure, LegendPos, Panel, Series};
@@ -21,7 +21,6 @@ use anyhow::Context;
 use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 pub struct EvaluateArgs<'a> {
     pub inputs: &'a [PathBuf],
@@ -209,51 +208,30 @@ fn run_all(
     threshold: f64,
     jobs: usize,
 ) -> Result<Vec<SequenceResult>, CliError> {
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let failed = AtomicBool::new(false);
     let n = specs.len();
-    let worker = || {
-        let mut out: Vec<(usize, Result<SequenceResult, EvalError>)> = Vec::new();
-        while !failed.load(Ordering::Relaxed) {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            let Some(spec) = specs.get(i) else { break };
+    let slots = crate::par::map_indexed(
+        n,
+        jobs,
+        |i| {
             let t0 = std::time::Instant::now();
-            let r = sequence::evaluate(spec, &truths[i], model, threshold);
-            let k = done.fetch_add(1, Ordering::Relaxed) + 1;
-            match &r {
-                Ok(r) => eprintln!(
-                    "odbot evaluate: [{k}/{n}] {}: {} frames, {:.1} s",
-                    spec.name,
-                    r.presence.len(),
-                    t0.elapsed().as_secs_f64()
-                ),
-                Err(_) => {
-                    failed.store(true, Ordering::Relaxed);
-                    eprintln!("odbot evaluate: [{k}/{n}] {}: failed", spec.name);
-                }
-            }
-            out.push((i, r));
-        }
-        out
-    };
-    let mut slots: Vec<Option<Result<SequenceResult, EvalError>>> = (0..n).map(|_| None).collect();
-    let joined: Vec<_> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..jobs).map(|_| s.spawn(worker)).collect();
-        handles.into_iter().map(|h| h.join()).collect()
-    });
-    for j in joined {
-        let part =
-            j.map_err(|_| CliError::Runtime(anyhow::anyhow!("an evaluation worker panicked")))?;
-        for (i, r) in part {
-            slots[i] = Some(r);
-        }
-    }
+            sequence::evaluate(&specs[i], &truths[i], model, threshold)
+                .map(|r| (r, t0.elapsed().as_secs_f64()))
+        },
+        |k, i, r| match r {
+            Ok((r, seconds)) => eprintln!(
+                "odbot evaluate: [{k}/{n}] {}: {} frames, {seconds:.1} s",
+                specs[i].name,
+                r.presence.len(),
+            ),
+            Err(_) => eprintln!("odbot evaluate: [{k}/{n}] {}: failed", specs[i].name),
+        },
+    )
+    .map_err(|_| CliError::Runtime(anyhow::anyhow!("an evaluation worker panicked")))?;
     let mut results = Vec::with_capacity(n);
     let mut first_error = None;
     for slot in slots {
         match slot {
-            Some(Ok(r)) => results.push(r),
+            Some(Ok((r, _))) => results.push(r),
             Some(Err(e)) if first_error.is_none() => first_error = Some(e),
             _ => {}
         }
