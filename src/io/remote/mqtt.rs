@@ -275,6 +275,9 @@ const ROUTE_POINTS: usize = 1000;
 const ROUTE_MIN_STEP_M: f64 = 0.05;
 /// How long a clean exit waits for the broker to take `offline` and the disconnect.
 const CLOSE_TIMEOUT: Duration = Duration::from_millis(1500);
+/// How long the event loop waits, after DISCONNECT, for the broker to close the connection
+/// (within `CLOSE_TIMEOUT`).
+const DRAIN_TIMEOUT: Duration = Duration::from_millis(1000);
 /// Rejections reported one by one per second during a flood (events and log lines); the
 /// rest are summed up once a second.
 const REJECTIONS_PER_S: f64 = 20.0;
@@ -497,6 +500,7 @@ async fn drive_eventloop(
                 retained: p.retain,
             },
             Ok(rumqttc::Event::Outgoing(Outgoing::Disconnect)) => {
+                drain_until_broker_closes(&mut eventloop, &stop).await;
                 let _ = net.send(NetEvent::Closed).await;
                 return;
             }
@@ -516,6 +520,27 @@ async fn drive_eventloop(
         };
         if net.send(forward).await.is_err() {
             return;
+        }
+    }
+}
+
+/// After DISCONNECT is written, reads (and discards) what the broker still sends until it
+/// closes its side, bounded by `DRAIN_TIMEOUT`. Why: closing a TCP socket with unread bytes in
+/// its receive buffer (the PUBACK of `offline`, a PINGRESP) makes the kernel send RST instead
+/// of FIN, and a broker that takes the RST before it has read the DISCONNECT drops it with the
+/// connection and publishes the last will (seen once in 20 SIGTERM runs on a loaded machine).
+/// The first error ends the drain: polling again would reconnect.
+async fn drain_until_broker_closes(eventloop: &mut EventLoop, stop: &CancellationToken) {
+    let deadline = tokio::time::sleep(DRAIN_TIMEOUT);
+    tokio::pin!(deadline);
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => return,
+            _ = &mut deadline => {
+                debug!("broker kept the connection open after DISCONNECT; closing it");
+                return;
+            }
+            p = eventloop.poll() => if p.is_err() { return },
         }
     }
 }
