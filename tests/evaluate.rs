@@ -31,11 +31,8 @@ fn ok(args: &[&str]) -> String {
     String::from_utf8(out.stdout).expect("utf-8 output")
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-evaluate-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir.join(name)
-}
+mod scratch;
+use scratch::path as tmp;
 
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")

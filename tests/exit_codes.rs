@@ -27,11 +27,8 @@ fn assert_exit(args: &[&str], code: i32, names: &str) {
 
 const UNWRITABLE_DIR: &str = "/proc/odbot-exit-codes";
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-exit-codes-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir.join(name)
-}
+mod scratch;
+use scratch::path as tmp;
 
 #[test]
 fn descriptors_of_a_missing_image_is_bad_input() {

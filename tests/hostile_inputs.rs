@@ -5,17 +5,13 @@
 //! or key), never a panic (101), never more than 256 MiB resident.
 
 use odbot::vision::RgbImage;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// A fresh directory for one test.
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-hostile-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+mod scratch;
+/// A fresh, empty directory for one test.
+use scratch::fresh_dir as temp_dir;
 
 /// How a run of the binary ended.
 struct Run {

@@ -10,6 +10,8 @@ use odbot::perception::train::{train_and_select, Dataset, TrainConfig};
 use odbot::rng::Rng;
 use serde_json::Value;
 
+mod scratch;
+
 /// Like the thesis' training video: obstacle width 8 to 160 px over `n` frames, presence
 /// w / 160, five noisy monotone features on different scales; `curve` bends the progression.
 fn thesis_like(n: usize, seed: u64, noise: f64, curve: f64) -> Dataset {
@@ -123,7 +125,7 @@ fn model_file_round_trips_exactly() {
     assert_eq!(loaded, model);
     assert_eq!(loaded.to_json().expect("serialises"), text);
 
-    let path = std::env::temp_dir().join(format!("odbot-model-{}.json", std::process::id()));
+    let path = scratch::path("model.json");
     model.save(&path).expect("saves");
     let from_disk = Model::load(&path, None).expect("loads");
     std::fs::remove_file(&path).ok();
@@ -261,7 +263,7 @@ fn broken_or_foreign_model_files_are_rejected_with_the_right_error() {
     });
     assert!(matches!(load(&group), Err(ModelError::Malformed(_))));
 
-    let missing_file = std::env::temp_dir().join("odbot-no-such-model.json");
+    let missing_file = scratch::path("no-such-model.json");
     assert!(matches!(
         Model::load(&missing_file, None),
         Err(ModelError::Io { .. })

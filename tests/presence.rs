@@ -13,11 +13,8 @@ fn odbot(args: &[&str]) -> std::process::Output {
         .expect("run odbot")
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-presence-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
-}
+mod scratch;
+use scratch::path as tmp;
 
 /// Writes video `kind` as PNG frames, runs presence on it, returns (MSE, correlation).
 fn presence_of(kind: &str) -> (f64, f64, PathBuf) {

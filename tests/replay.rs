@@ -25,8 +25,11 @@ fn odbot() -> Command {
     Command::new(env!("CARGO_BIN_EXE_odbot"))
 }
 
+mod scratch;
+
+/// A path for one test's output that does not exist yet.
 fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("odbot-replay-{name}-{}", std::process::id()));
+    let d = scratch::path(name);
     let _ = std::fs::remove_dir_all(&d);
     d
 }

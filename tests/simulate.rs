@@ -12,11 +12,8 @@ fn odbot(args: &[&str]) -> std::process::Output {
         .expect("run odbot")
 }
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-simulate-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
-}
+mod scratch;
+use scratch::path as tmp;
 
 #[test]
 fn table6_both_controllers_reach_the_target_without_collision() {

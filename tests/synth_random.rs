@@ -4,7 +4,7 @@
 
 use odbot::synth::random::{self, SequenceKind, SequenceRenderer, SequenceSpec};
 use odbot::vision::RgbImage;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 fn odbot(args: &[&str]) -> Output {
@@ -14,11 +14,8 @@ fn odbot(args: &[&str]) -> Output {
         .expect("run odbot")
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-synth-random-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
-}
+mod scratch;
+use scratch::path as tmp;
 
 fn lines(path: &Path) -> Vec<String> {
     std::fs::read_to_string(path)

@@ -10,14 +10,10 @@ use odbot::video::{
 use odbot::vision::RgbImage;
 use proptest::prelude::*;
 use std::io::Cursor;
-use std::path::PathBuf;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("odbot-video-it-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+mod scratch;
+/// A fresh, empty directory for one test.
+use scratch::fresh_dir as temp_dir;
 
 fn scene(w: usize, h: usize, k: usize) -> RgbImage {
     RgbImage::from_fn(w, h, |x, y| {
