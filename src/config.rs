@@ -276,12 +276,17 @@ impl Waypoint {
 #[serde(deny_unknown_fields)]
 pub struct MqttConfig {
     pub enabled: bool,
+    /// Broker host name or address, or the absolute path of its Unix socket (`/...`; the
+    /// robot's own mosquitto, so the daemon needs no network; `port` is then unused).
     pub host: String,
     pub port: u16,
     /// Empty = no authentication.
     pub username: String,
     /// File holding the password (never the password itself in the config).
     pub password_file: PathBuf,
+    /// Name of a systemd credential holding the password (the unit's `LoadCredential=`), read
+    /// from `$CREDENTIALS_DIRECTORY`; empty = none. At most one of this and `password_file`.
+    pub password_credential: String,
     /// CA certificate for TLS; empty = plain TCP (TLS needs the `mqtt-tls` feature).
     pub tls_ca_file: PathBuf,
     pub telemetry_hz: f64,
@@ -295,6 +300,16 @@ pub struct MqttConfig {
     pub manual_ttl_ms: u64,
     /// Manual mode without an operator heartbeat (`cmd/heartbeat`) for this long: hold.
     pub heartbeat_timeout_ms: u64,
+}
+
+impl MqttConfig {
+    /// The broker's Unix socket when `host` is an absolute path (a host name never starts
+    /// with `/`).
+    pub fn socket_path(&self) -> Option<&Path> {
+        self.host
+            .starts_with('/')
+            .then(|| Path::new(self.host.as_str()))
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -414,10 +429,14 @@ impl Default for Config {
             },
             mqtt: MqttConfig {
                 enabled: false,
-                host: "127.0.0.1".into(),
+                // The robot's own mosquitto (config/mosquitto): the unit gives the daemon no
+                // network.
+                host: "/run/mosquitto/odbot.sock".into(),
                 port: 1883,
                 username: String::new(),
                 password_file: PathBuf::new(),
+                // The unit's LoadCredential= (systemd/odbot.service).
+                password_credential: "mqtt-password".into(),
                 tls_ca_file: PathBuf::new(),
                 telemetry_hz: 5.0,
                 route_period_s: 10.0,
@@ -440,6 +459,16 @@ impl Default for Config {
             },
         }
     }
+}
+
+/// A systemd credential ID: a file name in `$CREDENTIALS_DIRECTORY`.
+fn credential_name_ok(name: &str) -> bool {
+    (1..=255).contains(&name.len())
+        && name != "."
+        && name != ".."
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
 fn type_name(v: &Value) -> &'static str {
@@ -912,6 +941,25 @@ impl Config {
             self.motor.reconnect_max_ms >= self.motor.reconnect_min_ms,
             "motor.reconnect_max_ms",
             "must be >= motor.reconnect_min_ms".into(),
+        );
+        if let Some(socket) = self.mqtt.socket_path() {
+            let problem = crate::io::remote::mqtt::socket_path_problem(socket);
+            check(problem.is_none(), "mqtt.host", problem.unwrap_or_default());
+        }
+        check(
+            self.mqtt.password_file.as_os_str().is_empty()
+                || self.mqtt.password_credential.is_empty(),
+            "mqtt.password_credential",
+            "set either mqtt.password_file or mqtt.password_credential, not both".into(),
+        );
+        check(
+            self.mqtt.password_credential.is_empty()
+                || credential_name_ok(&self.mqtt.password_credential),
+            "mqtt.password_credential",
+            format!(
+                "{:?}: a systemd credential name is 1-255 ASCII letters, digits and -_. (no /)",
+                self.mqtt.password_credential
+            ),
         );
         check(
             self.mqtt.reconnect_max_ms >= self.mqtt.reconnect_min_ms,

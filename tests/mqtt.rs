@@ -210,6 +210,47 @@ async fn status_is_online_retained_and_offline_after_a_clean_exit() {
     );
 }
 
+/// The robot template's transport: the robot's own mosquitto over a Unix socket (the systemd
+/// unit gives the daemon no network). Status, commands and the clean `offline` as over TCP.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_link_works_over_a_unix_socket_to_mosquitto() {
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mqtt-socket");
+    std::fs::create_dir_all(&dir).expect("socket dir");
+    let socket = dir.join("broker.sock");
+    let Some(broker) = support::Mosquitto::start_with_socket(&socket).await else {
+        eprintln!(
+            "SKIPPED: no mosquitto binary on PATH or in /usr/sbin (apt-get install mosquitto)"
+        );
+        return;
+    };
+    let mut op = Operator::connect(broker.port, "operator-unix").await;
+    op.subscribe("odbot/unix/+").await;
+    let mut s = settings("unix", 0);
+    s.host = String::new();
+    s.socket_path = Some(socket.clone());
+    let mut robot = start_robot(s, 8);
+    assert_eq!(
+        robot.next_input(Duration::from_secs(5)).await,
+        Some(RemoteInput::LinkUp),
+        "connected over {}",
+        socket.display()
+    );
+    assert!(op.wait_status("online", T).await.is_some(), "online status");
+    op.publish("odbot/unix/cmd/mode", "hold").await;
+    assert_eq!(
+        robot.next_command(T).await,
+        Some(Command::SetMode(Mode::Hold)),
+        "a command over the socket"
+    );
+    robot.cancel.cancel();
+    let result = timeout(T, robot.handle).await.expect("exits promptly");
+    assert!(matches!(result, Ok(Ok(()))), "{result:?}");
+    assert!(
+        op.wait_status("offline", T).await.is_some(),
+        "offline on exit"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_last_will_reports_offline_when_the_task_is_aborted() {
     let (port, mut op, robot) = setup("will", 8).await;

@@ -16,6 +16,7 @@ cleanup() {
 trap cleanup EXIT
 
 sed -e "s#^listener 1883 127.0.0.1#listener $port 127.0.0.1#" \
+    -e "s#/run/mosquitto/odbot.sock#$dir/odbot.sock#" \
     -e "s#/etc/mosquitto/odbot.passwd#$dir/passwd#" \
     -e "s#/etc/mosquitto/odbot.acl#$dir/acl#" \
     -e "s#/var/lib/mosquitto/#$dir/#" "$here/mosquitto.conf" > "$dir/mosquitto.conf"
@@ -44,6 +45,8 @@ mosquitto_pub "${op[@]}" -q 1 -t odbot/7/cmd/estop -m engage
 mosquitto_pub "${robot[@]}" -i odbot-7-forge -q 1 -t odbot/7/cmd/estop -m forged-by-robot
 mosquitto_pub "${robot[@]}" -i odbot-7-out -q 1 -t odbot/7/status -m online-from-robot
 mosquitto_pub "${robot[@]}" -i odbot-7-forge -q 1 -t odbot/8/status -m forged-other-robot
+# The robot's own daemon comes in through the Unix socket (mqtt.host in config/odbot.toml).
+mosquitto_pub --unix "$dir/odbot.sock" -u odbot-7 -P robot-secret -i odbot-7-unix -q 1 -t odbot/7/telemetry -m over-the-socket
 anonymous=ok; mosquitto_pub -p "$port" -q 1 -t odbot/7/cmd/estop -m anonymous 2>/dev/null || anonymous=refused
 wrong=ok; mosquitto_pub -p "$port" -u operator -P wrong -q 1 -t odbot/7/cmd/estop -m bad-password 2>/dev/null || wrong=refused
 wait "$robot_sub" "$op_sub" || true
@@ -53,6 +56,7 @@ check() { if eval "$2"; then echo "ok: $1"; else echo "FAIL: $1"; fail=1; fi; }
 check "the robot receives the operator's e-stop" 'grep -qx "odbot/7/cmd/estop engage" "$dir/robot.out"'
 check "the robot receives nothing else" '[ "$(wc -l < "$dir/robot.out")" -eq 1 ]'
 check "the robot may publish its status" 'grep -qx "odbot/7/status online-from-robot" "$dir/operator.out"'
+check "the robot reaches the broker through its Unix socket" 'grep -qx "odbot/7/telemetry over-the-socket" "$dir/operator.out"'
 check "a robot cannot publish commands" '! grep -q forged-by-robot "$dir/operator.out"'
 check "a robot cannot publish for another robot" '! grep -q forged-other-robot "$dir/operator.out"'
 check "anonymous clients are refused" '[ "$anonymous" = refused ]'

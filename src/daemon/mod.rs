@@ -55,6 +55,7 @@ use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
 use crate::io::remote::telemetry::Telemetry;
 use crate::perception::pipeline::Perception;
 use std::io::Write;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{broadcast, mpsc, watch};
@@ -773,6 +774,37 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     })
 }
 
+/// The MQTT password: the first line of `mqtt.password_file`, or of the systemd credential
+/// `mqtt.password_credential` in `credentials_dir` (`$CREDENTIALS_DIRECTORY`). An empty
+/// first line is no password (the unit's `SetCredential=` default when /etc/odbot/mqtt-password
+/// does not exist).
+fn mqtt_password(
+    m: &crate::config::MqttConfig,
+    credentials_dir: Option<&Path>,
+) -> Result<Option<String>, DaemonError> {
+    let (key, path) = if !m.password_file.as_os_str().is_empty() {
+        ("mqtt.password_file", m.password_file.clone())
+    } else if !m.password_credential.is_empty() {
+        let Some(dir) = credentials_dir else {
+            if m.username.is_empty() {
+                // No authentication configured: nothing needs the credential.
+                return Ok(None);
+            }
+            return Err(DaemonError::Setup(format!(
+                "mqtt.password_credential = {:?}: $CREDENTIALS_DIRECTORY is not set (not started by systemd with LoadCredential={}:...); set mqtt.password_file to run by hand",
+                m.password_credential, m.password_credential
+            )));
+        };
+        ("mqtt.password_credential", dir.join(&m.password_credential))
+    } else {
+        return Ok(None);
+    };
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| DaemonError::Setup(format!("{key}: {}: {e}", path.display())))?;
+    let first = text.lines().next().unwrap_or_default();
+    Ok((!first.is_empty()).then(|| first.to_string()))
+}
+
 /// The MQTT link, ready to start once the telemetry channel exists.
 struct PendingLink {
     settings: crate::io::remote::mqtt::MqttSettings,
@@ -812,19 +844,11 @@ fn start_remote(
         return Ok(hook.map(|rx| (rx, None)));
     }
     let m = &cfg.mqtt;
-    let password = if m.password_file.as_os_str().is_empty() {
-        None
-    } else {
-        let text = std::fs::read_to_string(&m.password_file).map_err(|e| {
-            DaemonError::Setup(format!(
-                "mqtt.password_file: {}: {e}",
-                m.password_file.display()
-            ))
-        })?;
-        Some(text.lines().next().unwrap_or_default().to_string())
-    };
+    let credentials_dir = std::env::var_os("CREDENTIALS_DIRECTORY").map(PathBuf::from);
+    let password = mqtt_password(m, credentials_dir.as_deref())?;
     let mut settings =
         crate::io::remote::mqtt::MqttSettings::new(cfg.robot.id.clone(), m.host.clone(), m.port);
+    settings.socket_path = m.socket_path().map(Path::to_path_buf);
     settings.username = (!m.username.is_empty()).then(|| m.username.clone());
     settings.password = password;
     settings.telemetry_hz = m.telemetry_hz;
@@ -993,5 +1017,62 @@ mod tests {
             e.contains("perception.model") && e.contains("robsut") && e.contains("thesis"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_mqtt_password_comes_from_the_file_or_the_systemd_credential() {
+        let dir = std::env::temp_dir().join(format!("odbot-cred-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        std::fs::write(dir.join("mqtt-password"), "s3cret\nignored\n").expect("write");
+        std::fs::write(dir.join("empty"), "").expect("write");
+        let mut m = Config::default().mqtt;
+        assert_eq!(
+            m.password_credential, "mqtt-password",
+            "the unit's credential"
+        );
+        m.password_credential.clear();
+        assert_eq!(
+            mqtt_password(&m, Some(&dir)).ok(),
+            Some(None),
+            "none configured"
+        );
+
+        m.password_credential = "mqtt-password".into();
+        assert_eq!(
+            mqtt_password(&m, Some(&dir)).ok(),
+            Some(Some("s3cret".to_string())),
+            "the credential's first line"
+        );
+        m.password_credential = "empty".into();
+        assert_eq!(
+            mqtt_password(&m, Some(&dir)).ok(),
+            Some(None),
+            "an empty credential (the unit's SetCredential= default) is no password"
+        );
+        // Run by hand (no $CREDENTIALS_DIRECTORY): fine without a user, an error naming the
+        // key with one.
+        assert_eq!(mqtt_password(&m, None).ok(), Some(None));
+        m.username = "robot".into();
+        let e = mqtt_password(&m, None)
+            .expect_err("no credentials dir")
+            .to_string();
+        assert!(
+            e.contains("mqtt.password_credential") && e.contains("CREDENTIALS_DIRECTORY"),
+            "{e}"
+        );
+        m.password_credential = "missing".into();
+        let e = mqtt_password(&m, Some(&dir))
+            .expect_err("missing")
+            .to_string();
+        assert!(e.contains("missing"), "{e}");
+
+        m.password_credential.clear();
+        m.password_file = dir.join("mqtt-password");
+        assert_eq!(
+            mqtt_password(&m, None).ok(),
+            Some(Some("s3cret".to_string())),
+            "the password file's first line"
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -162,6 +162,8 @@ impl Operator {
 /// Killed when dropped.
 pub struct Mosquitto {
     pub port: u16,
+    /// A Unix-socket listener as well as the TCP port (`start_with_socket`).
+    pub socket: Option<std::path::PathBuf>,
     child: Option<std::process::Child>,
 }
 
@@ -179,6 +181,20 @@ impl Mosquitto {
     pub async fn start() -> Option<Mosquitto> {
         let mut m = Mosquitto {
             port: free_port(),
+            socket: None,
+            child: None,
+        };
+        m.restart().await?;
+        Some(m)
+    }
+
+    /// Starts it with a Unix-socket listener at `socket` as well as a loopback TCP port (for
+    /// the operator); `None` when the binary is missing.
+    pub async fn start_with_socket(socket: &std::path::Path) -> Option<Mosquitto> {
+        let _ = std::fs::remove_file(socket);
+        let mut m = Mosquitto {
+            port: free_port(),
+            socket: Some(socket.to_path_buf()),
             child: None,
         };
         m.restart().await?;
@@ -188,8 +204,26 @@ impl Mosquitto {
     /// (Re)starts it on its port and waits until it accepts connections.
     pub async fn restart(&mut self) -> Option<()> {
         let bin = Self::binary()?;
-        let child = std::process::Command::new(bin)
-            .args(["-p", &self.port.to_string()])
+        let mut cmd = std::process::Command::new(bin);
+        match &self.socket {
+            None => {
+                cmd.args(["-p", &self.port.to_string()]);
+            }
+            Some(socket) => {
+                // Listeners on the command line are TCP only: a config file. `user root`: run
+                // as root (CI), mosquitto would otherwise switch to its own user, which cannot
+                // create the socket in the test's directory.
+                let conf = socket.with_extension("conf");
+                let text = format!(
+                    "user root\nallow_anonymous true\nlistener {} 127.0.0.1\nlistener 0 {}\n",
+                    self.port,
+                    socket.display()
+                );
+                std::fs::write(&conf, text).ok()?;
+                cmd.arg("-c").arg(conf);
+            }
+        }
+        let child = cmd
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()

@@ -48,6 +48,10 @@ pub struct MqttSettings {
     pub robot_id: String,
     pub host: String,
     pub port: u16,
+    /// A Unix-domain socket of the broker (e.g. the robot's own mosquitto): used in place of
+    /// `host`:`port`, so the daemon needs no network at all (the systemd unit runs it with
+    /// `PrivateNetwork=yes`).
+    pub socket_path: Option<PathBuf>,
     pub username: Option<String>,
     pub password: Option<String>,
     /// Telemetry messages per second while connected.
@@ -74,6 +78,7 @@ impl std::fmt::Debug for MqttSettings {
             .field("robot_id", &self.robot_id)
             .field("host", &self.host)
             .field("port", &self.port)
+            .field("socket_path", &self.socket_path)
             .field("username", &self.username)
             .field("password", &self.password.as_ref().map(|_| "<redacted>"))
             .field("telemetry_hz", &self.telemetry_hz)
@@ -95,6 +100,7 @@ impl MqttSettings {
             robot_id: robot_id.into(),
             host: host.into(),
             port,
+            socket_path: None,
             username: None,
             password: None,
             telemetry_hz: 5.0,
@@ -129,8 +135,20 @@ impl MqttSettings {
                 "robot id {id:?} must be non-empty, without '/', '+', '#', spaces or control characters (it is an MQTT topic level)"
             ));
         }
-        if self.host.is_empty() {
-            problems.push("mqtt host is empty".to_string());
+        match &self.socket_path {
+            None if self.host.is_empty() => problems.push("mqtt host is empty".to_string()),
+            None => {}
+            Some(path) => {
+                if let Some(problem) = socket_path_problem(path) {
+                    problems.push(problem);
+                }
+                if self.tls_ca_file.is_some() {
+                    problems.push(format!(
+                        "socket {} with TLS: a Unix socket to a local broker is not encrypted; set one of the two",
+                        path.display()
+                    ));
+                }
+            }
         }
         if !(self.telemetry_hz.is_finite() && self.telemetry_hz > 0.0 && self.telemetry_hz <= 50.0)
         {
@@ -171,6 +189,29 @@ impl MqttSettings {
         } else {
             Err(RemoteError::Settings(problems.join("\n")))
         }
+    }
+}
+
+/// Longest Unix socket path connect(2) takes on Linux (`sun_path` is 108 bytes with the NUL).
+pub const MAX_SOCKET_PATH_BYTES: usize = 107;
+
+/// Why `path` cannot name a broker socket, if it cannot.
+pub fn socket_path_problem(path: &std::path::Path) -> Option<String> {
+    let len = path.as_os_str().len();
+    if !path.is_absolute() {
+        Some(format!(
+            "socket {}: must be an absolute path",
+            path.display()
+        ))
+    } else if len > MAX_SOCKET_PATH_BYTES {
+        Some(format!(
+            "socket {}: {len} bytes, longer than the {MAX_SOCKET_PATH_BYTES} a Unix socket path may have",
+            path.display()
+        ))
+    } else if path.to_str().is_none() {
+        Some(format!("socket {}: not valid UTF-8", path.display()))
+    } else {
+        None
     }
 }
 
@@ -443,7 +484,15 @@ pub async fn run(
 }
 
 fn mqtt_options(s: &MqttSettings) -> Result<MqttOptions, RemoteError> {
-    let mut o = MqttOptions::new(s.client_id(), s.host.clone(), s.port);
+    // rumqttc takes the socket's path in place of the host (the port is unused).
+    let mut o = match &s.socket_path {
+        Some(path) => {
+            let mut o = MqttOptions::new(s.client_id(), path.to_string_lossy(), 0);
+            o.set_transport(rumqttc::Transport::unix());
+            o
+        }
+        None => MqttOptions::new(s.client_id(), s.host.clone(), s.port),
+    };
     o.set_keep_alive(Duration::from_secs(s.keep_alive_s));
     o.set_clean_session(true);
     o.set_max_packet_size(s.max_packet_bytes, s.max_packet_bytes);
@@ -1072,6 +1121,35 @@ mod tests {
         };
         assert_eq!(msg.lines().count(), 6, "{msg}");
         assert!(MqttSettings::new("7", "localhost", 1883).validate().is_ok());
+    }
+
+    #[test]
+    fn a_broker_socket_must_be_an_absolute_short_path_without_tls() {
+        let with = |path: &str| {
+            let mut s = MqttSettings::new("7", "", 0);
+            s.socket_path = Some(PathBuf::from(path));
+            s
+        };
+        // The host is not needed with a socket.
+        assert!(with("/run/mosquitto/odbot.sock").validate().is_ok());
+        for (path, names) in [
+            ("run/odbot.sock", "absolute"),
+            (
+                &format!("/{}", "s".repeat(MAX_SOCKET_PATH_BYTES)),
+                "longer than the 107",
+            ),
+        ] {
+            let Err(RemoteError::Settings(msg)) = with(path).validate() else {
+                panic!("{path} accepted");
+            };
+            assert!(msg.contains(names), "{path}: {msg}");
+        }
+        let mut tls = with("/run/mosquitto/odbot.sock");
+        tls.tls_ca_file = Some(PathBuf::from("/etc/ssl/ca.pem"));
+        let Err(RemoteError::Settings(msg)) = tls.validate() else {
+            panic!("socket with TLS accepted");
+        };
+        assert!(msg.contains("not encrypted"), "{msg}");
     }
 
     #[test]
