@@ -201,6 +201,10 @@ pub struct MotorConfig {
     /// The motor task sends stops instead of a command older than this (a stalled control
     /// loop); must be at least two control ticks.
     pub command_max_age_ms: u64,
+    /// Arming auto mode also needs an `$ODACK` from the serial controller since its port
+    /// opened (for controllers that send ACKs; the protocol makes them optional).
+    #[serde(default)]
+    pub arm_requires_ack: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -376,6 +380,7 @@ impl Default for Config {
                 reconnect_min_ms: 100,
                 reconnect_max_ms: 5000,
                 command_max_age_ms: 150,
+                arm_requires_ack: false,
             },
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),

@@ -807,7 +807,16 @@ fn under_systemd_it_notifies_ready_feeds_the_watchdog_and_says_stopping() {
     }
     assert_eq!(status.code(), Some(0));
     let msgs: Vec<&str> = got.iter().map(|(_, m)| m.as_str()).collect();
-    assert_eq!(msgs.first().copied(), Some("READY=1"), "{msgs:?}");
+    // READY=1 once, when the devices are open (a watchdog ping may come before it: the
+    // loop feeds the watchdog while it waits for the devices).
+    assert_eq!(
+        msgs.iter().filter(|m| **m == "READY=1").count(),
+        1,
+        "{msgs:?}"
+    );
+    let ready = msgs.iter().position(|m| *m == "READY=1");
+    let stopping = msgs.iter().position(|m| *m == "STOPPING=1");
+    assert!(ready < stopping, "{msgs:?}");
     let pings: Vec<Instant> = got
         .iter()
         .filter(|(_, m)| m == "WATCHDOG=1")
@@ -1099,4 +1108,172 @@ fn a_state_dir_that_cannot_take_the_latch_file_is_a_setup_error() {
             other => panic!("expected a setup error, got {other:?}"),
         }
     });
+}
+
+/// A motor path that does not exist yet, in a directory of its own: the daemon's port opens
+/// only once the test links it to a pty.
+fn missing_motor_path(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("odbot-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let link = dir.join("motor");
+    (dir, link)
+}
+
+#[test]
+fn start_mode_auto_holds_until_the_motor_link_opens_then_arms_and_drives() {
+    let _cpu = cpu_bound();
+    let (dir, link) = missing_motor_path("arming");
+    let (mut hooks, mut seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let motor_path = format!("motor.path={}", link.display());
+    let cfg = config(&[
+        "motor.backend=serial",
+        &motor_path,
+        "motor.reconnect_min_ms=50",
+        "motor.reconnect_max_ms=100",
+        "control.start_mode=auto",
+        "mission.exit_on_complete=false",
+        "log.summary_period_s=0",
+        // A loaded machine may deliver a result late; that failsafe is not this test's.
+        "failsafe.perception_deadline_ms=1000",
+    ]);
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    // Frames and a fix come at once (sim GPS, scripted camera); the motor port is missing.
+    std::thread::sleep(Duration::from_millis(2000));
+    let (traces, events) = seen.drain();
+    assert!(traces.len() > 20, "{} ticks", traces.len());
+    assert!(
+        traces
+            .iter()
+            .all(|t| t.mode == "hold" && t.speed_mps == 0.0),
+        "{:?}",
+        traces
+            .iter()
+            .find(|t| t.mode != "hold" || t.speed_mps != 0.0)
+    );
+    assert!(traces.iter().any(|t| t.frame.is_some()), "frames came");
+    let refused: Vec<&Event> = events
+        .iter()
+        .filter(|e| e.kind == EventKind::ArmingRefused)
+        .collect();
+    // Once the start-up wait is over (1 s, the sim config's fix timeout), and again only if
+    // the failed checks change (a first frame late on a loaded machine).
+    assert!((1..=3).contains(&refused.len()), "{events:?}");
+    let last = refused.last().expect("an arming_refused");
+    assert!(
+        last.detail.contains("motor_link (motor link not open)")
+            && !last.detail.contains("gps_fix")
+            && !last.detail.contains("camera_frames"),
+        "{last:?}"
+    );
+    // The port appears: the robot arms and the line carries a drive.
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    std::os::unix::fs::symlink(&slave_path, &link).expect("symlink");
+    let sentences = read_sentences(&mut master, Duration::from_millis(1500));
+    let driving = sentences
+        .iter()
+        .map(|(_, l)| parse_drive(l))
+        .position(|(speed_mm_s, _, _)| speed_mm_s > 0);
+    assert!(
+        driving.is_some(),
+        "no drive on the motor line after it opened: {sentences:?}"
+    );
+    let (traces, events) = seen.drain();
+    assert!(traces.iter().any(|t| t.mode == "auto"), "armed");
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::ModeChanged && e.detail == "hold -> auto"),
+        "{events:?}"
+    );
+    cancel.cancel();
+    let report = rt.block_on(daemon).expect("join").expect("ran");
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    drop(slave);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn under_systemd_ready_waits_until_the_motor_port_is_open() {
+    let _cpu = cpu_bound();
+    use std::os::unix::net::UnixDatagram;
+    let (dir, link) = missing_motor_path("ready");
+    let sock_path = dir.join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).expect("bind");
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .expect("timeout");
+    let motor_path = format!("motor.path={}", link.display());
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_odbot"))
+        .args([
+            "run",
+            "--set",
+            "motor.backend=serial",
+            "--set",
+            &motor_path,
+            "--set",
+            "motor.reconnect_min_ms=50",
+            "--set",
+            "motor.reconnect_max_ms=100",
+            "--set",
+            "log.summary_period_s=0",
+        ])
+        .env("NOTIFY_SOCKET", &sock_path)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("odbot");
+    let mut buf = [0u8; 512];
+    let mut recv_until = |limit: Duration| {
+        let mut got = Vec::new();
+        let end = Instant::now() + limit;
+        while Instant::now() < end {
+            if let Ok(n) = sock.recv(&mut buf) {
+                got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+                if got.last().is_some_and(|m| m == "READY=1") {
+                    break;
+                }
+            }
+        }
+        got
+    };
+    // Camera (sim) and GPS (sim) are up within milliseconds; the motor port is missing.
+    let before = recv_until(Duration::from_millis(1500));
+    assert!(
+        !before.iter().any(|m| m == "READY=1"),
+        "READY before the motor port opened: {before:?}"
+    );
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let linked_at = Instant::now();
+    std::os::unix::fs::symlink(&slave_path, &link).expect("symlink");
+    let after = recv_until(Duration::from_secs(3));
+    let ready_after = linked_at.elapsed();
+    assert!(
+        after.iter().any(|m| m == "READY=1"),
+        "no READY within 3 s of the port appearing: {after:?}"
+    );
+    // The daemon is writing to the port it reported ready with.
+    let sentences = read_sentences(&mut master, Duration::from_millis(300));
+    assert!(!sentences.is_empty(), "no $ODDRV on the motor line");
+    let pid = child.id().to_string();
+    std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill");
+    let status = child.wait().expect("wait");
+    assert_eq!(status.code(), Some(0));
+    eprintln!(
+        "READY {} ms after the motor port appeared",
+        ready_after.as_millis()
+    );
+    drop(slave);
+    let _ = std::fs::remove_dir_all(&dir);
 }

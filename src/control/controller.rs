@@ -167,6 +167,8 @@ pub enum EventKind {
     Fault,
     CommandRejected,
     ModeChanged,
+    /// `start_mode = "auto"` waits in hold: the pre-arm checks still fail.
+    ArmingRefused,
 }
 
 impl EventKind {
@@ -180,6 +182,7 @@ impl EventKind {
             Self::Fault => "fault",
             Self::CommandRejected => "command_rejected",
             Self::ModeChanged => "mode_changed",
+            Self::ArmingRefused => "arming_refused",
         }
     }
 }

@@ -4,13 +4,24 @@
 //! make the same decisions from the same inputs.
 //!
 //! Inputs: perception results (newest frame wins; an older result arriving late is
-//! dropped), NMEA lines (through [`FixTracker`]), operator commands and link up/down. Each
-//! [`Core::tick`] steps the pure [`Controller`] and returns its command, events and the
-//! decision-trace record.
+//! dropped), NMEA lines (through [`FixTracker`]), operator commands, link up/down and the
+//! motor link's state. Each [`Core::tick`] steps the pure [`Controller`] and returns its
+//! command, events and the decision-trace record.
+//!
+//! Arming: entering `auto` passes the pre-arm checks of [`arming`](super::arming) first. A
+//! `cmd/mode auto` (also the one after an e-stop release) that fails them changes nothing and
+//! is answered with `command_rejected` naming the failed checks. `control.start_mode =
+//! "auto"` starts the robot in `hold`, waiting to arm: it enters `auto` at the first tick
+//! the checks pass; while they fail it reports `arming_refused` (once the start-up wait is
+//! longer than the longer of the frame and fix timeouts, so a normal start says nothing, and
+//! again whenever the set of failed checks changes). An operator's `hold`, `manual` or
+//! e-stop ends the wait: the operator has taken over.
 
+use super::arming::{self, ArmingPolicy, MotorLink};
 use super::position::{FixPolicy, FixTracker, LineOutcome};
 use super::trace::{round, TraceRecord};
 use crate::config::LinkLoss;
+use crate::control::mode::{transition, ModeRequest};
 use crate::control::{
     Command, ControlParams, Controller, Enu, Event, EventKind, LocalFrame, Mode, Perceived,
     TickInput, TickOutput,
@@ -25,6 +36,7 @@ pub struct CoreSettings {
     pub waypoints: Vec<Enu>,
     pub fix: FixPolicy,
     pub link_loss: LinkLoss,
+    pub arming: ArmingPolicy,
 }
 
 /// Counts for the summary log and telemetry.
@@ -59,19 +71,39 @@ pub struct Core {
     link_loss: LinkLoss,
     link_up: Option<bool>,
     extra_events: Vec<Event>,
+    arming: ArmingPolicy,
+    motor: MotorLink,
+    /// `start_mode = "auto"`: holding until the pre-arm checks pass.
+    arm_at_start: bool,
+    /// The first tick (the start-up wait's reports count from it).
+    started_ms: Option<u64>,
+    /// The checks the last `arming_refused` named (reported again only when they change).
+    reported_refusal: Vec<arming::Check>,
     pub counters: Counters,
 }
 
 impl Core {
     pub fn new(s: CoreSettings) -> Self {
+        // Auto is armed, never started in: the robot holds until the checks pass.
+        let arm_at_start = s.start_mode == Mode::Auto;
+        let mode = if arm_at_start {
+            Mode::Hold
+        } else {
+            s.start_mode
+        };
         Self {
-            controller: Controller::new(s.control, s.start_mode, s.waypoints),
+            controller: Controller::new(s.control, mode, s.waypoints),
             tracker: FixTracker::new(s.frame, s.fix),
             perceived: None,
             pending: Vec::new(),
             link_loss: s.link_loss,
             link_up: None,
             extra_events: Vec::new(),
+            arming: s.arming,
+            motor: MotorLink::default(),
+            arm_at_start,
+            started_ms: None,
+            reported_refusal: Vec::new(),
             counters: Counters::default(),
         }
     }
@@ -159,6 +191,106 @@ impl Core {
         }
     }
 
+    /// The motor link's state (the daemon passes the motor task's report before each tick;
+    /// replay, without a motor, passes [`MotorLink::UP`]). Down until told otherwise.
+    pub fn on_motor_link(&mut self, link: MotorLink) {
+        self.motor = link;
+    }
+
+    /// Whether the robot is still waiting to arm for `start_mode = "auto"`.
+    pub fn waiting_to_arm(&self) -> bool {
+        self.arm_at_start
+    }
+
+    /// The pre-arm checks that fail at `t_ms` (empty: auto may be entered).
+    pub fn pre_arm(&self, t_ms: u64) -> Vec<arming::Failed> {
+        let located = self.tracker.located();
+        let f = &self.controller.params().failsafe;
+        arming::failed_checks(
+            &self.arming,
+            &arming::Inputs {
+                t_ms,
+                located: located.as_ref(),
+                fix_quality: self.tracker.fix_quality,
+                hdop: self.tracker.hdop,
+                perceived: self.perceived.as_ref(),
+                fix_timeout_ms: f.fix_timeout_ms,
+                frame_timeout_ms: f.frame_timeout_ms,
+                motor: self.motor,
+                remote_up: self.link_up,
+            },
+        )
+    }
+
+    /// Applies the pre-arm checks to this tick's commands: a request that would enter auto
+    /// while a check fails is dropped with a `command_rejected`; other mode requests end
+    /// the start-up wait. Then, still waiting in hold, arms when the checks pass. The mode
+    /// each command would lead to is followed with the mode machine itself, so a release
+    /// and an auto in the same tick are checked as the controller will apply them.
+    fn gate_auto(&mut self, t_ms: u64, commands: &mut Vec<Command>) {
+        let started = *self.started_ms.get_or_insert(t_ms);
+        let mut mode = self.controller.mode();
+        let mut failed: Option<Vec<arming::Failed>> = None;
+        let mut kept = Vec::with_capacity(commands.len());
+        for c in commands.drain(..) {
+            let request = match &c {
+                Command::SetMode(m) => Some(ModeRequest::Set(*m)),
+                Command::EstopEngage => Some(ModeRequest::EstopEngage),
+                Command::EstopRelease => Some(ModeRequest::EstopRelease),
+                _ => None,
+            };
+            if let Some(Ok(next)) = request.map(|r| transition(mode, r)) {
+                if next == Mode::Auto && mode != Mode::Auto {
+                    let failed = failed.get_or_insert_with(|| self.pre_arm(t_ms));
+                    if !failed.is_empty() {
+                        self.extra_events.push(Event {
+                            t_ms,
+                            kind: EventKind::CommandRejected,
+                            detail: format!(
+                                "mode auto refused: pre-arm checks failed: {}",
+                                arming::describe(failed)
+                            ),
+                        });
+                        continue;
+                    }
+                } else if next != Mode::Auto {
+                    self.arm_at_start = false;
+                }
+                mode = next;
+            }
+            kept.push(c);
+        }
+        *commands = kept;
+        if !self.arm_at_start {
+            return;
+        }
+        if mode != Mode::Hold {
+            // Auto already (an operator's auto passed the checks), or no longer waiting.
+            self.arm_at_start = false;
+            return;
+        }
+        let failed = failed.unwrap_or_else(|| self.pre_arm(t_ms));
+        if failed.is_empty() {
+            self.arm_at_start = false;
+            commands.push(Command::SetMode(Mode::Auto));
+            return;
+        }
+        let f = &self.controller.params().failsafe;
+        let grace_ms = f.frame_timeout_ms.max(f.fix_timeout_ms);
+        let checks: Vec<arming::Check> = failed.iter().map(|f| f.check).collect();
+        if t_ms.saturating_sub(started) >= grace_ms && checks != self.reported_refusal {
+            self.extra_events.push(Event {
+                t_ms,
+                kind: EventKind::ArmingRefused,
+                detail: format!(
+                    "start_mode auto: holding until the pre-arm checks pass: {}",
+                    arming::describe(&failed)
+                ),
+            });
+            self.reported_refusal = checks;
+        }
+    }
+
     /// An event the daemon shell has to report through the core (published with the next
     /// tick's events, in order), e.g. the e-stop latch found on disk at start-up.
     pub fn push_event(&mut self, e: Event) {
@@ -168,8 +300,9 @@ impl Core {
     /// One control tick at `t_ms`.
     pub fn tick(&mut self, t_ms: u64) -> TickReport {
         self.counters.ticks += 1;
+        let mut commands = std::mem::take(&mut self.pending);
+        self.gate_auto(t_ms, &mut commands);
         let located = self.tracker.located();
-        let commands = std::mem::take(&mut self.pending);
         let mut output = self.controller.step(TickInput {
             t_ms,
             perceived: self.perceived.as_ref(),
@@ -233,7 +366,15 @@ mod tests {
                 course_min_speed_mps: 0.3,
             },
             link_loss,
+            arming: ArmingPolicy::default(),
         }
+    }
+
+    /// A core whose motor link is up (the mock's), so only the test's inputs decide arming.
+    fn armed_motor(s: CoreSettings) -> Core {
+        let mut core = Core::new(s);
+        core.on_motor_link(MotorLink::UP);
+        core
     }
 
     fn perceived(frame: u64, t_ms: u64, presence: f64) -> Perceived {
@@ -259,7 +400,7 @@ mod tests {
 
     #[test]
     fn with_fresh_inputs_auto_drives_and_high_presence_turns_right() {
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
         feed_fix(&mut core, 1000);
         core.on_perceived(perceived(1, 1000, 0.1));
         let r = core.tick(1010);
@@ -283,7 +424,7 @@ mod tests {
 
     #[test]
     fn a_late_result_for_an_older_frame_is_dropped() {
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
         assert!(core.on_perceived(perceived(5, 1000, 0.1)));
         assert!(!core.on_perceived(perceived(4, 990, 0.9)));
         assert_eq!(core.perceived().map(|p| p.frame), Some(5));
@@ -292,7 +433,7 @@ mod tests {
 
     #[test]
     fn stale_frames_stop_the_robot() {
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
         feed_fix(&mut core, 1000);
         core.on_perceived(perceived(1, 1000, 0.1));
         assert!(core.tick(1100).output.command.speed_mps > 0.0);
@@ -305,7 +446,7 @@ mod tests {
     #[test]
     fn no_failsafe_event_before_the_first_frame_is_due() {
         // `odbot run` ticks at once at start: no frame can have arrived yet.
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
         let failsafes = |r: &TickReport| {
             r.output
                 .events
@@ -323,10 +464,6 @@ mod tests {
         let r = core.tick(1230);
         assert!(r.output.command.speed_mps > 0.0, "{:?}", r.output.command);
         assert_eq!(failsafes(&r), 0, "{:?}", r.output.events);
-        // A camera that never delivers is reported once the frame timeout (250 ms) is over.
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
-        assert_eq!(failsafes(&core.tick(1000)), 0);
-        assert_eq!(failsafes(&core.tick(1250)), 1);
     }
 
     /// The simulated receiver's sentences at `t_ms` with the GGA edited by `edit`.
@@ -352,7 +489,7 @@ mod tests {
             ("quality 8", |b| b.replace(",1,09,", ",8,09,")),
         ];
         for (what, edit) in edits {
-            let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+            let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
             feed_fix(&mut core, 1000);
             core.on_perceived(perceived(1, 1000, 0.1));
             assert!(core.tick(1010).output.command.speed_mps > 0.0, "{what}");
@@ -378,18 +515,24 @@ mod tests {
 
     #[test]
     fn link_loss_holds_in_manual_and_follows_the_policy_in_auto() {
-        let mut core = Core::new(settings(Mode::Manual, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Manual, LinkLoss::Continue));
         core.on_link(0, true);
         core.on_link(10, false);
         let r = core.tick(20);
         assert_eq!(r.output.snapshot.mode, Mode::Hold);
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
-        core.on_link(0, true);
-        core.on_link(10, false);
+        // Auto: armed first (fresh inputs), then the link goes.
+        let armed = |link_loss| {
+            let mut core = armed_motor(settings(Mode::Auto, link_loss));
+            core.on_link(0, true);
+            feed_fix(&mut core, 0);
+            core.on_perceived(perceived(1, 0, 0.1));
+            assert_eq!(core.tick(5).output.snapshot.mode, Mode::Auto);
+            core.on_link(10, false);
+            core
+        };
+        let mut core = armed(LinkLoss::Continue);
         assert_eq!(core.tick(20).output.snapshot.mode, Mode::Auto);
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Hold));
-        core.on_link(0, true);
-        core.on_link(10, false);
+        let mut core = armed(LinkLoss::Hold);
         let r = core.tick(20);
         assert_eq!(r.output.snapshot.mode, Mode::Hold);
         assert!(r
@@ -401,7 +544,7 @@ mod tests {
 
     #[test]
     fn estop_command_stops_at_the_next_tick() {
-        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
         feed_fix(&mut core, 1000);
         core.on_perceived(perceived(1, 1000, 0.1));
         assert!(core.tick(1010).output.command.speed_mps > 0.0);
@@ -409,5 +552,191 @@ mod tests {
         let r = core.tick(1020);
         assert_eq!(r.output.command, MotorCommand::STOP);
         assert_eq!(r.trace.mode, "estop");
+    }
+
+    fn kinds_of(r: &TickReport, kind: EventKind) -> Vec<String> {
+        r.output
+            .events
+            .iter()
+            .filter(|e| e.kind == kind)
+            .map(|e| e.detail.clone())
+            .collect()
+    }
+
+    #[test]
+    fn start_mode_auto_waits_in_hold_until_every_check_passes_then_arms() {
+        // Motor link down: fix and frames alone do not arm.
+        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        assert!(core.waiting_to_arm());
+        let r = core.tick(1000);
+        assert_eq!(r.trace.mode, "hold");
+        assert_eq!(r.output.command, MotorCommand::STOP);
+        let mut refusals = Vec::new();
+        for t_ms in (1050..=3200).step_by(50) {
+            feed_fix(&mut core, t_ms);
+            core.on_perceived(perceived(t_ms, t_ms, 0.1));
+            let r = core.tick(t_ms + 5);
+            assert_eq!(r.trace.mode, "hold", "t {t_ms}");
+            assert_eq!(r.output.command, MotorCommand::STOP, "t {t_ms}");
+            refusals.extend(
+                kinds_of(&r, EventKind::ArmingRefused)
+                    .into_iter()
+                    .map(|d| (t_ms, d)),
+            );
+        }
+        // Reported once, after the start-up grace (the 2000 ms fix timeout), naming the
+        // motor link only.
+        assert_eq!(refusals.len(), 1, "{refusals:?}");
+        let (t_ms, detail) = &refusals[0];
+        assert!(*t_ms >= 3000 - 5, "reported at {t_ms}");
+        assert!(
+            detail.contains("motor_link (motor link not open)")
+                && !detail.contains("gps_fix")
+                && !detail.contains("camera_frames"),
+            "{detail}"
+        );
+        core.on_motor_link(MotorLink::UP);
+        feed_fix(&mut core, 3250);
+        core.on_perceived(perceived(9999, 3250, 0.1));
+        let r = core.tick(3255);
+        assert_eq!(r.trace.mode, "auto");
+        assert!(r.output.command.speed_mps > 0.0, "{:?}", r.output.command);
+        assert!(!core.waiting_to_arm());
+    }
+
+    #[test]
+    fn a_normal_start_arms_quietly_and_a_camera_that_never_delivers_is_named() {
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
+        feed_fix(&mut core, 1000);
+        let r = core.tick(1000);
+        assert_eq!(r.trace.mode, "hold");
+        core.on_perceived(perceived(1, 1040, 0.1));
+        let r = core.tick(1050);
+        assert_eq!(r.trace.mode, "auto");
+        assert!(
+            r.output
+                .events
+                .iter()
+                .all(|e| e.kind != EventKind::ArmingRefused && e.kind != EventKind::Failsafe),
+            "{:?}",
+            r.output.events
+        );
+        // No camera at all: held, no failsafe (nothing was driving), one arming_refused.
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
+        let mut events = Vec::new();
+        for t_ms in (1000..=4000).step_by(50) {
+            feed_fix(&mut core, t_ms);
+            let r = core.tick(t_ms);
+            assert_eq!(r.trace.mode, "hold");
+            events.extend(r.output.events);
+        }
+        assert!(
+            events.iter().all(|e| e.kind != EventKind::Failsafe),
+            "{events:?}"
+        );
+        let refused: Vec<&Event> = events
+            .iter()
+            .filter(|e| e.kind == EventKind::ArmingRefused)
+            .collect();
+        assert_eq!(refused.len(), 1, "{events:?}");
+        assert!(
+            refused[0]
+                .detail
+                .contains("camera_frames (no camera frame yet)"),
+            "{:?}",
+            refused[0]
+        );
+    }
+
+    #[test]
+    fn mode_auto_is_refused_naming_the_failed_checks_and_the_robot_stays_in_hold() {
+        let mut core = Core::new(settings(Mode::Hold, LinkLoss::Continue));
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1000);
+        assert_eq!(r.trace.mode, "hold");
+        let rejected = kinds_of(&r, EventKind::CommandRejected);
+        assert_eq!(rejected.len(), 1, "{:?}", r.output.events);
+        for check in ["gps_fix", "camera_frames", "motor_link"] {
+            assert!(rejected[0].contains(check), "{check}: {}", rejected[0]);
+        }
+        // A NaN-HDOP fix is no valid fix, whatever else is fine.
+        core.on_motor_link(MotorLink::UP);
+        feed_fix(&mut core, 1050);
+        feed_edited_fix(&mut core, 1100, |b| b.replace(",1,09,0.8,", ",1,09,nan,"));
+        core.on_perceived(perceived(1, 1100, 0.1));
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1110);
+        assert_eq!(r.trace.mode, "hold");
+        let rejected = kinds_of(&r, EventKind::CommandRejected);
+        assert!(
+            rejected.len() == 1
+                && rejected[0].contains("gps_fix (no valid fix (quality 1, HDOP NaN))")
+                && !rejected[0].contains("camera_frames"),
+            "{rejected:?}"
+        );
+        // Everything fresh: auto.
+        feed_fix(&mut core, 1200);
+        core.on_perceived(perceived(2, 1200, 0.1));
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1210);
+        assert_eq!(r.trace.mode, "auto");
+        assert!(kinds_of(&r, EventKind::CommandRejected).is_empty());
+        assert!(r.output.command.speed_mps > 0.0);
+    }
+
+    #[test]
+    fn release_then_auto_is_checked_as_applied_in_the_same_tick() {
+        let mut core = armed_motor(settings(Mode::Estop, LinkLoss::Continue));
+        feed_fix(&mut core, 1000);
+        core.on_perceived(perceived(1, 1000, 0.1));
+        // The frame is 500 ms old: the release holds, the auto after it is refused.
+        core.on_command(Command::EstopRelease);
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1500);
+        assert_eq!(r.trace.mode, "hold");
+        let rejected = kinds_of(&r, EventKind::CommandRejected);
+        assert!(
+            rejected.len() == 1 && rejected[0].contains("camera_frames (last frame 500 ms old"),
+            "{rejected:?}"
+        );
+        core.on_perceived(perceived(2, 1600, 0.1));
+        feed_fix(&mut core, 1600);
+        core.on_command(Command::SetMode(Mode::Auto));
+        assert_eq!(core.tick(1610).trace.mode, "auto");
+        // Still latched: the controller's own refusal, not the arming one.
+        let mut core = armed_motor(settings(Mode::Estop, LinkLoss::Continue));
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1000);
+        let rejected = kinds_of(&r, EventKind::CommandRejected);
+        assert!(
+            rejected.len() == 1 && rejected[0].contains("e-stop is engaged"),
+            "{rejected:?}"
+        );
+    }
+
+    #[test]
+    fn a_required_remote_link_must_be_up_to_arm() {
+        let mut s = settings(Mode::Auto, LinkLoss::Hold);
+        s.arming.require_remote_link = true;
+        let mut core = armed_motor(s);
+        feed_fix(&mut core, 1000);
+        core.on_perceived(perceived(1, 1000, 0.1));
+        assert_eq!(core.tick(1010).trace.mode, "hold", "no link yet");
+        core.on_link(1020, true);
+        feed_fix(&mut core, 1030);
+        core.on_perceived(perceived(2, 1030, 0.1));
+        assert_eq!(core.tick(1040).trace.mode, "auto");
+    }
+
+    #[test]
+    fn an_operator_mode_command_ends_the_start_up_wait() {
+        let mut core = armed_motor(settings(Mode::Auto, LinkLoss::Continue));
+        core.tick(1000);
+        core.on_command(Command::SetMode(Mode::Hold));
+        core.tick(1050);
+        assert!(!core.waiting_to_arm());
+        feed_fix(&mut core, 1100);
+        core.on_perceived(perceived(1, 1100, 0.1));
+        assert_eq!(core.tick(1110).trace.mode, "hold", "the operator said hold");
     }
 }

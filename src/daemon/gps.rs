@@ -66,6 +66,7 @@ pub fn run_serial(
         let mut port = match port {
             Ok(p) => {
                 tracing::info!(path = %path.display(), baud, "GPS receiver opened");
+                Stats::set_flag(&stats.gps_open, true);
                 backoff = Duration::from_millis(500);
                 p
             }
@@ -93,6 +94,7 @@ pub fn run_serial(
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) => {
                     tracing::warn!(path = %path.display(), error = %e, "GPS: read failed; reopening");
+                    Stats::set_flag(&stats.gps_open, false);
                     sleep_cancellable(backoff, &cancel);
                     break;
                 }
@@ -197,6 +199,7 @@ fn play_file(
     max_gap: Duration,
 ) -> std::io::Result<()> {
     let file = std::fs::File::open(path)?;
+    Stats::set_flag(&stats.gps_open, true);
     let mut reader = std::io::BufReader::new(file);
     let start = Instant::now();
     let mut first_stamp: Option<u64> = None;
@@ -276,6 +279,7 @@ pub async fn run_sim(
     stats: Arc<Stats>,
     cancel: CancellationToken,
 ) {
+    Stats::set_flag(&stats.gps_open, true);
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {

@@ -22,6 +22,7 @@
 //! MQTT link's `offline` and DISCONNECT are out before `run` returns; a panicked task stops
 //! the motors and makes the daemon exit non-zero so that systemd restarts it.
 
+pub mod arming;
 pub mod camera;
 pub mod clock;
 pub mod core;
@@ -32,6 +33,7 @@ pub mod latency;
 pub mod motor;
 pub mod perceive;
 pub mod position;
+pub mod ready;
 pub mod recorder;
 pub mod replay;
 pub mod shutdown;
@@ -346,6 +348,21 @@ pub fn core_settings(cfg: &Config, frame: LocalFrame, waypoints: Vec<Enu>) -> Co
             course_min_speed_mps: cfg.gps.course_min_speed_mps,
         },
         link_loss: cfg.mqtt.on_link_loss,
+        arming: arming::ArmingPolicy {
+            // A robot that holds when the link goes must not drive off without one.
+            require_remote_link: cfg.mqtt.enabled
+                && cfg.mqtt.on_link_loss != crate::config::LinkLoss::Continue,
+            require_motor_ack: cfg.motor.arm_requires_ack
+                && cfg.motor.backend == MotorBackend::Serial,
+        },
+    }
+}
+
+/// The motor link as the motor task reports it (ACKs exist only on the serial line).
+fn motor_link(cfg: &Config, stats: &Stats) -> arming::MotorLink {
+    arming::MotorLink {
+        open: Stats::flag(&stats.motor_link_up),
+        acked: cfg.motor.backend != MotorBackend::Serial || Stats::flag(&stats.motor_acked),
     }
 }
 
@@ -592,9 +609,8 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         core.push_event(e);
     }
 
-    if let Err(e) = notifier.ready() {
-        tracing::warn!(error = %e, "systemd notify (READY) failed");
-    }
+    // READY=1 once the devices are open (see `ready`), polled after every tick.
+    let mut ready = ready::ReadyGate::default();
     let watchdog_every = notifier.watchdog_ping_period();
     let mut last_watchdog = Instant::now();
     let setup = |p: crate::config::Problem| DaemonError::Setup(p.to_string());
@@ -665,6 +681,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             _ = tick.tick() => {}
         }
         let t_ms = clock.now_ms();
+        core.on_motor_link(motor_link(&cfg, &stats));
         let report = core.tick(t_ms);
         motor_tx.send_replace(report.output.command);
         // After the command is out: the latch file follows the mode (a write is rare).
@@ -694,6 +711,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         if telemetry_tx.receiver_count() > 0 {
             telemetry_tx.send_replace(Some(telemetry(&core, &report, &stats, t_ms)));
         }
+        ready.poll(&stats, &notifier);
         if let Some(every) = watchdog_every {
             if last_watchdog.elapsed() >= every {
                 if let Err(e) = notifier.watchdog() {

@@ -96,7 +96,10 @@ fn read_replies(
         for l in lines.drain(..) {
             let Framed::Line(line) = l else { continue };
             match decode_reply(line.trim()) {
-                Ok(Reply::Ack { .. }) => Stats::bump(&stats.motor_acks),
+                Ok(Reply::Ack { .. }) => {
+                    Stats::bump(&stats.motor_acks);
+                    Stats::set_flag(&stats.motor_acked, true);
+                }
                 Ok(Reply::Status {
                     battery_mv,
                     fault_bits,
@@ -134,6 +137,8 @@ impl MotorSink for SerialMotor {
                 path: self.path.display().to_string(),
                 reason: e.to_string(),
             })?;
+        // ACKs count for arming only from this port's replies on.
+        Stats::set_flag(&self.stats.motor_acked, false);
         if let Ok(reader) = port.try_clone() {
             let stats = self.stats.clone();
             let cancel = self.cancel.clone();
@@ -304,6 +309,7 @@ impl Link {
                 Ok(()) => {
                     tracing::info!(motor = %sink.describe(), "motor link (re)connected");
                     self.up = true;
+                    Stats::set_flag(&stats.motor_link_up, true);
                     self.backoff = Duration::from_millis(timing.reconnect_min_ms);
                 }
                 Err(e) => {
@@ -331,6 +337,7 @@ impl Link {
                 tracing::error!(error = %e, retry_ms = self.backoff.as_millis() as u64, "motor link failed; reconnecting");
                 fault(events, clock, format!("motor link: {e}"));
                 self.up = false;
+                Stats::set_flag(&stats.motor_link_up, false);
                 self.retry_at = Instant::now() + self.backoff;
                 false
             }

@@ -129,6 +129,8 @@ pub fn replay_recording(
         .collect();
     let ctx = decode_context(cfg, frame);
     let mut core = Core::new(core_settings(cfg, frame, waypoints));
+    // No motor in the loop: its link counts as up, so arming depends on the recorded inputs.
+    core.on_motor_link(super::arming::MotorLink::UP);
     let video_path = fx.video_path();
     let mut video = crate::video::open(&video_path)
         .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;

@@ -26,6 +26,13 @@ pub struct Stats {
     /// Whether the last command written to the motor controller was a stop (set by the
     /// motor task after each write; shutdown waits for it).
     pub motor_stopped: AtomicBool,
+    /// The motor port is open: set by the motor task when an open succeeds, cleared when a
+    /// write fails (arming and READY=1 wait for it).
+    pub motor_link_up: AtomicBool,
+    /// An `$ODACK` arrived since the motor port last opened.
+    pub motor_acked: AtomicBool,
+    /// The GPS source is open (serial port or log file; the simulator at once).
+    pub gps_open: AtomicBool,
     pub trace_dropped: AtomicU64,
     /// Frames the recorder's tap was too slow to take.
     pub tap_dropped: AtomicU64,
@@ -47,6 +54,9 @@ impl Default for Stats {
             motor_errors: AtomicU64::new(0),
             motor_acks: AtomicU64::new(0),
             motor_stopped: AtomicBool::new(false),
+            motor_link_up: AtomicBool::new(false),
+            motor_acked: AtomicBool::new(false),
+            gps_open: AtomicBool::new(false),
             trace_dropped: AtomicU64::new(0),
             tap_dropped: AtomicU64::new(0),
             latency: Mutex::new(LatencyWindow::new(LATENCY_WINDOW)),
@@ -62,6 +72,16 @@ impl Stats {
     /// Whether the last command the motor task wrote was a stop.
     pub fn motor_stopped(&self) -> bool {
         self.motor_stopped.load(Ordering::Acquire)
+    }
+
+    /// Reads a flag set by another task.
+    pub fn flag(flag: &AtomicBool) -> bool {
+        flag.load(Ordering::Acquire)
+    }
+
+    /// Sets a flag for the other tasks.
+    pub fn set_flag(flag: &AtomicBool, value: bool) {
+        flag.store(value, Ordering::Release);
     }
 
     pub fn get(counter: &AtomicU64) -> u64 {
