@@ -299,6 +299,9 @@ pub struct MqttConfig {
     pub manual_ttl_ms: u64,
     /// Manual mode without an operator heartbeat (`cmd/heartbeat`) for this long: hold.
     pub heartbeat_timeout_ms: u64,
+    /// An e-stop release is accepted only on `cmd/estop/release` (a `release` on
+    /// `cmd/estop` is refused), so the broker ACL can give releasing to its own role.
+    pub release_on_own_topic: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -433,6 +436,8 @@ impl Default for Config {
                 on_link_loss: LinkLoss::Hold,
                 manual_ttl_ms: 500,
                 heartbeat_timeout_ms: crate::control::controller::DEFAULT_HEARTBEAT_TIMEOUT_MS,
+                // Releasing is the supervisor's (config/mosquitto/acl), not every driver's.
+                release_on_own_topic: true,
             },
             sim: SimConfig {
                 scenario: PathBuf::new(),

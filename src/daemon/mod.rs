@@ -854,8 +854,7 @@ fn start_remote(
     settings
         .validate()
         .map_err(|e| DaemonError::Setup(format!("mqtt: {e}")))?;
-    let mut ctx = crate::io::remote::command::DecodeContext::new(*frame, cfg.limits);
-    ctx.default_ttl_ms = m.manual_ttl_ms;
+    let ctx = replay::decode_context(cfg, *frame);
     // Operator inputs: 64 deep; the link rejects commands ("controller busy") when full and
     // never drops an e-stop or a link change (see `RemoteLink::inputs`).
     let (tx, rx) = mpsc::channel(64);

@@ -69,6 +69,7 @@ pub fn mission_frame(cfg: &Config) -> LocalFrame {
 pub fn decode_context(cfg: &Config, frame: LocalFrame) -> DecodeContext {
     let mut ctx = DecodeContext::new(frame, cfg.limits);
     ctx.default_ttl_ms = cfg.mqtt.manual_ttl_ms;
+    ctx.release_on_own_topic = cfg.mqtt.release_on_own_topic;
     ctx
 }
 

@@ -8,6 +8,10 @@
 //!   optional (`seq` a whole number >= 0; the controller refuses one older than the last).
 //! - `cmd/mode`: `auto`, `manual` or `hold`, as a bare word or a JSON string.
 //! - `cmd/estop`: `engage` or `release`, as a bare word or a JSON string.
+//! - `cmd/estop/release`: `release`: the release on a topic of its own, so a broker ACL can
+//!   give it to a different role than driving (a broker ACL sees topics, not payloads). With
+//!   `mqtt.release_on_own_topic` a `release` on `cmd/estop` is refused: only the role that
+//!   may write `cmd/estop/release` can clear a latch.
 //! - `cmd/waypoints`: `[{"lat":..,"lon":..}, ...]`, replacing the mission.
 //! - `cmd/heartbeat`: any payload: the operator's station is alive (needed in manual mode).
 //!
@@ -56,6 +60,8 @@ pub struct DecodeContext {
     pub max_waypoints: usize,
     /// Waypoints farther than this from the frame origin are rejected.
     pub max_waypoint_distance_m: f64,
+    /// An e-stop release is accepted only on `cmd/estop/release`.
+    pub release_on_own_topic: bool,
 }
 
 impl DecodeContext {
@@ -69,6 +75,7 @@ impl DecodeContext {
             max_ttl_ms: crate::control::controller::MAX_MANUAL_TTL_MS,
             max_waypoints: 1_000,
             max_waypoint_distance_m: 20_000.0,
+            release_on_own_topic: false,
         }
     }
 }
@@ -104,6 +111,10 @@ pub enum Rejection {
     EstopViaMode,
     #[error("unknown e-stop action {0:?}: expected engage or release")]
     UnknownEstopAction(String),
+    #[error("e-stop release is accepted only on cmd/estop/release (mqtt.release_on_own_topic)")]
+    ReleaseOnOwnTopic,
+    #[error("cmd/estop/release takes only release, got {0:?}")]
+    NotARelease(String),
     #[error("{count} waypoints: at most {max} accepted")]
     TooManyWaypoints { count: usize, max: usize },
     #[error("waypoint {index}: lat {lat_deg}, lon {lon_deg} is not a valid position (lat in [-90, 90], lon in [-180, 180])")]
@@ -121,7 +132,7 @@ pub enum Rejection {
 }
 
 /// Decodes the payload of `odbot/<id>/cmd/<topic_suffix>` (`topic_suffix` is `drive`, `mode`,
-/// `estop`, `waypoints` or `heartbeat`).
+/// `estop`, `estop/release`, `waypoints` or `heartbeat`).
 pub fn decode(
     topic_suffix: &str,
     payload: &[u8],
@@ -130,7 +141,7 @@ pub fn decode(
     // The topic is checked first so an unknown topic is reported as such whatever it carries.
     if !matches!(
         topic_suffix,
-        "drive" | "mode" | "estop" | "waypoints" | "heartbeat"
+        "drive" | "mode" | "estop" | "estop/release" | "waypoints" | "heartbeat"
     ) {
         return Err(Rejection::UnknownTopic(topic_suffix.to_string()));
     }
@@ -144,7 +155,14 @@ pub fn decode(
     match topic_suffix {
         "drive" => decode_drive(text, ctx),
         "mode" => decode_mode(text),
-        "estop" => decode_estop(text),
+        "estop" => match decode_estop(text)? {
+            Command::EstopRelease if ctx.release_on_own_topic => Err(Rejection::ReleaseOnOwnTopic),
+            c => Ok(c),
+        },
+        "estop/release" => match decode_estop(text) {
+            Ok(Command::EstopRelease) => Ok(Command::EstopRelease),
+            _ => Err(Rejection::NotARelease(text.trim().to_string())),
+        },
         _ => decode_waypoints(text, ctx),
     }
 }
@@ -580,6 +598,26 @@ mod tests {
             dec("mode", r#""auto"#),
             Err(Rejection::MalformedJson(_))
         ));
+    }
+
+    #[test]
+    fn release_on_its_own_topic_and_only_there_when_configured() {
+        assert_eq!(dec("estop/release", "release"), Ok(Command::EstopRelease));
+        assert_eq!(
+            dec("estop/release", "engage"),
+            Err(Rejection::NotARelease("engage".into()))
+        );
+        let mut c = ctx();
+        c.release_on_own_topic = true;
+        assert_eq!(
+            decode("estop", b"release", &c),
+            Err(Rejection::ReleaseOnOwnTopic)
+        );
+        assert_eq!(decode("estop", b"engage", &c), Ok(Command::EstopEngage));
+        assert_eq!(
+            decode("estop/release", b"release", &c),
+            Ok(Command::EstopRelease)
+        );
     }
 
     #[test]
