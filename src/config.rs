@@ -224,7 +224,8 @@ pub struct PerceptionConfig {
 pub struct ControlConfig {
     /// Control loop rate.
     pub rate_hz: f64,
-    /// Mode at start: auto drives the mission at once, hold waits for an operator.
+    /// Mode at start: auto arms (drives the mission) as soon as the pre-arm checks pass,
+    /// hold waits for an operator.
     pub start_mode: Mode,
 }
 
