@@ -377,9 +377,13 @@ fn bad_commands_are_rejected_and_change_nothing() {
         d.wait_motor(0, DRIVING, |c| c.speed_mps > 0.0)
             .await
             .expect("the robot drives its mission");
-        let before = telemetry_where(&mut op, Duration::from_secs(2), |_| true)
-            .await
-            .expect("telemetry");
+        // A telemetry message of the drive (one from the start, in hold waiting to arm, may
+        // still be queued).
+        let before = telemetry_where(&mut op, Duration::from_secs(2), |v| {
+            v["speed_mps"].as_f64() > Some(0.0)
+        })
+        .await
+        .expect("telemetry");
         assert_eq!(before["mode"], "auto");
         let _ = d.commands_taken();
         let _ = d.drain_traces();
@@ -539,8 +543,12 @@ fn the_daemon_reconnects_after_the_broker_restarts_and_the_mission_goes_on() {
                 .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("carrying on")),
             "{events:?}"
         );
+        // The robot waits in hold for its first tick or two (arming at start_mode auto); from
+        // then on it never leaves auto, broker or not.
         let traces = d.drain_traces();
-        assert!(traces.iter().all(|t| t.mode == "auto"));
+        let armed = traces.iter().position(|t| t.mode == "auto").expect("armed");
+        assert!(traces[..armed].iter().all(|t| t.mode == "hold"));
+        assert!(traces[armed..].iter().all(|t| t.mode == "auto"));
         d.stop().await;
     });
 }
