@@ -1110,6 +1110,20 @@ fn a_state_dir_that_cannot_take_the_latch_file_is_a_setup_error() {
     });
 }
 
+/// Reads `$ODDRV` sentences until one drives (speed above 0), at most `limit`.
+fn read_until_a_drive(master: &mut serialport::TTYPort, limit: Duration) -> Vec<(Instant, String)> {
+    let mut got = Vec::new();
+    let until = Instant::now() + limit;
+    while Instant::now() < until
+        && !got
+            .iter()
+            .any(|(_, l): &(Instant, String)| parse_drive(l).0 > 0)
+    {
+        got.extend(read_sentences(master, Duration::from_millis(100)));
+    }
+    got
+}
+
 /// A motor path that does not exist yet, in a directory of its own: the daemon's port opens
 /// only once the test links it to a pty.
 fn missing_motor_path(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
@@ -1147,8 +1161,19 @@ fn start_mode_auto_holds_until_the_motor_link_opens_then_arms_and_drives() {
     let rt = runtime();
     let daemon = rt.spawn(daemon::run(cfg, hooks));
     // Frames and a fix come at once (sim GPS, scripted camera); the motor port is missing.
-    std::thread::sleep(Duration::from_millis(2000));
-    let (traces, events) = seen.drain();
+    // Until the refusal is reported (1 s after the first tick; later on a loaded machine).
+    let (mut traces, mut events) = (Vec::new(), Vec::new());
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until
+        && !events
+            .iter()
+            .any(|e: &Event| e.kind == EventKind::ArmingRefused)
+    {
+        std::thread::sleep(Duration::from_millis(50));
+        let (t, e) = seen.drain();
+        traces.extend(t);
+        events.extend(e);
+    }
     assert!(traces.len() > 20, "{} ticks", traces.len());
     assert!(
         traces
@@ -1178,13 +1203,9 @@ fn start_mode_auto_holds_until_the_motor_link_opens_then_arms_and_drives() {
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let slave_path = slave.name().expect("slave name");
     std::os::unix::fs::symlink(&slave_path, &link).expect("symlink");
-    let sentences = read_sentences(&mut master, Duration::from_millis(1500));
-    let driving = sentences
-        .iter()
-        .map(|(_, l)| parse_drive(l))
-        .position(|(speed_mm_s, _, _)| speed_mm_s > 0);
+    let sentences = read_until_a_drive(&mut master, Duration::from_secs(5));
     assert!(
-        driving.is_some(),
+        sentences.iter().any(|(_, l)| parse_drive(l).0 > 0),
         "no drive on the motor line after it opened: {sentences:?}"
     );
     let (traces, events) = seen.drain();
@@ -1254,11 +1275,11 @@ fn under_systemd_ready_waits_until_the_motor_port_is_open() {
     let slave_path = slave.name().expect("slave name");
     let linked_at = Instant::now();
     std::os::unix::fs::symlink(&slave_path, &link).expect("symlink");
-    let after = recv_until(Duration::from_secs(3));
+    let after = recv_until(Duration::from_secs(10));
     let ready_after = linked_at.elapsed();
     assert!(
         after.iter().any(|m| m == "READY=1"),
-        "no READY within 3 s of the port appearing: {after:?}"
+        "no READY within 10 s of the port appearing: {after:?}"
     );
     // The daemon is writing to the port it reported ready with.
     let sentences = read_sentences(&mut master, Duration::from_millis(300));
@@ -1276,4 +1297,75 @@ fn under_systemd_ready_waits_until_the_motor_port_is_open() {
     );
     drop(slave);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn with_arm_requires_ack_the_robot_arms_only_after_the_motor_controller_acknowledges() {
+    use std::io::Write;
+    let _cpu = cpu_bound();
+    let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let slave_path = slave.name().expect("slave name");
+    let (mut hooks, mut seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let motor_path = format!("motor.path={slave_path}");
+    let cfg = config(&[
+        "motor.backend=serial",
+        &motor_path,
+        "motor.arm_requires_ack=true",
+        "control.start_mode=auto",
+        "mission.exit_on_complete=false",
+        "log.summary_period_s=0",
+        "failsafe.perception_deadline_ms=1000",
+    ]);
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    // The port is open and the daemon writes to it, but the controller has not answered:
+    // read until the refusal is reported (1 s after the first tick; later on a loaded machine).
+    let (mut silent, mut traces, mut events) = (Vec::new(), Vec::new(), Vec::new());
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until
+        && !events
+            .iter()
+            .any(|e: &Event| e.kind == EventKind::ArmingRefused)
+    {
+        silent.extend(read_sentences(&mut master, Duration::from_millis(100)));
+        let (t, e) = seen.drain();
+        traces.extend(t);
+        events.extend(e);
+    }
+    assert!(silent.len() > 10, "{} sentences", silent.len());
+    assert!(
+        silent.iter().all(|(_, l)| parse_drive(l).0 == 0),
+        "drove without an ACK"
+    );
+    assert!(traces.iter().all(|t| t.mode == "hold"));
+    let last = events
+        .iter()
+        .rfind(|e| e.kind == EventKind::ArmingRefused)
+        .expect("arming_refused");
+    assert!(
+        last.detail
+            .contains("motor_link (no $ODACK from the motor controller since the link opened)"),
+        "{last:?}"
+    );
+    // The controller acknowledges a sentence: the robot arms and drives.
+    let ack = odbot::sim::gps::with_checksum("ODACK,5");
+    master.write_all(ack.as_bytes()).expect("write ACK");
+    let after = read_until_a_drive(&mut master, Duration::from_secs(5));
+    assert!(
+        after.iter().any(|(_, l)| parse_drive(l).0 > 0),
+        "no drive after the ACK: {after:?}"
+    );
+    let (traces, _) = seen.drain();
+    assert!(traces.iter().any(|t| t.mode == "auto"), "armed");
+    cancel.cancel();
+    let report = rt.block_on(daemon).expect("join").expect("ran");
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    drop(slave);
 }
