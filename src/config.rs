@@ -201,6 +201,10 @@ pub struct MotorConfig {
     /// The motor task sends stops instead of a command older than this (a stalled control
     /// loop); must be at least two control ticks.
     pub command_max_age_ms: u64,
+    /// Arming auto mode also needs an `$ODACK` from the serial controller since its port
+    /// opened (for controllers that send ACKs; the protocol makes them optional).
+    #[serde(default)]
+    pub arm_requires_ack: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -220,7 +224,8 @@ pub struct PerceptionConfig {
 pub struct ControlConfig {
     /// Control loop rate.
     pub rate_hz: f64,
-    /// Mode at start: auto drives the mission at once, hold waits for an operator.
+    /// Mode at start: auto arms (drives the mission) as soon as the pre-arm checks pass,
+    /// hold waits for an operator.
     pub start_mode: Mode,
 }
 
@@ -300,6 +305,9 @@ pub struct MqttConfig {
     pub manual_ttl_ms: u64,
     /// Manual mode without an operator heartbeat (`cmd/heartbeat`) for this long: hold.
     pub heartbeat_timeout_ms: u64,
+    /// An e-stop release is accepted only on `cmd/estop/release` (a `release` on
+    /// `cmd/estop` is refused), so the broker ACL can give releasing to its own role.
+    pub release_on_own_topic: bool,
 }
 
 impl MqttConfig {
@@ -391,6 +399,7 @@ impl Default for Config {
                 reconnect_min_ms: 100,
                 reconnect_max_ms: 5000,
                 command_max_age_ms: 150,
+                arm_requires_ack: false,
             },
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
@@ -447,6 +456,8 @@ impl Default for Config {
                 on_link_loss: LinkLoss::Hold,
                 manual_ttl_ms: 500,
                 heartbeat_timeout_ms: crate::control::controller::DEFAULT_HEARTBEAT_TIMEOUT_MS,
+                // Releasing is the supervisor's (config/mosquitto/acl), not every driver's.
+                release_on_own_topic: true,
             },
             sim: SimConfig {
                 scenario: PathBuf::new(),

@@ -69,6 +69,7 @@ pub fn mission_frame(cfg: &Config) -> LocalFrame {
 pub fn decode_context(cfg: &Config, frame: LocalFrame) -> DecodeContext {
     let mut ctx = DecodeContext::new(frame, cfg.limits);
     ctx.default_ttl_ms = cfg.mqtt.manual_ttl_ms;
+    ctx.release_on_own_topic = cfg.mqtt.release_on_own_topic;
     ctx
 }
 
@@ -129,6 +130,8 @@ pub fn replay_recording(
         .collect();
     let ctx = decode_context(cfg, frame);
     let mut core = Core::new(core_settings(cfg, frame, waypoints));
+    // No motor in the loop: its link counts as up, so arming depends on the recorded inputs.
+    core.on_motor_link(super::arming::MotorLink::UP);
     let video_path = fx.video_path();
     let mut video = crate::video::open(&video_path)
         .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;
