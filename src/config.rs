@@ -201,6 +201,9 @@ pub struct MotorConfig {
     /// The motor task sends stops instead of a command older than this (a stalled control
     /// loop); must be at least two control ticks.
     pub command_max_age_ms: u64,
+    /// Serial backend: no `$ODACK` for this long after a written sentence is a motor fault
+    /// (`fault` event, hold); 0 = ACKs are not required. At least two motor periods.
+    pub ack_timeout_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -376,6 +379,7 @@ impl Default for Config {
                 reconnect_min_ms: 100,
                 reconnect_max_ms: 5000,
                 command_max_age_ms: 150,
+                ack_timeout_ms: 0,
             },
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
@@ -628,6 +632,9 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     // Past 2 s a stalled control loop would keep the wheels turning long after the
     // controller's own 250 ms silence stop could have caught a dead daemon.
     ("motor.command_max_age_ms", 1.0, 2_000.0),
+    // 0 = not required; past 5 s a silent controller would be noticed long after its own
+    // 250 ms silence stop.
+    ("motor.ack_timeout_ms", 0.0, 5_000.0),
     ("control.rate_hz", 1.0, 1000.0),
     ("navigation.cruise_speed_mps", 0.0, 100.0),
     ("navigation.arrival_radius_m", 0.0, 10_000.0),
@@ -853,6 +860,22 @@ impl Config {
                 2.0 * tick_ms,
                 self.control.rate_hz,
                 self.motor.command_max_age_ms
+            ),
+        );
+        // An ACK cannot come before the next sentence is written: under two motor periods the
+        // timeout would fault a controller that answers every sentence on time.
+        let motor_period_ms = 1000.0 / self.motor.rate_hz;
+        check(
+            self.motor.ack_timeout_ms == 0
+                || !self.motor.rate_hz.is_finite()
+                || self.motor.rate_hz <= 0.0
+                || self.motor.ack_timeout_ms as f64 >= 2.0 * motor_period_ms,
+            "motor.ack_timeout_ms",
+            format!(
+                "must be 0 (ACKs not required) or at least two motor periods ({:.0} ms at motor.rate_hz = {}), got {}",
+                2.0 * motor_period_ms,
+                self.motor.rate_hz,
+                self.motor.ack_timeout_ms
             ),
         );
         check(

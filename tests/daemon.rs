@@ -464,13 +464,14 @@ fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
 fn a_stalled_control_loop_gets_stops_on_the_motor_line_within_200_ms() {
     use odbot::control::MotorCommand;
     use odbot::daemon::clock::Clock;
+    use odbot::daemon::health::MotorHealth;
     use odbot::daemon::motor::{self, MotorTiming, SerialMotor};
     let _cpu = cpu_bound();
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let slave_path = slave.name().expect("slave name");
     let rt = runtime();
-    // The test plays the control loop: the sending end of the motor task's `watch`.
-    let (orders, rx) = tokio::sync::watch::channel(MotorCommand::STOP);
+    // The test plays the control loop: the sending end of the motor task's orders.
+    let (orders, _latch, rx) = odbot::daemon::orders::channel();
     let cancel = CancellationToken::new();
     let stats = Arc::new(Stats::default());
     let (events_tx, mut events_rx) = broadcast::channel(64);
@@ -478,6 +479,7 @@ fn a_stalled_control_loop_gets_stops_on_the_motor_line_within_200_ms() {
         std::path::Path::new(&slave_path),
         115_200,
         stats.clone(),
+        Arc::new(MotorHealth::new(0)),
         cancel.clone(),
     ));
     let timing = MotorTiming {
@@ -1099,4 +1101,370 @@ fn a_state_dir_that_cannot_take_the_latch_file_is_a_setup_error() {
             other => panic!("expected a setup error, got {other:?}"),
         }
     });
+}
+
+/// The motor controller's end of a pty pair: records every `$ODDRV` with the time it arrived,
+/// and answers as the test asks (an `$ODACK` per sentence, an `$ODSTA` every 50 ms).
+struct FakeController {
+    sentences: Arc<Mutex<Vec<(Instant, i64)>>>,
+    ack: Arc<std::sync::atomic::AtomicBool>,
+    fault_bits: Arc<std::sync::atomic::AtomicU32>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+fn reply(body: &str) -> String {
+    let sum = body.bytes().fold(0u8, |a, b| a ^ b);
+    format!("${body}*{sum:02X}\r\n")
+}
+
+impl FakeController {
+    fn start(mut master: serialport::TTYPort, ack: bool) -> FakeController {
+        use std::io::Write;
+        use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+        let sentences = Arc::new(Mutex::new(Vec::new()));
+        let ack = Arc::new(AtomicBool::new(ack));
+        let fault_bits = Arc::new(AtomicU32::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (log, acking, bits, stopping) = (
+            sentences.clone(),
+            ack.clone(),
+            fault_bits.clone(),
+            stop.clone(),
+        );
+        let thread = std::thread::spawn(move || {
+            master
+                .set_timeout(Duration::from_millis(10))
+                .expect("timeout");
+            let mut buf = [0u8; 1024];
+            let mut partial = String::new();
+            let mut last_status = Instant::now();
+            while !stopping.load(Ordering::Acquire) {
+                match master.read(&mut buf) {
+                    Ok(n) => partial.push_str(&String::from_utf8_lossy(&buf[..n])),
+                    Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                    Err(_) => return,
+                }
+                while let Some(i) = partial.find("\r\n") {
+                    let line: String = partial.drain(..i + 2).collect();
+                    let (speed, _, seq) = parse_drive(line.trim_end());
+                    log.lock().expect("log").push((Instant::now(), speed));
+                    if acking.load(Ordering::Acquire) {
+                        let _ = master.write_all(reply(&format!("ODACK,{seq}")).as_bytes());
+                    }
+                }
+                if last_status.elapsed() >= Duration::from_millis(50) {
+                    let b = bits.load(Ordering::Acquire);
+                    let _ = master.write_all(reply(&format!("ODSTA,12100,{b}")).as_bytes());
+                    last_status = Instant::now();
+                }
+            }
+        });
+        FakeController {
+            sentences,
+            ack,
+            fault_bits,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn since(&self, t: Instant) -> Vec<(Instant, i64)> {
+        let log = self.sentences.lock().expect("log");
+        log.iter().copied().filter(|(at, _)| *at >= t).collect()
+    }
+
+    /// Waits until a sentence after `t` has `speed`; when it arrived.
+    fn wait_speed(&self, t: Instant, speed: i64, limit: Duration) -> Option<Instant> {
+        let until = Instant::now() + limit;
+        while Instant::now() < until {
+            if let Some((at, _)) = self.since(t).into_iter().find(|(_, s)| *s == speed) {
+                return Some(at);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        None
+    }
+}
+
+impl Drop for FakeController {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// An operator driving in manual mode through the hook: manual, then a 0.5 m/s drive and a
+/// heartbeat every 100 ms until the returned flag is set.
+fn manual_driver(
+    inputs: mpsc::Sender<RemoteInput>,
+) -> (
+    Arc<std::sync::atomic::AtomicBool>,
+    std::thread::JoinHandle<()>,
+) {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let done = Arc::new(AtomicBool::new(false));
+    let stop = done.clone();
+    let thread = std::thread::spawn(move || {
+        let send = |c: Command| inputs.blocking_send(RemoteInput::Command(c)).is_ok();
+        if !send(Command::SetMode(Mode::Manual)) {
+            return;
+        }
+        while !stop.load(Ordering::Acquire) {
+            let drive = Command::Drive {
+                speed_mps: 0.5,
+                steer_deg: 0.0,
+                ttl_ms: Some(500),
+                seq: None,
+            };
+            if !send(drive) || !send(Command::Heartbeat) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    });
+    (done, thread)
+}
+
+/// A daemon with the serial motor on `slave`, started in hold, with the scripted camera, the
+/// operator hook and the observers.
+fn serial_daemon(
+    slave: &serialport::TTYPort,
+    extra: &[&str],
+) -> (Config, Hooks, Observed, mpsc::Sender<RemoteInput>) {
+    let (mut hooks, seen) = Observed::hooks();
+    hooks.camera = Some(Box::new(ScriptedCamera {
+        frames: 0,
+        stall_after: None,
+        panic_after: None,
+    }));
+    let (inputs, rx) = mpsc::channel(64);
+    hooks.remote = Some(rx);
+    let motor_path = format!("motor.path={}", slave.name().expect("slave name"));
+    let mut sets = vec![
+        "motor.backend=serial",
+        motor_path.as_str(),
+        "control.start_mode=hold",
+        "log.summary_period_s=0",
+    ];
+    sets.extend_from_slice(extra);
+    (config(&sets), hooks, seen, inputs)
+}
+
+#[test]
+fn a_stalled_control_loop_in_the_daemon_gets_stops_on_the_serial_line_within_200_ms() {
+    let _cpu = cpu_bound();
+    let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let controller = FakeController::start(master, false);
+    let (cfg, mut hooks, mut seen, inputs) = serial_daemon(&slave, &[]);
+    let (stall_tx, stall_rx) = tokio::sync::watch::channel(false);
+    hooks.stall = Some(stall_rx);
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    let (done, driver) = manual_driver(inputs);
+    let t0 = Instant::now();
+    controller
+        .wait_speed(t0, 500, Duration::from_secs(5))
+        .expect("the operator drives in manual");
+    std::thread::sleep(Duration::from_millis(300));
+
+    // The loop stalls: it hands over nothing more, while the operator's drives keep coming.
+    let stalled_at = Instant::now();
+    stall_tx.send_replace(true);
+    let stopped_at = controller
+        .wait_speed(stalled_at, 0, Duration::from_secs(1))
+        .expect("a stop while the loop is stalled");
+    let after_ms = stopped_at.duration_since(stalled_at).as_millis();
+    eprintln!("daemon control loop stalled: first stop on the serial line after {after_ms} ms");
+    assert!(after_ms <= 200, "stopped {after_ms} ms after the stall");
+    std::thread::sleep(Duration::from_millis(500));
+    let while_stalled = controller.since(stopped_at);
+    assert!(
+        while_stalled.len() >= 8,
+        "stops keep coming at the rate: {}",
+        while_stalled.len()
+    );
+    assert!(
+        while_stalled.iter().all(|(_, s)| *s == 0),
+        "only stops while stalled"
+    );
+    let (_, events) = seen.drain();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::Failsafe && e.detail.contains("control loop")),
+        "{events:?}"
+    );
+
+    // The loop comes back: the operator's next drive moves the robot again.
+    let resumed_at = Instant::now();
+    stall_tx.send_replace(false);
+    assert!(
+        controller
+            .wait_speed(resumed_at, 500, Duration::from_secs(1))
+            .is_some(),
+        "driving again once the loop commands"
+    );
+    done.store(true, std::sync::atomic::Ordering::Release);
+    cancel.cancel();
+    let report = rt.block_on(daemon).expect("join").expect("ran");
+    assert_eq!(report.outcome, Outcome::Cancelled);
+    let _ = driver.join();
+}
+
+/// The modes the traces went through, in order.
+fn modes(traces: &[TraceRecord]) -> Vec<&str> {
+    let mut m: Vec<&str> = traces.iter().map(|t| t.mode.as_str()).collect();
+    m.dedup();
+    m
+}
+
+#[test]
+fn a_controller_reporting_a_fault_holds_the_robot_until_it_clears_and_an_operator_says_so() {
+    use std::sync::atomic::Ordering;
+    let _cpu = cpu_bound();
+    let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let controller = FakeController::start(master, true);
+    let (cfg, hooks, mut seen, inputs) = serial_daemon(&slave, &[]);
+    let cancel = CancellationToken::new();
+    let mut hooks = hooks;
+    hooks.cancel = Some(cancel.clone());
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    let (done, driver) = manual_driver(inputs.clone());
+    let t0 = Instant::now();
+    controller
+        .wait_speed(t0, 500, Duration::from_secs(5))
+        .expect("the operator drives in manual");
+
+    let fault_at = Instant::now();
+    controller.fault_bits.store(0x4, Ordering::Release);
+    let stopped_at = controller
+        .wait_speed(fault_at, 0, Duration::from_secs(1))
+        .expect("a stop after the fault");
+    eprintln!(
+        "$ODSTA fault: first stop on the serial line after {} ms",
+        stopped_at.duration_since(fault_at).as_millis()
+    );
+    // The operator keeps driving and asks for manual again: refused while the fault stands.
+    std::thread::sleep(Duration::from_millis(200));
+    rt.block_on(inputs.send(RemoteInput::Command(Command::SetMode(Mode::Manual))))
+        .expect("send");
+    std::thread::sleep(Duration::from_millis(400));
+    let (traces, events) = seen.drain();
+    let fault = events
+        .iter()
+        .find(|e| e.kind == EventKind::Fault)
+        .expect("a fault event");
+    assert!(
+        fault.detail.contains("0x4") && fault.detail.contains("holding"),
+        "{}",
+        fault.detail
+    );
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::CommandRejected && e.detail.contains("motor fault")),
+        "manual refused: {events:?}"
+    );
+    assert_eq!(modes(&traces).last(), Some(&"hold"), "{:?}", modes(&traces));
+    assert!(
+        controller.since(stopped_at).iter().all(|(_, s)| *s == 0),
+        "only stops while the fault stands"
+    );
+
+    // Cleared: reported, but the robot stays in hold although drives keep coming.
+    let cleared_at = Instant::now();
+    controller.fault_bits.store(0, Ordering::Release);
+    std::thread::sleep(Duration::from_millis(500));
+    let (traces, events) = seen.drain();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::Fault && e.detail.contains("cleared")),
+        "{events:?}"
+    );
+    assert!(traces.iter().all(|t| t.mode == "hold"));
+    assert!(controller.since(cleared_at).iter().all(|(_, s)| *s == 0));
+    // The operator sends manual: it drives again.
+    let resumed_at = Instant::now();
+    rt.block_on(inputs.send(RemoteInput::Command(Command::SetMode(Mode::Manual))))
+        .expect("send");
+    assert!(
+        controller
+            .wait_speed(resumed_at, 500, Duration::from_secs(1))
+            .is_some(),
+        "drives again after the operator's mode"
+    );
+    done.store(true, Ordering::Release);
+    cancel.cancel();
+    rt.block_on(daemon).expect("join").expect("ran");
+    let _ = driver.join();
+}
+
+#[test]
+fn a_controller_that_stops_acking_holds_the_robot_when_acks_are_required() {
+    use std::sync::atomic::Ordering;
+    let _cpu = cpu_bound();
+    let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let controller = FakeController::start(master, true);
+    let (cfg, hooks, mut seen, inputs) = serial_daemon(&slave, &["motor.ack_timeout_ms=300"]);
+    let cancel = CancellationToken::new();
+    let mut hooks = hooks;
+    hooks.cancel = Some(cancel.clone());
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    let (done, driver) = manual_driver(inputs.clone());
+    let t0 = Instant::now();
+    controller
+        .wait_speed(t0, 500, Duration::from_secs(5))
+        .expect("the operator drives in manual");
+    std::thread::sleep(Duration::from_millis(500));
+    let (_, events) = seen.drain();
+    assert!(
+        !events.iter().any(|e| e.kind == EventKind::Fault),
+        "no fault while the controller ACKs: {events:?}"
+    );
+
+    let silent_at = Instant::now();
+    controller.ack.store(false, Ordering::Release);
+    let stopped_at = controller
+        .wait_speed(silent_at, 0, Duration::from_secs(2))
+        .expect("a stop once the ACKs are missing");
+    let after_ms = stopped_at.duration_since(silent_at).as_millis();
+    eprintln!("ACKs stopped: first stop on the serial line after {after_ms} ms (timeout 300 ms)");
+    // Not before the timeout, and within it plus a control tick and a motor period.
+    assert!(
+        (250..=600).contains(&after_ms),
+        "stopped after {after_ms} ms"
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let (traces, events) = seen.drain();
+    let fault = events
+        .iter()
+        .find(|e| e.kind == EventKind::Fault)
+        .expect("a fault event");
+    assert!(fault.detail.contains("ODACK"), "{}", fault.detail);
+    assert_eq!(modes(&traces).last(), Some(&"hold"));
+    assert!(controller.since(stopped_at).iter().all(|(_, s)| *s == 0));
+
+    // ACKs again: the fault clears, the robot stays in hold.
+    controller.ack.store(true, Ordering::Release);
+    std::thread::sleep(Duration::from_millis(300));
+    let (traces, events) = seen.drain();
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::Fault && e.detail.contains("cleared")),
+        "{events:?}"
+    );
+    assert!(traces.iter().all(|t| t.mode == "hold"));
+    done.store(true, Ordering::Release);
+    cancel.cancel();
+    rt.block_on(daemon).expect("join").expect("ran");
+    let _ = driver.join();
 }

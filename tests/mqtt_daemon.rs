@@ -976,3 +976,181 @@ fn sigterm_publishes_offline_and_disconnects_before_exit_every_time() {
         );
     });
 }
+
+/// The speed of every `$ODDRV` on the serial line (mm/s) with the time it arrived.
+type SerialLog = std::sync::Arc<Mutex<Vec<(std::time::Instant, i64)>>>;
+
+/// Records every `$ODDRV` the daemon writes to the controller's end of a pty pair until
+/// `stop`.
+fn record_serial_line(
+    mut master: serialport::TTYPort,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> (SerialLog, std::thread::JoinHandle<()>) {
+    use std::io::Read;
+    let seen = std::sync::Arc::new(Mutex::new(Vec::new()));
+    let log = seen.clone();
+    let thread = std::thread::spawn(move || {
+        use serialport::SerialPort;
+        let _ = master.set_timeout(Duration::from_millis(10));
+        let mut buf = [0u8; 1024];
+        let mut partial = String::new();
+        while !stop.load(std::sync::atomic::Ordering::Acquire) {
+            match master.read(&mut buf) {
+                Ok(n) => partial.push_str(&String::from_utf8_lossy(&buf[..n])),
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(_) => return,
+            }
+            while let Some(i) = partial.find("\r\n") {
+                let line: String = partial.drain(..i + 2).collect();
+                // $ODDRV,<speed_mm_s>,<steer>,<seq>*HH
+                let speed = line
+                    .trim_end()
+                    .strip_prefix("$ODDRV,")
+                    .and_then(|r| r.split(',').next())
+                    .and_then(|v| v.parse::<i64>().ok())
+                    .expect("an $ODDRV sentence");
+                if let Ok(mut l) = log.lock() {
+                    l.push((std::time::Instant::now(), speed));
+                }
+            }
+        }
+    });
+    (seen, thread)
+}
+
+#[test]
+fn an_mqtt_estop_during_a_stalled_control_loop_reaches_the_serial_line_within_100_ms() {
+    use serialport::SerialPort;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    serial(async {
+        let port = start_broker().await;
+        let id = "stall1";
+        let mut op = Operator::connect(port, "operator-stall1").await;
+        op.subscribe(&format!("odbot/{id}/+")).await;
+        let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+        let stop_reading = Arc::new(AtomicBool::new(false));
+        let (line, reader) = record_serial_line(master, stop_reading.clone());
+        let since = |t: std::time::Instant| -> Vec<(std::time::Instant, i64)> {
+            let l = line.lock().map(|l| l.clone()).unwrap_or_default();
+            l.into_iter().filter(|(at, _)| *at >= t).collect()
+        };
+        let sets: Vec<String> = vec![
+            format!("robot.id={id}"),
+            "mqtt.enabled=true".into(),
+            format!("mqtt.port={port}"),
+            "mqtt.telemetry_hz=10".into(),
+            "mission.exit_on_complete=false".into(),
+            "log.summary_period_s=0".into(),
+            "motor.backend=serial".into(),
+            format!("motor.path={}", slave.name().expect("slave name")),
+            "control.start_mode=hold".into(),
+            // The freshness stop comes only after 1 s: a stop within 100 ms of the e-stop
+            // can only be the e-stop's own path.
+            "motor.command_max_age_ms=1000".into(),
+            "camera.fps=5".into(),
+        ];
+        let cfg = Config::load(None, &sets).expect("config");
+        let (stall_tx, stall_rx) = tokio::sync::watch::channel(false);
+        let (events_tx, mut events) = broadcast::channel(4096);
+        let cancel = CancellationToken::new();
+        let hooks = Hooks {
+            events: Some(events_tx),
+            cancel: Some(cancel.clone()),
+            stall: Some(stall_rx),
+            ..Hooks::default()
+        };
+        let daemon = tokio::spawn(daemon::run(cfg, hooks));
+        assert!(
+            op.wait_status("online", Duration::from_secs(10))
+                .await
+                .is_some(),
+            "the daemon reports online"
+        );
+        // The operator drives in manual: drives at 10 Hz with heartbeats.
+        op.publish(&format!("odbot/{id}/cmd/mode"), "manual").await;
+        let beats = heartbeats(&op, format!("odbot/{id}/cmd/heartbeat"));
+        let client = op.client.clone();
+        let drive_topic = format!("odbot/{id}/cmd/drive");
+        let drives = tokio::spawn(async move {
+            loop {
+                let body = r#"{"speed_mps":0.5,"steer_deg":0,"ttl_ms":500}"#;
+                if client
+                    .publish(&drive_topic, rumqttc::QoS::AtLeastOnce, false, body)
+                    .await
+                    .is_err()
+                {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        });
+        let t0 = std::time::Instant::now();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !since(t0).iter().any(|(_, s)| *s == 500) {
+            assert!(Instant::now() < deadline, "the operator drives in manual");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+
+        // The control loop stalls; the motor thread repeats the last command (within its
+        // 1 s freshness) and the wheels still turn.
+        let stalled_at = std::time::Instant::now();
+        stall_tx.send_replace(true);
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        let stalled = since(stalled_at);
+        assert!(
+            !stalled.is_empty() && stalled.iter().all(|(_, s)| *s == 500),
+            "still driving with the loop stalled: {stalled:?}"
+        );
+
+        let t_pub = std::time::Instant::now();
+        op.publish(&format!("odbot/{id}/cmd/estop"), "engage").await;
+        let deadline = Instant::now() + Duration::from_secs(1);
+        let stopped_at = loop {
+            if let Some((at, _)) = since(t_pub).into_iter().find(|(_, s)| *s == 0) {
+                break at;
+            }
+            assert!(Instant::now() < deadline, "no stop on the serial line");
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        };
+        let latency_ms = stopped_at.duration_since(t_pub).as_millis();
+        eprintln!("e-stop during a stalled control loop: publish -> $ODDRV stop on the pty {latency_ms} ms");
+        assert!(latency_ms < 100, "e-stop took {latency_ms} ms");
+
+        // Still stalled, then the loop comes back to the e-stop and latches it: stops only,
+        // although drives keep coming, until the end.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        stall_tx.send_replace(false);
+        let t = telemetry_where(&mut op, Duration::from_secs(2), |v| v["mode"] == "estop")
+            .await
+            .expect("the control loop takes the e-stop once it runs again");
+        assert_eq!(t["speed_mps"], 0.0);
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let after = since(stopped_at);
+        assert!(after.len() > 10, "{} sentences", after.len());
+        assert!(
+            after.iter().all(|(_, s)| *s == 0),
+            "only stops after the e-stop: {after:?}"
+        );
+        let mut kinds = Vec::new();
+        while let Ok(e) = events.try_recv() {
+            kinds.push((e.kind, e.detail));
+        }
+        assert!(
+            kinds
+                .iter()
+                .any(|(k, d)| *k == EventKind::ModeChanged && d.ends_with("estop")),
+            "{kinds:?}"
+        );
+        drives.abort();
+        beats.abort();
+        cancel.cancel();
+        timeout(Duration::from_secs(5), daemon)
+            .await
+            .expect("daemon stops within 5 s")
+            .expect("daemon task")
+            .expect("daemon ran");
+        stop_reading.store(true, Ordering::Release);
+        let _ = reader.join();
+    });
+}

@@ -4,10 +4,12 @@
 //! make the same decisions from the same inputs.
 //!
 //! Inputs: perception results (newest frame wins; an older result arriving late is
-//! dropped), NMEA lines (through [`FixTracker`]), operator commands and link up/down. Each
+//! dropped), NMEA lines (through [`FixTracker`]), operator commands, link up/down and the
+//! motor controller's faults. Each
 //! [`Core::tick`] steps the pure [`Controller`] and returns its command, events and the
 //! decision-trace record.
 
+use super::health::MotorFault;
 use super::position::{FixPolicy, FixTracker, LineOutcome};
 use super::trace::{round, TraceRecord};
 use crate::config::LinkLoss;
@@ -59,6 +61,8 @@ pub struct Core {
     link_loss: LinkLoss,
     link_up: Option<bool>,
     extra_events: Vec<Event>,
+    /// The motor controller's standing fault: auto and manual are refused while it lasts.
+    motor_fault: Option<MotorFault>,
     pub counters: Counters,
 }
 
@@ -72,6 +76,7 @@ impl Core {
             link_loss: s.link_loss,
             link_up: None,
             extra_events: Vec::new(),
+            motor_fault: None,
             counters: Counters::default(),
         }
     }
@@ -159,6 +164,54 @@ impl Core {
         }
     }
 
+    /// The motor controller's health at `t_ms` (the daemon passes it before every tick). A
+    /// new fault is a `fault` event and holds a moving robot, and auto and manual are refused
+    /// while it stands. Its end is a `fault` event too, but the robot stays in hold: the
+    /// operator who knows why it stopped decides when it drives again.
+    pub fn on_motor_fault(&mut self, t_ms: u64, fault: Option<MotorFault>) {
+        if fault == self.motor_fault {
+            return;
+        }
+        let detail = match (self.motor_fault, fault) {
+            (_, Some(f)) => {
+                if matches!(self.controller.mode(), Mode::Auto | Mode::Manual) {
+                    self.pending.push(Command::SetMode(Mode::Hold));
+                }
+                format!("motor fault: {f}: holding")
+            }
+            (Some(old), None) => {
+                format!("motor fault cleared ({old}): holding until an operator sends a mode")
+            }
+            (None, None) => return,
+        };
+        self.motor_fault = fault;
+        self.extra_events.push(Event {
+            t_ms,
+            kind: EventKind::Fault,
+            detail,
+        });
+    }
+
+    pub fn motor_fault(&self) -> Option<MotorFault> {
+        self.motor_fault
+    }
+
+    /// Drops the mode requests a standing motor fault refuses, each with a `command_rejected`.
+    fn refuse_while_faulted(&mut self, t_ms: u64, commands: &mut Vec<Command>) {
+        let Some(fault) = self.motor_fault else {
+            return;
+        };
+        let before = commands.len();
+        commands.retain(|c| !matches!(c, Command::SetMode(Mode::Auto | Mode::Manual)));
+        for _ in commands.len()..before {
+            self.extra_events.push(Event {
+                t_ms,
+                kind: EventKind::CommandRejected,
+                detail: format!("mode change refused while a motor fault stands: {fault}"),
+            });
+        }
+    }
+
     /// An event the daemon shell has to report through the core (published with the next
     /// tick's events, in order), e.g. the e-stop latch found on disk at start-up.
     pub fn push_event(&mut self, e: Event) {
@@ -169,7 +222,8 @@ impl Core {
     pub fn tick(&mut self, t_ms: u64) -> TickReport {
         self.counters.ticks += 1;
         let located = self.tracker.located();
-        let commands = std::mem::take(&mut self.pending);
+        let mut commands = std::mem::take(&mut self.pending);
+        self.refuse_while_faulted(t_ms, &mut commands);
         let mut output = self.controller.step(TickInput {
             t_ms,
             perceived: self.perceived.as_ref(),
@@ -409,5 +463,57 @@ mod tests {
         let r = core.tick(1020);
         assert_eq!(r.output.command, MotorCommand::STOP);
         assert_eq!(r.trace.mode, "estop");
+    }
+
+    #[test]
+    fn a_motor_fault_holds_refuses_auto_until_it_clears_and_then_still_holds() {
+        let fault = MotorFault::Reported { fault_bits: 4 };
+        let mut core = Core::new(settings(Mode::Auto, LinkLoss::Continue));
+        feed_fix(&mut core, 1000);
+        core.on_perceived(perceived(1, 1000, 0.1));
+        assert!(core.tick(1010).output.command.speed_mps > 0.0);
+        core.on_motor_fault(1020, Some(fault));
+        let r = core.tick(1020);
+        assert_eq!(r.output.command, MotorCommand::STOP);
+        assert_eq!(r.output.snapshot.mode, Mode::Hold);
+        let faults: Vec<&Event> = r
+            .output
+            .events
+            .iter()
+            .filter(|e| e.kind == EventKind::Fault)
+            .collect();
+        assert_eq!(faults.len(), 1, "{:?}", r.output.events);
+        assert!(faults[0].detail.contains("0x4"), "{}", faults[0].detail);
+        // The same fault again is no new event.
+        core.on_motor_fault(1030, Some(fault));
+        assert!(core.tick(1030).output.events.is_empty());
+        // Auto and manual are refused while it stands; hold is not.
+        core.on_motor_fault(1040, Some(fault));
+        core.on_command(Command::SetMode(Mode::Auto));
+        core.on_command(Command::SetMode(Mode::Manual));
+        let r = core.tick(1040);
+        assert_eq!(r.output.snapshot.mode, Mode::Hold);
+        let rejected = r
+            .output
+            .events
+            .iter()
+            .filter(|e| e.kind == EventKind::CommandRejected && e.detail.contains("motor fault"))
+            .count();
+        assert_eq!(rejected, 2, "{:?}", r.output.events);
+        // Cleared: reported, still holding, until the operator sends auto.
+        core.on_motor_fault(1050, None);
+        let r = core.tick(1050);
+        assert_eq!(r.output.snapshot.mode, Mode::Hold);
+        assert!(r
+            .output
+            .events
+            .iter()
+            .any(|e| e.kind == EventKind::Fault && e.detail.contains("cleared")));
+        core.on_perceived(perceived(2, 1060, 0.1));
+        feed_fix(&mut core, 1060);
+        core.on_command(Command::SetMode(Mode::Auto));
+        let r = core.tick(1060);
+        assert_eq!(r.output.snapshot.mode, Mode::Auto);
+        assert!(r.output.command.speed_mps > 0.0, "{:?}", r.output.command);
     }
 }

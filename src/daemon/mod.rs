@@ -2,12 +2,18 @@
 //! motor with tokio, as ARCHITECTURE.md draws it:
 //!
 //! ```text
-//! camera thread ──watch (latest frame)──▶ perception thread ──mpsc(8)──▶ control loop ──watch──▶ motor thread
+//! camera thread ──watch (latest frame)──▶ perception thread ──mpsc(8)──▶ control loop ──orders──▶ motor thread
 //! gps task ──mpsc(64) NMEA lines──────────────────────────────────────▶ control loop
 //! remote (MQTT) ──mpsc──▶ control loop ──events broadcast(256) / telemetry watch──▶ remote
+//! remote (MQTT), operator hook ──e-stop latch (direct)──────────────────────────▶ motor thread
+//! motor replies ──health (faults, ACKs)──▶ control loop
 //! ```
 //!
-//! Queues and what happens when they are full: the frame `watch` and the motor `watch` hold
+//! An e-stop reaches the motor thread without the control loop (`orders`): the motors stop
+//! even while the loop is busy or stalled; the loop still takes the e-stop as a command, and
+//! only the loop releases it.
+//!
+//! Queues and what happens when they are full: the frame `watch` and the motor orders hold
 //! only the latest value (a slow reader skips, never queues); perception results (8) and NMEA
 //! lines (64) are dropped and counted when the control loop does not keep up; the events
 //! broadcast (256) drops the oldest for a lagging reader; the decision-log writer (1024
@@ -27,9 +33,11 @@ pub mod clock;
 pub mod core;
 pub mod fixture;
 pub mod gps;
+pub mod health;
 pub mod latch;
 pub mod latency;
 pub mod motor;
+pub mod orders;
 pub mod perceive;
 pub mod position;
 pub mod recorder;
@@ -44,7 +52,9 @@ use self::camera::LatestFrame;
 use self::clock::Clock;
 use self::core::{Core, CoreSettings};
 use self::gps::GpsLine;
+use self::health::MotorHealth;
 use self::motor::{MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor};
+use self::orders::{EstopLatch, LatchFollower};
 use self::position::FixPolicy;
 use self::shutdown::Tracked;
 use self::sim::SimWorld;
@@ -117,6 +127,11 @@ pub struct Hooks {
     pub gps_tap: Option<mpsc::UnboundedSender<GpsLine>>,
     /// Receives every operator input with the time the control loop took it (the recorder).
     pub remote_tap: Option<mpsc::UnboundedSender<(u64, RemoteInput)>>,
+    /// Test-only: while it holds `true` the control loop stops at the top of its next
+    /// iteration (takes no input, hands the motor thread no command, feeds no watchdog), as
+    /// a deadlocked or starved loop would, so that tests can show what the motor side does
+    /// without it. Cancelling still ends the run. Not for production use.
+    pub stall: Option<watch::Receiver<bool>>,
 }
 
 /// The sim camera backend.
@@ -375,6 +390,7 @@ fn motor_sink(
     sim: &Option<Arc<SimWorld>>,
     mock_log: MockLog,
     stats: &Arc<Stats>,
+    health: &Arc<MotorHealth>,
     cancel: &CancellationToken,
 ) -> Result<Box<dyn MotorSink>, DaemonError> {
     Ok(match cfg.motor.backend {
@@ -382,6 +398,7 @@ fn motor_sink(
             &cfg.motor.path,
             cfg.motor.baud,
             stats.clone(),
+            health.clone(),
             cancel.clone(),
         )),
         MotorBackend::Mock => Box::new(MockMotor::new(mock_log, &cfg.motor.path)),
@@ -534,12 +551,22 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
         }
     }
 
-    // Motor.
-    let (motor_tx, motor_rx) = watch::channel(MotorCommand::STOP);
-    let motor_tx = Arc::new(motor_tx);
+    // Motor. Only a serial controller replies, so only it can be required to ACK.
+    let (motor_tx, estop_latch, motor_rx) = orders::channel();
+    let motor_health = Arc::new(MotorHealth::new(match cfg.motor.backend {
+        MotorBackend::Serial => cfg.motor.ack_timeout_ms,
+        MotorBackend::Mock | MotorBackend::Sim => 0,
+    }));
     {
         let mock_log = hooks.mock_log.take().unwrap_or_default();
-        let sink = motor_sink(&cfg, &resolved.sim, mock_log, &stats, &cancel)?;
+        let sink = motor_sink(
+            &cfg,
+            &resolved.sim,
+            mock_log,
+            &stats,
+            &motor_health,
+            &cancel,
+        )?;
         let timing = MotorTiming {
             rate_hz: cfg.motor.rate_hz,
             reconnect_min_ms: cfg.motor.reconnect_min_ms,
@@ -560,6 +587,10 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
 
     let trace_tx = trace_writer(&cfg.log.decision_log, exits_tx.clone(), &mut tracked)?;
     let (telemetry_tx, telemetry_rx) = watch::channel::<Option<Telemetry>>(None);
+    hooks.remote = hooks
+        .remote
+        .take()
+        .map(|rx| direct_estop(rx, estop_latch.clone(), &cancel, &mut tracked));
     let mut remote_rx = match start_remote(
         &cfg,
         &resolved.frame,
@@ -571,7 +602,7 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     )? {
         Some((rx, link)) => {
             if let Some(link) = link {
-                let mqtt = link.start(telemetry_rx);
+                let mqtt = link.start(telemetry_rx, estop_latch.clone());
                 spawn_task("mqtt", exits_tx.clone(), &mut tracked, mqtt);
             }
             Some(rx)
@@ -581,6 +612,8 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     let gps_tap = hooks.gps_tap.take();
     let remote_tap = hooks.remote_tap.take();
     let hook_trace = hooks.trace.take();
+    let mut stall = hooks.stall.take();
+    let mut estop = LatchFollower::new(estop_latch);
 
     let mut settings = core_settings(&cfg, resolved.frame, resolved.waypoints);
     let (mut latch_recorder, latched_event) = restore_latch(&cfg, clock.now_ms())?;
@@ -614,6 +647,16 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
     let mut pending_latency: Option<(u64, Instant)> = None;
 
     let outcome: Result<Outcome, DaemonError> = loop {
+        if let Some(gate) = &mut stall {
+            // The test hook (`Hooks::stall`): wait here, commanding nothing, until released.
+            if *gate.borrow() {
+                tokio::select! {
+                    biased;
+                    _ = external.cancelled() => break Ok(Outcome::Cancelled),
+                    _ = gate.wait_for(|stalled| !*stalled) => {}
+                }
+            }
+        }
         // Which input woke the loop: a new presence or a command acts at once.
         tokio::select! {
             biased;
@@ -641,6 +684,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
                         } else {
                             tracing::info!(command = ?c, "operator command");
                         }
+                        if c == Command::EstopEngage {
+                            estop.taken();
+                        }
                         core.on_command(c);
                     }
                     RemoteInput::LinkUp => core.on_link(t_ms, true),
@@ -665,7 +711,13 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             _ = tick.tick() => {}
         }
         let t_ms = clock.now_ms();
+        core.on_motor_fault(t_ms, motor_health.fault(Instant::now()));
         let report = core.tick(t_ms);
+        // The latch follows the mode: engaged for an estop the motor side has not seen (the
+        // one restored from the latch file), released after the core's release.
+        if estop.follow(report.output.snapshot.mode == crate::control::Mode::Estop) == Some(false) {
+            tracing::info!("e-stop released: the motor task takes the loop's commands again");
+        }
         motor_tx.send_replace(report.output.command);
         // After the command is out: the latch file follows the mode (a write is rare).
         if let Some(r) = &mut latch_recorder {
@@ -784,11 +836,12 @@ struct PendingLink {
 }
 
 impl PendingLink {
-    async fn start(self, telemetry: watch::Receiver<Option<Telemetry>>) {
+    async fn start(self, telemetry: watch::Receiver<Option<Telemetry>>, estop: EstopLatch) {
         use crate::io::remote::mqtt::{run, RemoteLink};
         let clock = self.clock;
         let link = RemoteLink::new(self.inputs, telemetry, self.events)
-            .with_clock(Arc::new(move || clock.now_ms()));
+            .with_clock(Arc::new(move || clock.now_ms()))
+            .with_estop(Arc::new(move || estop.engage()));
         if let Err(e) = run(self.settings, self.ctx, link, self.cancel).await {
             tracing::error!(error = %e, "MQTT link stopped");
         }
@@ -871,6 +924,36 @@ fn start_remote(
             cancel: cancel.clone(),
         }),
     )))
+}
+
+/// The operator hook's inputs, passed on in order, with the direct e-stop path: an e-stop
+/// engages the motor side's latch as it goes by, before the control loop takes it.
+fn direct_estop(
+    mut hook: mpsc::Receiver<RemoteInput>,
+    latch: EstopLatch,
+    cancel: &CancellationToken,
+    tracked: &mut Tracked,
+) -> mpsc::Receiver<RemoteInput> {
+    let (tx, rx) = mpsc::channel(64);
+    let cancel = cancel.clone();
+    let forward = tokio::spawn(async move {
+        loop {
+            let input = tokio::select! {
+                _ = cancel.cancelled() => return,
+                i = hook.recv() => i,
+            };
+            let Some(i) = input else { return };
+            if i == RemoteInput::Command(Command::EstopEngage) {
+                latch.engage();
+            }
+            if tx.send(i).await.is_err() {
+                return;
+            }
+        }
+    });
+    let work = forward.abort_handle();
+    tracked.task("remote-estop", forward, work);
+    rx
 }
 
 /// The telemetry snapshot after a tick.

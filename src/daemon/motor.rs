@@ -17,6 +17,8 @@
 //! resumes with the then-latest command. On shutdown a stop is the last sentence.
 
 use super::clock::Clock;
+use super::health::MotorHealth;
+use super::orders::OrderInbox;
 use super::sim::SimWorld;
 use super::stats::Stats;
 use crate::control::{Event, EventKind, MotorCommand};
@@ -24,11 +26,11 @@ use crate::io::motor::protocol::{decode_reply, encode_drive, Framed, LineFramer,
 use serde::Serialize;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::runtime::Handle;
-use tokio::sync::{broadcast, watch};
+use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 
 /// Why a motor backend could not take a command.
@@ -60,33 +62,100 @@ pub struct SerialMotor {
     path: PathBuf,
     baud: u32,
     port: Option<Box<dyn serialport::SerialPort>>,
+    /// The reply reader of the current connection: one per connection, stopped (and joined)
+    /// before the next one starts.
+    reader: Option<ReplyReader>,
     stats: Arc<Stats>,
+    health: Arc<MotorHealth>,
     cancel: CancellationToken,
 }
 
+/// A reply-reader thread and its stop flag.
+struct ReplyReader {
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<()>,
+}
+
+/// How long a read or write on the motor port may block, and the base of the drain bound.
+const PORT_TIMEOUT: Duration = Duration::from_millis(100);
+
 impl SerialMotor {
-    pub fn new(path: &Path, baud: u32, stats: Arc<Stats>, cancel: CancellationToken) -> Self {
+    pub fn new(
+        path: &Path,
+        baud: u32,
+        stats: Arc<Stats>,
+        health: Arc<MotorHealth>,
+        cancel: CancellationToken,
+    ) -> Self {
         Self {
             path: path.to_path_buf(),
             baud,
             port: None,
+            reader: None,
             stats,
+            health,
             cancel,
         }
     }
+
+    /// Tells the current reader to stop; `join` also waits for it (it notices within one
+    /// read timeout).
+    fn stop_reader(&mut self, join: bool) {
+        if let Some(r) = &self.reader {
+            r.stop.store(true, Ordering::Release);
+        }
+        if join {
+            if let Some(r) = self.reader.take() {
+                let _ = r.thread.join();
+            }
+        }
+    }
+
+    /// The longest a written sentence may wait in the port's output queue: the port timeout
+    /// plus the sentence's time on the wire (10 bits a byte).
+    fn drain_limit(&self, bytes: usize) -> Duration {
+        let wire_ms = (bytes as u64 * 10 * 1000).div_ceil(u64::from(self.baud.max(1)));
+        PORT_TIMEOUT + Duration::from_millis(wire_ms)
+    }
 }
 
-/// Reads the controller's optional replies (ACK, status) and logs faults and battery.
+impl Drop for SerialMotor {
+    fn drop(&mut self) {
+        self.stop_reader(true);
+    }
+}
+
+/// Counts a running reader in `Stats::motor_reply_readers` for as long as it lives.
+struct ReaderCount(Arc<Stats>);
+
+impl ReaderCount {
+    fn new(stats: Arc<Stats>) -> Self {
+        stats.motor_reply_readers.fetch_add(1, Ordering::AcqRel);
+        Self(stats)
+    }
+}
+
+impl Drop for ReaderCount {
+    fn drop(&mut self) {
+        self.0.motor_reply_readers.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// Reads the controller's replies (ACK, status) into the health record, logging faults and
+/// battery, until its connection is replaced or closed (`stop`) or the daemon ends.
 fn read_replies(
     mut port: Box<dyn serialport::SerialPort>,
     stats: Arc<Stats>,
+    health: Arc<MotorHealth>,
+    stop: Arc<AtomicBool>,
     cancel: CancellationToken,
 ) {
+    let _count = ReaderCount::new(stats.clone());
     let mut framer = LineFramer::new(128);
     let mut lines = Vec::new();
     let mut buf = [0u8; 256];
     let mut last_status = None;
-    while !cancel.is_cancelled() {
+    while !cancel.is_cancelled() && !stop.load(Ordering::Acquire) {
         match port.read(&mut buf) {
             Ok(0) => std::thread::sleep(Duration::from_millis(20)),
             Ok(n) => framer.push(&buf[..n], &mut lines),
@@ -96,11 +165,20 @@ fn read_replies(
         for l in lines.drain(..) {
             let Framed::Line(line) = l else { continue };
             match decode_reply(line.trim()) {
-                Ok(Reply::Ack { .. }) => Stats::bump(&stats.motor_acks),
+                Ok(Reply::Ack { seq }) => {
+                    Stats::bump(&stats.motor_acks);
+                    if !health.acked(seq) {
+                        tracing::debug!(
+                            seq,
+                            "motor controller: ACK of a sentence not written lately"
+                        );
+                    }
+                }
                 Ok(Reply::Status {
                     battery_mv,
                     fault_bits,
                 }) => {
+                    health.status(fault_bits);
                     if last_status != Some(fault_bits) {
                         if fault_bits != 0 {
                             tracing::warn!(
@@ -120,6 +198,33 @@ fn read_replies(
     }
 }
 
+/// Waits until the port's output queue is empty, at most `limit`: `flush()` on a serial port
+/// is `tcdrain`, which has no timeout and blocks for ever on a port that cannot send (a line
+/// held by flow control, a wedged adapter). A stuck port is a write error (then a reconnect),
+/// not a hung motor thread.
+fn drain_bounded(
+    mut queued: impl FnMut() -> std::io::Result<u32>,
+    limit: Duration,
+) -> std::io::Result<()> {
+    let deadline = Instant::now() + limit;
+    loop {
+        let n = queued()?;
+        if n == 0 {
+            return Ok(());
+        }
+        if Instant::now() >= deadline {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::TimedOut,
+                format!(
+                    "{n} bytes still queued after {} ms: the port is not sending",
+                    limit.as_millis()
+                ),
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 impl MotorSink for SerialMotor {
     fn describe(&self) -> String {
         format!("serial {} at {} baud", self.path.display(), self.baud)
@@ -127,35 +232,57 @@ impl MotorSink for SerialMotor {
 
     fn open(&mut self) -> Result<(), MotorError> {
         self.port = None;
+        // The previous connection's reader ends before this one's starts: two readers on one
+        // device would split its replies between them.
+        self.stop_reader(true);
         let port = serialport::new(self.path.to_string_lossy(), self.baud)
-            .timeout(Duration::from_millis(100))
+            .timeout(PORT_TIMEOUT)
             .open()
             .map_err(|e| MotorError::Open {
                 path: self.path.display().to_string(),
                 reason: e.to_string(),
             })?;
-        if let Ok(reader) = port.try_clone() {
-            let stats = self.stats.clone();
-            let cancel = self.cancel.clone();
-            let _ = std::thread::Builder::new()
-                .name("motor-replies".into())
-                .spawn(move || read_replies(reader, stats, cancel));
+        match port.try_clone() {
+            Ok(reader) => {
+                let (stats, health, cancel) =
+                    (self.stats.clone(), self.health.clone(), self.cancel.clone());
+                let stop = Arc::new(AtomicBool::new(false));
+                let flag = stop.clone();
+                match std::thread::Builder::new()
+                    .name("motor-replies".into())
+                    .spawn(move || read_replies(reader, stats, health, flag, cancel))
+                {
+                    Ok(thread) => self.reader = Some(ReplyReader { stop, thread }),
+                    Err(e) => tracing::warn!(error = %e, "motor controller replies not read"),
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "motor controller replies not read"),
         }
         self.port = Some(port);
         Ok(())
     }
 
     fn send(&mut self, _t_ms: u64, command: MotorCommand, seq: u32) -> Result<(), MotorError> {
-        let port = self.port.as_mut().ok_or(MotorError::NotOpen)?;
         let line = encode_drive(command, seq);
-        let r = port.write_all(line.as_bytes()).and_then(|_| port.flush());
-        r.map_err(|source| {
-            self.port = None;
-            MotorError::Write {
-                path: self.path.display().to_string(),
-                source,
+        let limit = self.drain_limit(line.len());
+        let port = self.port.as_mut().ok_or(MotorError::NotOpen)?;
+        // Before the write: over a fast line the ACK can be read before the write returns.
+        self.health.written(seq, Instant::now());
+        let r = port
+            .write_all(line.as_bytes())
+            .and_then(|_| drain_bounded(|| port.bytes_to_write().map_err(Into::into), limit));
+        match r {
+            Ok(()) => Ok(()),
+            Err(source) => {
+                self.port = None;
+                // Not joined here: the motor thread goes on at once; `open` joins it.
+                self.stop_reader(false);
+                Err(MotorError::Write {
+                    path: self.path.display().to_string(),
+                    source,
+                })
             }
-        })
+        }
     }
 }
 
@@ -338,18 +465,27 @@ impl Link {
     }
 }
 
-/// Runs the motor task until cancelled, then sends a stop.
+/// Runs the motor task until cancelled, then sends a stop. It waits on `inbox` alone (the
+/// runtime `handle` only carries the watcher that closes the inbox on cancel), so its timing
+/// does not depend on the runtime's timers or workers.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     mut sink: Box<dyn MotorSink>,
     timing: MotorTiming,
     clock: Clock,
-    mut orders: watch::Receiver<MotorCommand>,
+    mut inbox: OrderInbox,
     stats: Arc<Stats>,
     events: broadcast::Sender<Event>,
     handle: Handle,
     cancel: CancellationToken,
 ) {
+    {
+        let (closer, cancel) = (inbox.closer(), cancel.clone());
+        handle.spawn(async move {
+            cancel.cancelled().await;
+            closer.close();
+        });
+    }
     // Validation keeps motor.rate_hz in [5, 1000]; the checked conversion is the second
     // line (a period of 1 s at worst, still within the controller's failsafe restart).
     let period = crate::config::period_from_hz("motor.rate_hz", timing.rate_hz.max(1.0))
@@ -368,27 +504,34 @@ pub fn run(
     // however long the daemon takes to start), and whether its silence has been reported.
     let mut fresh_at: Option<Instant> = None;
     let mut stale = false;
+    let mut latched = false;
     loop {
         // Wake when the period is up, or just after the command grows too old, so the stop
-        // goes out at once rather than at the next period.
+        // goes out at once rather than at the next period; a hand-over or an e-stop wakes
+        // it at once.
         let expires = fresh_at
             .filter(|_| !stale)
             .map(|t| t + max_age + Duration::from_millis(1));
-        let wake = expires.map_or(next, |e| e.min(next));
-        let deadline = tokio::time::Instant::from_std(wake);
-        let woke = handle.block_on(async {
-            tokio::select! {
-                _ = cancel.cancelled() => None,
-                r = tokio::time::timeout_at(deadline, orders.changed()) => Some(r.map(|c| c.is_ok())),
+        let wake = inbox.wait_until(expires.map_or(next, |e| e.min(next)));
+        if wake.closed || cancel.is_cancelled() {
+            break;
+        }
+        if wake.fresh {
+            fresh_at = Some(Instant::now());
+        }
+        if wake.estop != latched {
+            latched = wake.estop;
+            if latched {
+                tracing::error!("e-stop: stopping the motors directly; only stops until the control loop releases it");
+            } else {
+                tracing::warn!("e-stop released by the control loop");
             }
-        });
-        match woke {
-            None | Some(Ok(false)) => break, // cancelled, or the control loop is gone
-            Some(Ok(true)) => fresh_at = Some(Instant::now()),
-            Some(Err(_)) => {} // the period ran out without a new command
         }
         let age = fresh_at.map_or(Duration::ZERO, |t| t.elapsed());
-        let command = if age > max_age {
+        let command = if latched {
+            // Whatever the loop commands (it may not have seen the e-stop yet).
+            MotorCommand::STOP
+        } else if age > max_age {
             if !stale {
                 stale = true;
                 let detail = format!(
@@ -409,7 +552,7 @@ pub fn run(
                 stale = false;
                 tracing::warn!("the control loop is commanding again");
             }
-            *orders.borrow_and_update()
+            wake.command
         };
         let due = Instant::now() >= next;
         if due || last_sent != Some(command) {
@@ -443,4 +586,89 @@ pub fn run(
         std::thread::sleep(Duration::from_millis(50));
     }
     tracing::error!("could not send the final stop; the controller stops by itself after 250 ms");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serialport::SerialPort;
+
+    fn readers(stats: &Stats) -> u64 {
+        stats.motor_reply_readers.load(Ordering::Acquire)
+    }
+
+    /// Polls `f` until true, at most 2 s.
+    fn eventually(f: impl Fn() -> bool) -> bool {
+        let until = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < until {
+            if f() {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        f()
+    }
+
+    #[test]
+    fn a_reconnected_serial_link_has_one_reply_reader_and_counts_each_reply_once() {
+        let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
+        let path = slave.name().expect("slave name");
+        let stats = Arc::new(Stats::default());
+        let health = Arc::new(MotorHealth::new(0));
+        let mut motor = SerialMotor::new(
+            Path::new(&path),
+            115_200,
+            stats.clone(),
+            health,
+            CancellationToken::new(),
+        );
+        // Three connections in a row on a device that stays there (a reconnect after a
+        // write error): the earlier readers end.
+        for _ in 0..3 {
+            motor.open().expect("open");
+        }
+        assert!(eventually(|| readers(&stats) == 1), "{}", readers(&stats));
+        std::thread::sleep(Duration::from_millis(200));
+        assert_eq!(readers(&stats), 1, "one reader per connection");
+        let body = "ODACK,7";
+        let ack = format!(
+            "${body}*{:02X}\r\n",
+            crate::io::motor::protocol::checksum(body.as_bytes())
+        );
+        for _ in 0..10 {
+            master.write_all(ack.as_bytes()).expect("write");
+        }
+        assert!(eventually(|| Stats::get(&stats.motor_acks) == 10));
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(Stats::get(&stats.motor_acks), 10, "each reply read once");
+        drop(motor);
+        assert_eq!(readers(&stats), 0, "the reader ends with its connection");
+    }
+
+    #[test]
+    fn a_port_that_does_not_send_is_a_timely_write_error_not_a_hung_thread() {
+        let t0 = Instant::now();
+        let e = drain_bounded(|| Ok(25), Duration::from_millis(50)).expect_err("stuck");
+        assert_eq!(e.kind(), std::io::ErrorKind::TimedOut);
+        assert!(e.to_string().contains("25 bytes"), "{e}");
+        let waited = t0.elapsed();
+        assert!(
+            waited >= Duration::from_millis(50) && waited < Duration::from_millis(500),
+            "{waited:?}"
+        );
+        let mut queued = 3u32;
+        let drained = drain_bounded(
+            || {
+                queued = queued.saturating_sub(1);
+                Ok(queued)
+            },
+            Duration::from_millis(50),
+        );
+        assert!(drained.is_ok(), "{drained:?}");
+        let gone = drain_bounded(
+            || Err(std::io::Error::other("device gone")),
+            Duration::from_millis(50),
+        );
+        assert!(gone.is_err());
+    }
 }

@@ -23,6 +23,8 @@ pub struct Stats {
     pub motor_writes: AtomicU64,
     pub motor_errors: AtomicU64,
     pub motor_acks: AtomicU64,
+    /// Reply-reader threads running now (one per open serial connection at most).
+    pub motor_reply_readers: AtomicU64,
     /// Whether the last command written to the motor controller was a stop (set by the
     /// motor task after each write; shutdown waits for it).
     pub motor_stopped: AtomicBool,
@@ -46,6 +48,7 @@ impl Default for Stats {
             motor_writes: AtomicU64::new(0),
             motor_errors: AtomicU64::new(0),
             motor_acks: AtomicU64::new(0),
+            motor_reply_readers: AtomicU64::new(0),
             motor_stopped: AtomicBool::new(false),
             trace_dropped: AtomicU64::new(0),
             tap_dropped: AtomicU64::new(0),

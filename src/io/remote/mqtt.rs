@@ -234,7 +234,14 @@ pub struct RemoteLink {
     /// keeps the latest `OFFLINE_EVENTS` and publishes them after reconnecting.
     pub events: broadcast::Receiver<Event>,
     pub clock: Clock,
+    /// Called at once for every `cmd/estop engage`, before the e-stop is queued for the
+    /// control loop: the daemon's direct path to the motors (an e-stop must not wait for a
+    /// busy or stalled loop).
+    pub estop: Option<EstopHook>,
 }
+
+/// The direct e-stop path: engages the motor side's latch.
+pub type EstopHook = Arc<dyn Fn() + Send + Sync>;
 
 impl RemoteLink {
     /// A link stamping its own messages with the wall clock.
@@ -248,11 +255,17 @@ impl RemoteLink {
             telemetry,
             events,
             clock: wall_clock(),
+            estop: None,
         }
     }
 
     pub fn with_clock(mut self, clock: Clock) -> Self {
         self.clock = clock;
+        self
+    }
+
+    pub fn with_estop(mut self, estop: EstopHook) -> Self {
+        self.estop = Some(estop);
         self
     }
 }
@@ -433,8 +446,10 @@ pub async fn run(
         telemetry,
         events,
         clock,
+        estop,
     } = link;
     let mut state = Link::new(settings, ctx, inputs, clock, client);
+    state.estop = estop;
     let result = state.serve(&cancel, net_rx, &stop, telemetry, events).await;
     stop.cancel();
     drop(task);
@@ -560,6 +575,7 @@ struct Link {
     ctx: DecodeContext,
     inputs: mpsc::Sender<RemoteInput>,
     clock: Clock,
+    estop: Option<EstopHook>,
     client: AsyncClient,
     cmd_prefix: String,
     connected: bool,
@@ -590,6 +606,7 @@ impl Link {
             ctx,
             inputs,
             clock,
+            estop: None,
             client,
             connected: false,
             need_subscribe: false,
@@ -800,6 +817,10 @@ impl Link {
     fn deliver(&mut self, topic: &str, cmd: Command) {
         self.flush_urgent();
         if cmd == Command::EstopEngage {
+            // The motors first, then the control loop's bookkeeping.
+            if let Some(estop) = &self.estop {
+                estop();
+            }
             self.urgent_input(RemoteInput::Command(cmd));
             return;
         }
