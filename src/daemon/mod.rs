@@ -662,6 +662,8 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
             biased;
             sig = sigterm.recv() => break Ok(Outcome::Signal(sig)),
             _ = external.cancelled() => break Ok(Outcome::Cancelled),
+            // The test hook stalls the loop now, not after its next tick.
+            _ = stall_requested(&mut stall) => continue,
             Some(exit) = exits_rx.recv() => {
                 match exit.panicked {
                     Some(msg) => break Err(DaemonError::Failed(format!("the {} task panicked: {msg}", exit.name))),
@@ -978,6 +980,18 @@ fn telemetry(core: &Core, report: &core::TickReport, stats: &Stats, t_ms: u64) -
         frame_age_ms: core.perceived().map(|p| t_ms.saturating_sub(p.captured_ms)),
         latency_p50_ms: latency.map(|l| l.p50_ms),
         latency_p99_ms: latency.map(|l| l.p99_ms),
+    }
+}
+
+/// Returns once the test hook (`Hooks::stall`) asks for a stall; never without the hook.
+async fn stall_requested(gate: &mut Option<watch::Receiver<bool>>) {
+    match gate {
+        Some(g) => {
+            if g.wait_for(|stalled| *stalled).await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        }
+        None => std::future::pending().await,
     }
 }
 
