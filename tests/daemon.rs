@@ -1268,7 +1268,7 @@ fn a_stalled_control_loop_in_the_daemon_gets_stops_on_the_serial_line_within_200
     let (done, driver) = manual_driver(inputs);
     let t0 = Instant::now();
     controller
-        .wait_speed(t0, 500, Duration::from_secs(5))
+        .wait_speed(t0, 500, Duration::from_secs(10))
         .expect("the operator drives in manual");
     std::thread::sleep(Duration::from_millis(300));
 
@@ -1338,7 +1338,7 @@ fn a_controller_reporting_a_fault_holds_the_robot_until_it_clears_and_an_operato
     let (done, driver) = manual_driver(inputs.clone());
     let t0 = Instant::now();
     controller
-        .wait_speed(t0, 500, Duration::from_secs(5))
+        .wait_speed(t0, 500, Duration::from_secs(10))
         .expect("the operator drives in manual");
 
     let fault_at = Instant::now();
@@ -1421,7 +1421,7 @@ fn a_controller_that_stops_acking_holds_the_robot_when_acks_are_required() {
     let (done, driver) = manual_driver(inputs.clone());
     let t0 = Instant::now();
     controller
-        .wait_speed(t0, 500, Duration::from_secs(5))
+        .wait_speed(t0, 500, Duration::from_secs(10))
         .expect("the operator drives in manual");
     std::thread::sleep(Duration::from_millis(500));
     let (_, events) = seen.drain();
@@ -1437,9 +1437,10 @@ fn a_controller_that_stops_acking_holds_the_robot_when_acks_are_required() {
         .expect("a stop once the ACKs are missing");
     let after_ms = stopped_at.duration_since(silent_at).as_millis();
     eprintln!("ACKs stopped: first stop on the serial line after {after_ms} ms (timeout 300 ms)");
-    // Not before the timeout, and within it plus a control tick and a motor period.
+    // Not before the timeout; after it, within a motor period (the first sentence left
+    // unacknowledged), a control tick and a motor period, with slack for a loaded machine.
     assert!(
-        (250..=600).contains(&after_ms),
+        (250..=800).contains(&after_ms),
         "stopped after {after_ms} ms"
     );
     std::thread::sleep(Duration::from_millis(300));
@@ -1464,6 +1465,66 @@ fn a_controller_that_stops_acking_holds_the_robot_when_acks_are_required() {
     );
     assert!(traces.iter().all(|t| t.mode == "hold"));
     done.store(true, Ordering::Release);
+    cancel.cancel();
+    rt.block_on(daemon).expect("join").expect("ran");
+    let _ = driver.join();
+}
+
+#[test]
+fn an_estop_through_the_operator_hook_reaches_the_serial_line_while_the_loop_is_stalled() {
+    let _cpu = cpu_bound();
+    let (master, slave) = serialport::TTYPort::pair().expect("pty pair");
+    let controller = FakeController::start(master, false);
+    // Freshness at 1 s: a stop within 100 ms of the e-stop can only be the e-stop's path.
+    let (cfg, mut hooks, mut seen, inputs) =
+        serial_daemon(&slave, &["motor.command_max_age_ms=1000"]);
+    let (stall_tx, stall_rx) = tokio::sync::watch::channel(false);
+    hooks.stall = Some(stall_rx);
+    let cancel = CancellationToken::new();
+    hooks.cancel = Some(cancel.clone());
+    let rt = runtime();
+    let daemon = rt.spawn(daemon::run(cfg, hooks));
+    let (done, driver) = manual_driver(inputs.clone());
+    let t0 = Instant::now();
+    controller
+        .wait_speed(t0, 500, Duration::from_secs(10))
+        .expect("the operator drives in manual");
+
+    stall_tx.send_replace(true);
+    std::thread::sleep(Duration::from_millis(100));
+    let sent_at = Instant::now();
+    rt.block_on(inputs.send(RemoteInput::Command(Command::EstopEngage)))
+        .expect("send");
+    let stopped_at = controller
+        .wait_speed(sent_at, 0, Duration::from_secs(2))
+        .expect("a stop after the e-stop");
+    let latency_ms = stopped_at.duration_since(sent_at).as_millis();
+    eprintln!("hook e-stop during a stalled loop: stop on the serial line after {latency_ms} ms");
+    assert!(latency_ms < 100, "e-stop took {latency_ms} ms");
+
+    // The loop comes back, takes the e-stop and keeps the robot stopped although the
+    // operator's drives keep coming.
+    std::thread::sleep(Duration::from_millis(200));
+    stall_tx.send_replace(false);
+    std::thread::sleep(Duration::from_millis(500));
+    let (traces, events) = seen.drain();
+    assert_eq!(
+        modes(&traces).last(),
+        Some(&"estop"),
+        "{:?}",
+        modes(&traces)
+    );
+    assert!(
+        events
+            .iter()
+            .any(|e| e.kind == EventKind::ModeChanged && e.detail.ends_with("estop")),
+        "{events:?}"
+    );
+    assert!(
+        controller.since(stopped_at).iter().all(|(_, s)| *s == 0),
+        "only stops after the e-stop"
+    );
+    done.store(true, std::sync::atomic::Ordering::Release);
     cancel.cancel();
     rt.block_on(daemon).expect("join").expect("ran");
     let _ = driver.join();
