@@ -1362,6 +1362,21 @@ x = 1
     }
 
     #[test]
+    fn an_ack_timeout_is_off_or_at_least_two_motor_periods() {
+        for ok in ["0", "100", "5000"] {
+            let c = Config::load(None, &[format!("motor.ack_timeout_ms={ok}")]);
+            assert!(c.is_ok(), "{ok}: {c:?}");
+        }
+        for bad in ["60", "5001", "-1"] {
+            let e = Config::load(None, &[format!("motor.ack_timeout_ms={bad}")]).expect_err(bad);
+            let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
+            assert_eq!(keys, ["motor.ack_timeout_ms"], "{bad}: {e}");
+        }
+        let e = Config::load(None, &["motor.ack_timeout_ms=60".into()]).expect_err("short");
+        assert!(e.to_string().contains("two motor periods (100 ms"), "{e}");
+    }
+
+    #[test]
     fn syntax_errors_name_the_line() {
         let e =
             Config::parse("[robot]\nid = \"a\"\nport = = 3\n", "s.toml", &[]).expect_err("syntax");

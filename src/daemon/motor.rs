@@ -3,8 +3,14 @@
 //!
 //! Timing: the command is re-sent every `1 / motor.rate_hz` (the controller stops by itself
 //! after 250 ms of silence, so the daemon never goes silent while it runs), and a *changed*
-//! command is sent at once rather than at the next period. The command arrives on a `watch`
-//! (latest wins: a command superseded before it was sent is never sent).
+//! command is sent at once rather than at the next period. The command arrives through
+//! [`orders`](super::orders) (latest wins: a command superseded before it was sent is never
+//! sent), and the task waits on nothing else: no tokio timer, so a starved runtime cannot
+//! delay it.
+//!
+//! E-stop: the e-stop sources engage the latch in `orders` directly; the task wakes, writes a
+//! stop at once and sends only stops while it is latched, whatever the control loop
+//! commands, until the loop releases it.
 //!
 //! Freshness: the control loop hands over a command at every tick, changed or not. A command
 //! older than `command_max_age_ms` means the loop has stalled (a blocked task, a deadlock, a
@@ -12,9 +18,12 @@
 //! `failsafe` event, until a new command arrives. Without this a stalled loop would keep the
 //! wheels turning until the watchdog killed the service, and for ever when run by hand.
 //!
-//! Failure: a write error is an event and a log line; the port is reopened with a delay that
-//! doubles from `reconnect_min_ms` to `reconnect_max_ms` (never a tight loop), and sending
-//! resumes with the then-latest command. On shutdown a stop is the last sentence.
+//! Failure: a write error (a sentence that has not left the port within its bound counts) is
+//! an event and a log line; the port is reopened with a delay that doubles from
+//! `reconnect_min_ms` to `reconnect_max_ms` (never a tight loop), and sending resumes with the
+//! then-latest command. On shutdown a stop is the last sentence. The serial controller's
+//! replies feed [`MotorHealth`] (one reader thread per connection), which the control loop
+//! turns into a hold.
 
 use super::clock::Clock;
 use super::health::MotorHealth;
