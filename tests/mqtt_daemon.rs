@@ -2,7 +2,8 @@
 //! sim config and `mqtt.enabled = true`): an operator (a plain rumqttc client) on the same
 //! broker publishes commands and reads `status`, `telemetry`, `route` and `events`; the
 //! daemon's decision traces, events, operator inputs and (with `motor.backend = "mock"`) motor
-//! commands are tapped through `Hooks`.
+//! commands are tapped through `Hooks`; the e-stop-during-a-stall test reads the serial motor
+//! line on a pseudo-terminal instead, with the control loop stalled by `Hooks::stall`.
 //!
 //! The broker is the test broker (`tests/support/broker.rs`) in this process, except for the
 //! broker-restart test, which needs a broker it can kill: mosquitto in a child process
