@@ -205,6 +205,9 @@ pub struct MotorConfig {
     /// opened (for controllers that send ACKs; the protocol makes them optional).
     #[serde(default)]
     pub arm_requires_ack: bool,
+    /// Serial backend: no `$ODACK` for this long after a written sentence is a motor fault
+    /// (`fault` event, hold); 0 = ACKs are not required. At least two motor periods.
+    pub ack_timeout_ms: u64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -400,6 +403,7 @@ impl Default for Config {
                 reconnect_max_ms: 5000,
                 command_max_age_ms: 150,
                 arm_requires_ack: false,
+                ack_timeout_ms: 0,
             },
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
@@ -668,6 +672,9 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     // Past 2 s a stalled control loop would keep the wheels turning long after the
     // controller's own 250 ms silence stop could have caught a dead daemon.
     ("motor.command_max_age_ms", 1.0, 2_000.0),
+    // 0 = not required; past 5 s a silent controller would be noticed long after its own
+    // 250 ms silence stop.
+    ("motor.ack_timeout_ms", 0.0, 5_000.0),
     ("control.rate_hz", 1.0, 1000.0),
     ("navigation.cruise_speed_mps", 0.0, 100.0),
     ("navigation.arrival_radius_m", 0.0, 10_000.0),
@@ -893,6 +900,22 @@ impl Config {
                 2.0 * tick_ms,
                 self.control.rate_hz,
                 self.motor.command_max_age_ms
+            ),
+        );
+        // An ACK cannot come before the next sentence is written: under two motor periods the
+        // timeout would fault a controller that answers every sentence on time.
+        let motor_period_ms = 1000.0 / self.motor.rate_hz;
+        check(
+            self.motor.ack_timeout_ms == 0
+                || !self.motor.rate_hz.is_finite()
+                || self.motor.rate_hz <= 0.0
+                || self.motor.ack_timeout_ms as f64 >= 2.0 * motor_period_ms,
+            "motor.ack_timeout_ms",
+            format!(
+                "must be 0 (ACKs not required) or at least two motor periods ({:.0} ms at motor.rate_hz = {}), got {}",
+                2.0 * motor_period_ms,
+                self.motor.rate_hz,
+                self.motor.ack_timeout_ms
             ),
         );
         check(
@@ -1395,6 +1418,21 @@ x = 1
             .expect_err("bad overrides");
         let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
         assert_eq!(keys, ["control.rate_hz", "x.y"]);
+    }
+
+    #[test]
+    fn an_ack_timeout_is_off_or_at_least_two_motor_periods() {
+        for ok in ["0", "100", "5000"] {
+            let c = Config::load(None, &[format!("motor.ack_timeout_ms={ok}")]);
+            assert!(c.is_ok(), "{ok}: {c:?}");
+        }
+        for bad in ["60", "5001", "-1"] {
+            let e = Config::load(None, &[format!("motor.ack_timeout_ms={bad}")]).expect_err(bad);
+            let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
+            assert_eq!(keys, ["motor.ack_timeout_ms"], "{bad}: {e}");
+        }
+        let e = Config::load(None, &["motor.ack_timeout_ms=60".into()]).expect_err("short");
+        assert!(e.to_string().contains("two motor periods (100 ms"), "{e}");
     }
 
     #[test]
