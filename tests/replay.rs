@@ -579,3 +579,100 @@ fn recording_a_replay_over_its_own_fixture_is_refused() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// Issue #18: `odbot record` killed with SIGKILL leaves `DIR.recording`, which replays up to
+/// the cut (a partial last line dropped); the fixture `DIR` held before is untouched; a new
+/// recording refuses to start over the interrupted one.
+#[test]
+fn a_recording_killed_mid_way_replays_up_to_the_cut_and_the_previous_fixture_survives() {
+    let d = temp_dir("killed");
+    let staging = d.with_file_name(format!(
+        "{}.recording",
+        d.file_name().expect("name").to_string_lossy()
+    ));
+    let _ = std::fs::remove_dir_all(&staging);
+    let record = |extra: &[&str]| {
+        let mut c = odbot();
+        c.arg("record")
+            .arg("--out")
+            .arg(&d)
+            .args(["--set", "camera.fps=5", "--set", "log.summary_period_s=0"])
+            .args(extra);
+        c
+    };
+    let o = record(&["--duration-s", "1.0"])
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+    let before = std::fs::read(d.join("expected").join("trace.jsonl")).expect("golden");
+    let toml = std::fs::read_to_string(d.join("fixture.toml")).expect("fixture.toml");
+    assert!(
+        !toml.contains("interrupted"),
+        "a finished recording: {toml}"
+    );
+
+    let mut child = record(&[])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start odbot record");
+    let rows = |dir: &Path| {
+        std::fs::read_to_string(dir.join("frames.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1))
+    };
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !(staging.join("fixture.toml").exists() && rows(&staging) >= 6) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the recording never got going"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    child.kill().expect("SIGKILL");
+    let _ = child.wait();
+
+    // The previous fixture: as it was, and it still replays equal to its golden trace.
+    assert_eq!(
+        std::fs::read(d.join("expected").join("trace.jsonl")).expect("golden"),
+        before
+    );
+    let o = odbot().arg("replay").arg(&d).output().expect("replay");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr_of(&o));
+
+    // A write cut mid-line (as a kill during a flush leaves it).
+    let mut gps = std::fs::OpenOptions::new()
+        .append(true)
+        .open(staging.join("gps.log"))
+        .expect("gps.log");
+    std::io::Write::write_all(&mut gps, b"99999999\t$GPGGA,12").expect("append");
+    drop(gps);
+    let o = odbot()
+        .arg("replay")
+        .arg(&staging)
+        .output()
+        .expect("replay");
+    let err = stderr_of(&o);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(err.contains("an interrupted recording"), "{err}");
+    assert!(
+        err.contains("gps.log"),
+        "the dropped partial line is named: {err}"
+    );
+    let frames: u64 = err
+        .split(" frames (")
+        .next()
+        .and_then(|h| h.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(frames >= 5, "replayed up to the cut: {err}");
+
+    let o = record(&["--duration-s", "1.0"])
+        .output()
+        .expect("run odbot");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr_of(&o));
+    assert!(
+        stderr_of(&o).contains("interrupted recording"),
+        "{}",
+        stderr_of(&o)
+    );
+    let _ = std::fs::remove_dir_all(&staging);
+}

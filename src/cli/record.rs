@@ -25,10 +25,9 @@ use super::CliError;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::LocalFrame;
 use crate::daemon::camera::CameraFrame;
-use crate::daemon::fixture::{
-    self, CommandRow, FixtureMeta, FixtureText, RecordError, FIXTURE_FORMAT,
-};
+use crate::daemon::fixture::{self, CommandRow, FixtureMeta, RecordError, FIXTURE_FORMAT};
 use crate::daemon::gps::GpsLine;
+use crate::daemon::journal::{self, LineLog};
 use crate::daemon::recorder::{self, RecordedVideo, VideoRecorder};
 use crate::daemon::replay;
 use crate::daemon::trace::TraceRecord;
@@ -36,7 +35,7 @@ use crate::daemon::{self, Hooks, RemoteInput};
 use crate::io::camera::Delivered;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
@@ -91,26 +90,178 @@ fn resolve_mission(cfg: &Config) -> Result<(LocalFrame, Vec<crate::config::Waypo
     Ok((frame, waypoints))
 }
 
-/// Writes frames as they come until the tap closes; drains after an error so the camera
-/// thread never blocks.
+/// The video's name, shared by the frame writer (which learns it from the first frame) with
+/// the journal (which writes it into `fixture.toml`).
+type VideoName = Arc<std::sync::Mutex<Option<&'static str>>>;
+
+/// Writes frames and their `frames.csv` rows as they come until the tap closes, handing both
+/// to the kernel every [`journal::FLUSH_PERIOD`] (the video first, so the rows never name a
+/// frame that is not there); drains after an error so the camera thread never blocks.
 fn write_frames(
     out: PathBuf,
     rx: std::sync::mpsc::Receiver<Arc<CameraFrame>>,
+    name: VideoName,
 ) -> Result<RecordedVideo, RecordError> {
     let mut rec = VideoRecorder::new(&out);
+    let mut csv = LineLog::create(&out.join("frames.csv"), Some("frame,t_ms"))?;
     let mut error = None;
-    while let Ok(f) = rx.recv() {
+    let mut flushed = Instant::now();
+    loop {
+        let f = match rx.recv_timeout(journal::FLUSH_PERIOD) {
+            Ok(f) => Some(f),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => None,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        };
         if error.is_some() {
             continue;
         }
-        let delivered = f.raw.as_ref().map_or(Delivered::Decoded, |r| r.delivered());
-        if let Err(e) = rec.push(f.seq, f.captured_ms, &f.image, delivered) {
+        let step = (|| {
+            if let Some(f) = f {
+                let delivered = f.raw.as_ref().map_or(Delivered::Decoded, |r| r.delivered());
+                rec.push(f.seq, f.captured_ms, &f.image, delivered)?;
+                csv.append(&format!("{},{}", f.seq, f.captured_ms))?;
+                if let Ok(mut n) = name.lock() {
+                    *n = rec.name();
+                }
+            }
+            if flushed.elapsed() >= journal::FLUSH_PERIOD {
+                rec.flush()?;
+                csv.flush()?;
+                flushed = Instant::now();
+            }
+            Ok::<(), RecordError>(())
+        })();
+        if let Err(e) = step {
+            tracing::error!(error = %e, "recording frames stopped; what was written before stays replayable");
             error = Some(e);
         }
     }
     match error {
         Some(e) => Err(e),
-        None => rec.finish(),
+        None => {
+            let video = rec.finish()?;
+            csv.finish()?;
+            Ok(video)
+        }
+    }
+}
+
+/// What the journal wrote.
+struct Journaled {
+    start_ms: u64,
+    end_ms: u64,
+    nmea_lines: usize,
+    inputs: usize,
+}
+
+/// The recording's other files as the daemon's taps deliver: `gps.log` and `commands.jsonl`
+/// appended line by line, and `fixture.toml` (marked `interrupted`, with the last tick as its
+/// end) rewritten every [`journal::FLUSH_PERIOD`] once the first frame has named the video,
+/// so a recording cut at any moment replays up to its last second. Ends when `done` is
+/// cancelled (the daemon has stopped), after taking what the taps still hold.
+struct Journal {
+    out: PathBuf,
+    frame: LocalFrame,
+    config: Config,
+    waypoints: Vec<crate::config::Waypoint>,
+    meta: FixtureMeta,
+    name: VideoName,
+}
+
+impl Journal {
+    async fn run(
+        self,
+        mut gps_rx: mpsc::UnboundedReceiver<GpsLine>,
+        mut remote_rx: mpsc::UnboundedReceiver<(u64, RemoteInput)>,
+        mut trace_rx: mpsc::UnboundedReceiver<TraceRecord>,
+        done: CancellationToken,
+    ) -> Result<Journaled, RecordError> {
+        let mut gps = LineLog::create(&self.out.join("gps.log"), None)?;
+        // Only a recording with operator inputs has this file (as write_fixture makes it).
+        let mut commands: Option<LineLog> = None;
+        let mut ticks: Option<(u64, u64)> = None;
+        let (mut nmea_lines, mut inputs) = (0, 0);
+        let mut period = tokio::time::interval(journal::FLUSH_PERIOD);
+        period.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        let mut finishing = false;
+        loop {
+            tokio::select! {
+                biased;
+                Some(l) = gps_rx.recv() => {
+                    gps.append(&format!("{}\t{}", l.t_ms, l.line))?;
+                    nmea_lines += 1;
+                }
+                Some((t, input)) = remote_rx.recv() => {
+                    if commands.is_none() {
+                        commands = Some(LineLog::create(&self.out.join("commands.jsonl"), None)?);
+                    }
+                    if let Some(c) = commands.as_mut() {
+                        c.append(&fixture::encode_input(t, &input, &self.frame).to_string())?;
+                    }
+                    inputs += 1;
+                }
+                Some(t) = trace_rx.recv() => {
+                    let first = ticks.map_or(t.t_ms, |(s, _)| s);
+                    ticks = Some((first, t.t_ms));
+                }
+                _ = period.tick() => {
+                    gps.flush()?;
+                    if let Some(c) = commands.as_mut() {
+                        c.flush()?;
+                    }
+                    self.write_toml(ticks, true)?;
+                    if finishing {
+                        break;
+                    }
+                }
+                _ = done.cancelled(), if !finishing => {
+                    // The taps' last messages are queued already: take them, then end.
+                    finishing = true;
+                    period.reset_immediately();
+                }
+            }
+        }
+        gps.finish()?;
+        if let Some(c) = commands {
+            c.finish()?;
+        }
+        let Some((start_ms, end_ms)) = ticks else {
+            return Err(fixture::err(
+                &self.out,
+                "the daemon made no control tick: nothing recorded",
+            ));
+        };
+        Ok(Journaled {
+            start_ms,
+            end_ms,
+            nmea_lines,
+            inputs,
+        })
+    }
+
+    /// Writes `fixture.toml` (write-then-rename) once there is a tick and a video.
+    fn write_toml(
+        &self,
+        ticks: Option<(u64, u64)>,
+        interrupted: bool,
+    ) -> Result<bool, RecordError> {
+        let name = self.name.lock().ok().and_then(|n| *n);
+        let (Some((start_ms, end_ms)), Some(name)) = (ticks, name) else {
+            return Ok(false);
+        };
+        let meta = FixtureMeta {
+            start_ms,
+            end_ms,
+            video: name.to_string(),
+            interrupted,
+            ..self.meta.clone()
+        };
+        let config =
+            recorder::fixture_config(&self.config, &self.frame, self.waypoints.clone(), name);
+        let path = self.out.join("fixture.toml");
+        let text = fixture::fixture_toml(&meta, &config).map_err(|e| fixture::err(&path, e))?;
+        journal::replace_file(&path, &text)?;
+        Ok(true)
     }
 }
 
@@ -153,19 +304,30 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             out
         }
     };
-    fixture::clear_fixture(&args.out).map_err(write_failed)?;
+    // Recorded into DIR.recording, moved to DIR once complete: a cut recording stays there,
+    // replayable, and never costs the fixture DIR held before.
+    let staging = journal::staging_dir(&args.out);
+    if staging.exists() {
+        return Err(bad(format!(
+            "{}: an interrupted recording is there: `odbot replay {}` plays what it holds; remove it to record again",
+            staging.display(),
+            staging.display()
+        )));
+    }
+    std::fs::create_dir_all(&staging).map_err(|e| write_failed(fixture::err(&staging, e)))?;
 
+    let name: VideoName = Arc::default();
     let (frame_tx, frame_rx) = std::sync::mpsc::sync_channel(FRAME_QUEUE);
     let writer = {
-        let out = args.out.clone();
+        let (out, name) = (staging.clone(), name.clone());
         std::thread::Builder::new()
             .name("record-frames".into())
-            .spawn(move || write_frames(out, frame_rx))
+            .spawn(move || write_frames(out, frame_rx, name))
             .map_err(|e| CliError::Runtime(anyhow::anyhow!("frame writer thread: {e}")))?
     };
-    let (gps_tx, mut gps_rx) = mpsc::unbounded_channel::<GpsLine>();
-    let (remote_tap_tx, mut remote_tap_rx) = mpsc::unbounded_channel::<(u64, RemoteInput)>();
-    let (trace_tx, mut trace_rx) = mpsc::unbounded_channel::<TraceRecord>();
+    let (gps_tx, gps_rx) = mpsc::unbounded_channel::<GpsLine>();
+    let (remote_tap_tx, remote_tap_rx) = mpsc::unbounded_channel::<(u64, RemoteInput)>();
+    let (trace_tx, trace_rx) = mpsc::unbounded_channel::<TraceRecord>();
     let (remote_tx, remote_rx) = mpsc::channel::<RemoteInput>(64);
     let cancel = CancellationToken::new();
     let stats = Arc::new(daemon::stats::Stats::default());
@@ -179,6 +341,24 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
         remote_tap: Some(remote_tap_tx),
         ..Hooks::default()
     };
+    let journal = Journal {
+        out: staging.clone(),
+        frame,
+        config: cfg.clone(),
+        waypoints: waypoints.clone(),
+        meta: FixtureMeta {
+            format: FIXTURE_FORMAT,
+            start_ms: 0,
+            end_ms: 0,
+            video: String::new(),
+            description: args.description.clone(),
+            recorded_with: format!("odbot {}", env!("CARGO_PKG_VERSION")),
+            sets: args.sets.clone(),
+            fault: String::new(),
+            interrupted: true,
+        },
+        name,
+    };
     let runtime = super::run::daemon_runtime()?;
     let duration = args
         .duration_s
@@ -187,7 +367,7 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
                 .map_err(|e| bad(format!("--duration-s {d}: not a usable duration: {e}")))
         })
         .transpose()?;
-    let result = runtime.block_on(async {
+    let (result, journal) = runtime.block_on(async {
         let start = tokio::time::Instant::now();
         if let Some(d) = duration {
             let cancel = cancel.clone();
@@ -196,15 +376,35 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
                 cancel.cancel();
             });
         }
+        let done = CancellationToken::new();
+        let written = tokio::spawn(journal.run(gps_rx, remote_tap_rx, trace_rx, done.clone()));
         tokio::spawn(play_script(script, remote_tx, start));
-        daemon::run(cfg.clone(), hooks).await
+        let result = daemon::run(cfg.clone(), hooks).await;
+        done.cancel();
+        (result, written.await)
     });
     runtime.shutdown_timeout(Duration::from_secs(1));
-    let report = result.map_err(super::run::daemon_error)?;
+    let kept = || {
+        eprintln!(
+            "the recording so far is in {} (odbot replay plays it)",
+            staging.display()
+        )
+    };
+    let report = result.map_err(|e| {
+        kept();
+        super::run::daemon_error(e)
+    })?;
+    let journal = journal
+        .map_err(|e| CliError::Runtime(anyhow::anyhow!("the recording journal: {e}")))
+        .and_then(|r| r.map_err(write_failed))
+        .inspect_err(|_| kept())?;
     let video = writer
         .join()
         .map_err(|_| CliError::Runtime(anyhow::anyhow!("the frame writer panicked")))?
-        .map_err(|e| CliError::Runtime(anyhow::anyhow!("recording frames: {e}")))?;
+        .map_err(|e| {
+            kept();
+            CliError::Runtime(anyhow::anyhow!("recording frames: {e}"))
+        })?;
     let dropped = daemon::stats::Stats::get(&stats.tap_dropped);
     if dropped > 0 {
         tracing::warn!(
@@ -212,62 +412,36 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             "frames the recorder was too slow to take are missing from the fixture"
         );
     }
-
-    let mut trace = Vec::new();
-    while let Ok(t) = trace_rx.try_recv() {
-        trace.push(t);
-    }
-    let (Some(first), Some(last)) = (trace.first(), trace.last()) else {
-        return Err(CliError::Runtime(anyhow::anyhow!(
-            "the daemon made no control tick: nothing recorded"
-        )));
-    };
-    let (start_ms, end_ms) = (first.t_ms, last.t_ms);
-    let mut gps = Vec::new();
-    while let Ok(l) = gps_rx.try_recv() {
-        gps.push((l.t_ms, l.line));
-    }
-    let mut inputs = Vec::new();
-    while let Ok(i) = remote_tap_rx.try_recv() {
-        inputs.push(i);
-    }
     let meta = FixtureMeta {
         format: FIXTURE_FORMAT,
-        start_ms,
-        end_ms,
+        start_ms: journal.start_ms,
+        end_ms: journal.end_ms,
         video: video.name.clone(),
         description: args.description.clone(),
         recorded_with: format!("odbot {}", env!("CARGO_PKG_VERSION")),
         sets: args.sets.clone(),
         fault: String::new(),
+        interrupted: false,
     };
     let config = recorder::fixture_config(&cfg, &frame, waypoints, &video.name);
-    let out = &args.out;
-    fixture::write_fixture(
-        out,
-        &FixtureText {
-            frames: &video.rows,
-            gps: &gps,
-            inputs: &inputs,
-            frame: &frame,
-            meta: &meta,
-            config: &config,
-        },
-    )
-    .map_err(write_failed)?;
+    let toml_path = staging.join("fixture.toml");
+    let text = fixture::fixture_toml(&meta, &config)
+        .map_err(|e| write_failed(fixture::err(&toml_path, e)))?;
+    journal::replace_file(&toml_path, &text).map_err(write_failed)?;
 
-    let run = super::replay::replay_dir(out, &[])?;
+    let run = super::replay::replay_dir(&staging, &[])?;
     super::replay::write_file(
-        &fixture::golden_path(out),
+        &fixture::golden_path(&staging),
         &fixture::trace_text(&run.replayed.trace),
     )?;
+    journal::install(&staging, &args.out, &fixture::FIXTURE_ENTRIES).map_err(write_failed)?;
     eprintln!(
         "recorded {}: {} frames, {} NMEA lines, {} operator inputs, {:.1} s ({:?}); golden trace: {} ticks (replayed at {:.0}x real time)",
-        out.display(),
+        args.out.display(),
         video.rows.len(),
-        gps.len(),
-        inputs.len(),
-        (end_ms - start_ms) as f64 / 1e3,
+        journal.nmea_lines,
+        journal.inputs,
+        (journal.end_ms - journal.start_ms) as f64 / 1e3,
         report.outcome,
         run.replayed.trace.len(),
         run.speed_x()

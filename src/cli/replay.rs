@@ -30,6 +30,8 @@ pub struct ReplayRun {
     /// Virtual duration of the fixture.
     pub duration_ms: u64,
     pub wall_s: f64,
+    /// Files of an interrupted recording whose partial last line was dropped.
+    pub cut_files: Vec<std::path::PathBuf>,
 }
 
 impl ReplayRun {
@@ -81,6 +83,7 @@ pub fn replay_and_record(
         replayed,
         duration_ms: fx.duration_ms(),
         wall_s,
+        cut_files: fx.cut_files,
     })
 }
 
@@ -172,8 +175,11 @@ pub fn run(
 ) -> Result<(), CliError> {
     let golden = fixture::golden_path(dir);
     let regen = regenerate();
+    // A recording cut short (`odbot record` killed, a full disk) has no golden trace: it is
+    // replayed up to where it stopped, and compared with nothing.
+    let interrupted = fixture::is_interrupted(dir).map_err(input)? && !golden.exists();
     // Read the golden trace first: a fixture without one is bad before any work is done.
-    let expected = if regen {
+    let expected = if regen || interrupted {
         None
     } else {
         Some(fixture::read_trace(&golden).map_err(input)?)
@@ -205,6 +211,24 @@ pub fn run(
         run.wall_s,
         run.speed_x()
     );
+    if interrupted {
+        let cut: Vec<String> = run
+            .cut_files
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        eprintln!(
+            "{}: an interrupted recording, replayed up to its last written second ({:.1} s); {}; no golden trace to compare with",
+            dir.display(),
+            run.duration_ms as f64 / 1e3,
+            if cut.is_empty() {
+                "no partial line".to_string()
+            } else {
+                format!("the partial last line of {} dropped", cut.join(", "))
+            }
+        );
+        return Ok(());
+    }
     match expected {
         None => {
             write_file(&golden, &text)?;

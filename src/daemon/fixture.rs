@@ -102,6 +102,11 @@ pub struct FixtureMeta {
     pub sets: Vec<String>,
     #[serde(default)]
     pub fault: String,
+    /// A recording still being written, or cut (`kill -9`, a full disk, a power cut): its
+    /// line files may end in a partial line, which replay drops, and it has no golden trace.
+    /// `odbot record` writes `true` while recording and the final `fixture.toml` without it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub interrupted: bool,
 }
 
 /// A fixture read and checked, ready to replay.
@@ -114,6 +119,8 @@ pub struct Fixture {
     pub frames: Vec<FrameRow>,
     pub gps: Vec<GpsRow>,
     pub commands: Vec<CommandRow>,
+    /// Files of an interrupted recording whose partial last line was dropped.
+    pub cut_files: Vec<PathBuf>,
 }
 
 impl Fixture {
@@ -140,6 +147,33 @@ fn read_text(path: &Path) -> Result<String, ReplayError> {
     let bytes = std::fs::read(path).map_err(|e| ReplayError::at(path, None, e.to_string()))?;
     // NMEA logs may carry binary noise: replace, never refuse, as a serial port would.
     Ok(String::from_utf8_lossy(&bytes).into_owned())
+}
+
+/// The part of an interrupted recording's line file that its writer finished: up to the last
+/// line end (a recording cut mid-write leaves a partial line after it). `None` when nothing
+/// was cut. A finished fixture keeps every line: a missing last line end is not a cut there.
+fn finished_part(text: &str, interrupted: bool) -> Option<&str> {
+    if !interrupted || text.is_empty() || text.ends_with('\n') {
+        return None;
+    }
+    Some(text.rfind('\n').map_or("", |i| &text[..=i]))
+}
+
+/// Reads a line file of the fixture in `dir`, without the partial last line of an
+/// interrupted recording (noted in `cut`).
+fn read_lines_file(
+    path: &Path,
+    interrupted: bool,
+    cut: &mut Vec<PathBuf>,
+) -> Result<String, ReplayError> {
+    let text = read_text(path)?;
+    Ok(match finished_part(&text, interrupted) {
+        Some(part) => {
+            cut.push(path.to_path_buf());
+            part.to_string()
+        }
+        None => text,
+    })
 }
 
 /// Lines with their 1-based numbers, without line ends; blank lines skipped.
@@ -278,9 +312,13 @@ pub fn read_commands_file(path: &Path) -> Result<Vec<CommandRow>, ReplayError> {
     parse_commands(path, &text)
 }
 
-fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReplayError> {
+fn read_frames(
+    dir: &Path,
+    interrupted: bool,
+    cut: &mut Vec<PathBuf>,
+) -> Result<Vec<FrameRow>, ReplayError> {
     let path = dir.join("frames.csv");
-    let text = read_text(&path)?;
+    let text = read_lines_file(&path, interrupted, cut)?;
     let mut rows: Vec<FrameRow> = Vec::new();
     let mut header = false;
     for (n, l) in lines(&text) {
@@ -326,9 +364,13 @@ fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReplayError> {
     Ok(rows)
 }
 
-fn read_gps(dir: &Path) -> Result<Vec<GpsRow>, ReplayError> {
+fn read_gps(
+    dir: &Path,
+    interrupted: bool,
+    cut: &mut Vec<PathBuf>,
+) -> Result<Vec<GpsRow>, ReplayError> {
     let path = dir.join("gps.log");
-    let text = read_text(&path)?;
+    let text = read_lines_file(&path, interrupted, cut)?;
     let mut rows: Vec<GpsRow> = Vec::new();
     for (n, l) in lines(&text) {
         let (stamp, body) = super::gps::split_stamp(l);
@@ -350,12 +392,17 @@ fn read_gps(dir: &Path) -> Result<Vec<GpsRow>, ReplayError> {
     Ok(rows)
 }
 
-fn read_commands(dir: &Path) -> Result<Vec<CommandRow>, ReplayError> {
+fn read_commands(
+    dir: &Path,
+    interrupted: bool,
+    cut: &mut Vec<PathBuf>,
+) -> Result<Vec<CommandRow>, ReplayError> {
     let path = dir.join("commands.jsonl");
     if !path.exists() {
         return Ok(Vec::new()); // optional
     }
-    read_commands_file(&path)
+    let text = read_lines_file(&path, interrupted, cut)?;
+    parse_commands(&path, &text)
 }
 
 fn parse_commands(path: &Path, text: &str) -> Result<Vec<CommandRow>, ReplayError> {
@@ -414,14 +461,22 @@ pub fn load(dir: &Path, sets: &[String]) -> Result<Fixture, ReplayError> {
             "missing (fixture.toml names it)",
         ));
     }
+    let mut cut_files = Vec::new();
+    let interrupted = meta.interrupted;
     Ok(Fixture {
         dir: dir.to_path_buf(),
-        frames: read_frames(dir)?,
-        gps: read_gps(dir)?,
-        commands: read_commands(dir)?,
+        frames: read_frames(dir, interrupted, &mut cut_files)?,
+        gps: read_gps(dir, interrupted, &mut cut_files)?,
+        commands: read_commands(dir, interrupted, &mut cut_files)?,
+        cut_files,
         meta,
         config,
     })
+}
+
+/// Whether the fixture in `dir` is an interrupted recording (`[fixture] interrupted`).
+pub fn is_interrupted(dir: &Path) -> Result<bool, ReplayError> {
+    read_meta(dir).map(|(meta, _)| meta.interrupted)
 }
 
 /// Reads a trace file (the golden one).
@@ -460,25 +515,26 @@ pub(crate) fn err(path: &Path, why: impl std::fmt::Display) -> RecordError {
     }
 }
 
+/// The entries of a fixture directory that its writers make (directories first).
+pub const FIXTURE_ENTRIES: [&str; 8] = [
+    "frames",
+    "expected",
+    "frames.csv",
+    "gps.log",
+    "commands.jsonl",
+    "fixture.toml",
+    "video.mjpeg",
+    "video.y4m",
+];
+
 /// Removes what an earlier recording left in `out` (only the fixture's own files).
 pub fn clear_fixture(out: &Path) -> Result<(), RecordError> {
     std::fs::create_dir_all(out).map_err(|e| err(out, e))?;
-    for d in ["frames", "expected"] {
-        let p = out.join(d);
-        if p.exists() {
+    for name in FIXTURE_ENTRIES {
+        let p = out.join(name);
+        if p.is_dir() {
             std::fs::remove_dir_all(&p).map_err(|e| err(&p, e))?;
-        }
-    }
-    for f in [
-        "frames.csv",
-        "gps.log",
-        "commands.jsonl",
-        "fixture.toml",
-        "video.mjpeg",
-        "video.y4m",
-    ] {
-        let p = out.join(f);
-        if p.exists() {
+        } else if p.exists() {
             std::fs::remove_file(&p).map_err(|e| err(&p, e))?;
         }
     }
@@ -583,7 +639,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("dir");
         std::fs::write(dir.join("gps.log"), "10\t$GPGGA,x\n$GPRMC,no stamp\n").expect("w");
-        match read_gps(&dir) {
+        match read_gps(&dir, false, &mut Vec::new()) {
             Err(ReplayError::BadFixture { line, .. }) => assert_eq!(line, Some(2)),
             other => panic!("{other:?}"),
         }
@@ -592,7 +648,7 @@ mod tests {
             "{\"t_ms\":5,\"topic\":\"cmd/estop\",\"payload\":\"engage\"}\n{\"t_ms\":6,\"topic\"\n",
         )
         .expect("w");
-        match read_commands(&dir) {
+        match read_commands(&dir, false, &mut Vec::new()) {
             Err(e @ ReplayError::BadFixture { .. }) => {
                 assert!(e.to_string().contains("commands.jsonl:2"), "{e}")
             }

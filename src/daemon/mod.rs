@@ -35,6 +35,7 @@ pub mod core;
 pub mod fixture;
 pub mod gps;
 pub mod health;
+pub mod journal;
 pub mod latch;
 pub mod latency;
 pub mod motor;

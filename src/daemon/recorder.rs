@@ -163,14 +163,34 @@ impl VideoRecorder {
         })
     }
 
-    /// Flushes the video; the name and rows for `frames.csv` and `fixture.toml`.
-    pub fn finish(self) -> Result<RecordedVideo, RecordError> {
+    /// The video's name in the fixture once the first frame has chosen it.
+    pub fn name(&self) -> Option<&'static str> {
+        (!matches!(self.video, VideoOut::None)).then(|| self.video.name())
+    }
+
+    /// Hands the buffered video to the kernel (PNG frames are written whole as they come).
+    pub fn flush(&mut self) -> Result<(), RecordError> {
         let name = self.video.name();
-        match self.video {
-            VideoOut::Mjpeg(mut file) | VideoOut::Y4m { mut file, .. } => {
-                file.flush().map_err(|e| err(&self.out.join(name), e))?
+        match &mut self.video {
+            VideoOut::Mjpeg(file) | VideoOut::Y4m { file, .. } => {
+                file.flush().map_err(|e| err(&self.out.join(name), e))
             }
-            VideoOut::Pngs(_) | VideoOut::None => {}
+            VideoOut::Pngs(_) | VideoOut::None => Ok(()),
+        }
+    }
+
+    /// Flushes the video and syncs it to disk; the name and rows for `frames.csv` and
+    /// `fixture.toml`.
+    pub fn finish(mut self) -> Result<RecordedVideo, RecordError> {
+        self.flush()?;
+        let name = self.video.name();
+        let path = self.out.join(name);
+        match &self.video {
+            VideoOut::Mjpeg(file) | VideoOut::Y4m { file, .. } => {
+                file.get_ref().sync_all().map_err(|e| err(&path, e))?
+            }
+            VideoOut::Pngs(_) => super::journal::sync_dir(&path)?,
+            VideoOut::None => {}
         }
         Ok(RecordedVideo {
             name: name.into(),
