@@ -648,6 +648,9 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("avoidance.side_memory_m", 0.0, 10_000.0),
     ("avoidance.side_persist_frames", 1.0, 10_000.0),
     ("avoidance.side_guard_max_m", 0.0, 10_000.0),
+    ("avoidance.slow_from_presence", 0.0, 1.0),
+    // Not 0: a robot that stops at the threshold never drives out of an avoidance episode.
+    ("avoidance.min_speed_fraction", 0.05, 1.0),
     ("limits.max_speed_mps", 0.0, 100.0),
     ("limits.max_reverse_mps", 0.0, 100.0),
     ("limits.max_steer_deg", 0.0, 90.0),
@@ -938,6 +941,14 @@ impl Config {
             format!(
                 "must be in [0, avoidance.threshold], got {}",
                 a.release_threshold
+            ),
+        );
+        check(
+            (0.0..=a.threshold).contains(&a.slow_from_presence),
+            "avoidance.slow_from_presence",
+            format!(
+                "must be in [0, avoidance.threshold], got {}",
+                a.slow_from_presence
             ),
         );
         check(
@@ -1336,6 +1347,48 @@ x = 1
             .expect_err("bad overrides");
         let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
         assert_eq!(keys, ["control.rate_hz", "x.y"]);
+    }
+
+    #[test]
+    fn speed_scaling_reaches_the_controller_and_its_bad_values_name_their_key() {
+        let on = Config::load(
+            None,
+            &[
+                "avoidance.slow_from_presence=0.25".into(),
+                "avoidance.min_speed_fraction=0.5".into(),
+            ],
+        )
+        .expect("valid scaling");
+        let a = on.control_params().avoid;
+        assert!(a.scales_speed() && a.speed_fraction(0.5) < a.speed_fraction(0.2));
+        for (set, key) in [
+            // Above the threshold the ramp would start where avoidance already has.
+            (
+                "avoidance.slow_from_presence=0.6",
+                "avoidance.slow_from_presence",
+            ),
+            (
+                "avoidance.slow_from_presence=-0.1",
+                "avoidance.slow_from_presence",
+            ),
+            (
+                "avoidance.min_speed_fraction=0",
+                "avoidance.min_speed_fraction",
+            ),
+            (
+                "avoidance.min_speed_fraction=1.5",
+                "avoidance.min_speed_fraction",
+            ),
+            (
+                "avoidance.min_speed_fraction=nan",
+                "avoidance.min_speed_fraction",
+            ),
+        ] {
+            let e =
+                Config::parse(DEFAULT_CONFIG_TOML, "t.toml", &[set.to_string()]).expect_err(set);
+            let keys: Vec<&str> = e.problems.iter().map(|p| p.key.as_str()).collect();
+            assert_eq!(keys, [key], "{set}: {e}");
+        }
     }
 
     #[test]

@@ -110,6 +110,18 @@ enum Command {
         /// so a batch can be split over processes).
         #[arg(long, default_value_t = 0)]
         first: usize,
+        /// Hysteresis over the policy's own: once avoiding, keep avoiding until the centre
+        /// presence is at or below this ([0, threshold]; = threshold is off).
+        #[arg(long, value_name = "PRESENCE")]
+        release_threshold: Option<f64>,
+        /// Speed scaled by presence: full speed up to this centre presence, then slower
+        /// ([0, threshold]; takes effect with --min-speed-fraction below 1).
+        #[arg(long, value_name = "PRESENCE")]
+        slow_from: Option<f64>,
+        /// Speed scaled by presence: the fraction of the speed left at the threshold
+        /// ([0.05, 1]; 1 = off).
+        #[arg(long, value_name = "FRACTION")]
+        min_speed_fraction: Option<f64>,
     },
     /// MPEG-7 DCD, HTD, EHD and SCD of the six regions of one image.
     Descriptors {
@@ -344,6 +356,9 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             outcomes,
             ideal_only,
             first,
+            release_threshold,
+            slow_from,
+            min_speed_fraction,
         } => odbot::cli::simulate::run(odbot::cli::simulate::SimulateArgs {
             scenario,
             random,
@@ -364,6 +379,11 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             outcomes,
             ideal_only,
             first,
+            options: odbot::cli::simulate::AvoidOptions {
+                release_threshold,
+                slow_from_presence: slow_from,
+                min_speed_fraction,
+            },
         }),
         Command::Gps { source, baud, json } => odbot::cli::gps::run(&source, baud, json),
         Command::Synth {

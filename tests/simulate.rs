@@ -203,3 +203,63 @@ fn a_random_batch_defaults_to_the_side_aware_policy() {
         "the thesis rule is still there by name"
     );
 }
+
+#[test]
+fn speed_scaling_slows_the_robot_near_obstacles_and_the_batch_reports_its_cost() {
+    let batch = |extra: &[&str]| {
+        let mut args = vec![
+            "simulate",
+            "--random",
+            "12",
+            "--seed",
+            "5",
+            "--ideal-only",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let out = odbot(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<Value>(&out.stdout).unwrap()
+    };
+    let off = batch(&["--min-speed-fraction", "1"]);
+    let on = batch(&["--slow-from", "0.3", "--min-speed-fraction", "0.5"]);
+    assert_eq!(on["min_speed_fraction"], 0.5, "{on}");
+    assert_eq!(on["slow_from_presence"], 0.3);
+    let time = |v: &Value| v["ideal"]["mean_time_to_target_s"].as_f64().unwrap();
+    // The same missions, slower near each obstacle: they take longer, with no more
+    // collisions.
+    assert!(
+        time(&on) > time(&off),
+        "{} s vs {} s",
+        time(&on),
+        time(&off)
+    );
+    assert!(time(&off) > 5.0, "8-20 m missions at 1 m/s: {}", time(&off));
+    assert!(
+        on["ideal"]["collisions"].as_u64() <= off["ideal"]["collisions"].as_u64(),
+        "{on}\n{off}"
+    );
+    let worst = on["ideal"]["worst_min_clearance_m"].as_f64().unwrap();
+    assert!(worst <= on["ideal"]["mean_min_clearance_m"].as_f64().unwrap());
+    // Hysteresis off: the release threshold is the threshold.
+    assert_eq!(
+        batch(&["--release-threshold", "0.55"])["release_threshold"],
+        0.55
+    );
+    // A value the daemon's configuration would refuse is refused here too.
+    let out = odbot(&[
+        "simulate",
+        "--random",
+        "1",
+        "--ideal-only",
+        "--min-speed-fraction",
+        "0",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--min-speed-fraction"), "{err}");
+}

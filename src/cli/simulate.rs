@@ -38,6 +38,63 @@ pub struct SimulateArgs {
     /// `--random`: start at this scenario index (scenario i is the same whatever N, so a
     /// batch can be split over processes).
     pub first: usize,
+    /// Hysteresis and speed scaling over the policy's own values.
+    pub options: AvoidOptions,
+}
+
+/// `--release-threshold`, `--slow-from` and `--min-speed-fraction`: the avoidance options
+/// measured on top of a policy (`None` = the policy's or the scenario's value).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AvoidOptions {
+    pub release_threshold: Option<f64>,
+    pub slow_from_presence: Option<f64>,
+    pub min_speed_fraction: Option<f64>,
+}
+
+impl AvoidOptions {
+    /// Applies the options to a world's avoidance parameters, refusing values the daemon's
+    /// configuration would refuse too (same ranges as `avoidance.*` in src/config.rs).
+    fn apply(&self, world: &mut World) -> Result<(), CliError> {
+        let a = &mut world.control.avoid;
+        let within = |name: &str, v: f64, lo: f64, hi: f64| {
+            if (lo..=hi).contains(&v) {
+                Ok(v)
+            } else {
+                Err(CliError::Input(anyhow::anyhow!(
+                    "{name} must be in [{lo}, {hi}] (the avoidance threshold is {}), got {v}",
+                    a.threshold
+                )))
+            }
+        };
+        if let Some(v) = self.release_threshold {
+            a.release_threshold = within("--release-threshold", v, 0.0, a.threshold)?;
+        }
+        if let Some(v) = self.slow_from_presence {
+            a.slow_from_presence = within("--slow-from", v, 0.0, a.threshold)?;
+        }
+        if let Some(v) = self.min_speed_fraction {
+            a.min_speed_fraction = within("--min-speed-fraction", v, 0.05, 1.0)?;
+        }
+        Ok(())
+    }
+}
+
+/// The avoidance options a run used, for the summaries.
+fn describe_options(a: &AvoidParams) -> String {
+    let hysteresis = if a.release_threshold < a.threshold {
+        format!("release threshold {:.2}", a.release_threshold)
+    } else {
+        "no hysteresis".to_string()
+    };
+    let speed = if a.scales_speed() {
+        format!(
+            "speed scaled from presence {:.2} to {:.2} of it at {:.2}",
+            a.slow_from_presence, a.min_speed_fraction, a.threshold
+        )
+    } else {
+        "speed not scaled".to_string()
+    };
+    format!("{hysteresis}, {speed}")
 }
 
 /// Avoidance policy for the run: the thesis' as the scenario says, with hysteresis and a
@@ -94,7 +151,11 @@ struct ScenarioReport<'a> {
     turning_point_discrepancy_m: Option<f64>,
 }
 
-fn load_world(path: Option<&Path>, policy: Policy) -> Result<(World, String), CliError> {
+fn load_world(
+    path: Option<&Path>,
+    policy: Policy,
+    options: &AvoidOptions,
+) -> Result<(World, String), CliError> {
     let (mut scenario, name) = match path {
         Some(p) => (
             Scenario::load(p).map_err(|e| CliError::Input(e.into()))?,
@@ -115,7 +176,8 @@ fn load_world(path: Option<&Path>, policy: Policy) -> Result<(World, String), Cl
     let label = path.map_or("config/scenarios/table6.toml (built in)".into(), |p| {
         p.display().to_string()
     });
-    let world = World::new(scenario, &label).map_err(|e| CliError::Input(e.into()))?;
+    let mut world = World::new(scenario, &label).map_err(|e| CliError::Input(e.into()))?;
+    options.apply(&mut world)?;
     Ok((world, name))
 }
 
@@ -132,11 +194,12 @@ pub fn run(args: SimulateArgs) -> Result<(), CliError> {
                 ideal_only: args.ideal_only,
                 first: args.first,
                 csv: args.csv.as_deref(),
+                options: args.options,
             },
             &model,
         );
     }
-    let (world, name) = load_world(args.scenario.as_deref(), args.policy)?;
+    let (world, name) = load_world(args.scenario.as_deref(), args.policy, &args.options)?;
     // The command's --model, else the scenario's own, else the default.
     let model =
         load_model(args.model.as_deref().or(world.scenario.model.as_deref())).bad_input()?;
@@ -397,8 +460,14 @@ struct Stats {
     not_reached: usize,
     mean_min_clearance_m: f64,
     mean_path_length_ratio: f64,
+    /// The lowest min clearance of any run (negative = the deepest collision).
+    worst_min_clearance_m: f64,
+    /// Mean virtual time from start to target over the successful runs.
+    mean_time_to_target_s: f64,
     #[serde(skip)]
     successes: usize,
+    #[serde(skip)]
+    time_sum_s: f64,
     #[serde(skip)]
     clearance_sum: f64,
     #[serde(skip)]
@@ -409,8 +478,13 @@ struct Stats {
 
 impl Stats {
     fn add(&mut self, r: &RunResult, ideal_length_m: f64) {
+        let first = self.successes + self.collisions + self.not_reached == 0;
+        if first || r.min_clearance_m < self.worst_min_clearance_m {
+            self.worst_min_clearance_m = r.min_clearance_m;
+        }
         if r.reached && !r.collided {
             self.successes += 1;
+            self.time_sum_s += r.time_s;
         }
         if r.collided {
             self.collisions += 1;
@@ -428,6 +502,7 @@ impl Stats {
         self.success_rate = self.successes as f64 / n.max(1) as f64;
         self.mean_min_clearance_m = self.clearance_sum / n.max(1) as f64;
         self.mean_path_length_ratio = self.ratio_sum / self.ratio_count.max(1) as f64;
+        self.mean_time_to_target_s = self.time_sum_s / self.successes.max(1) as f64;
     }
 }
 
@@ -442,6 +517,7 @@ struct RandomArgs<'a> {
     first: usize,
     /// Per-step traces of every run (controller named `<name>#<scenario>`).
     csv: Option<&'a Path>,
+    options: AvoidOptions,
 }
 
 /// Signed distance of each obstacle from the straight start-to-target line (positive = right
@@ -481,7 +557,7 @@ fn outcome_row(i: usize, world: &World, r: &RunResult) -> String {
     let c = r.collision.as_ref();
     let opt = |v: Option<String>| v.unwrap_or_default();
     format!(
-        "{i},{},{},{},{},{:.4},{:.3},{},{},{},{},{},{},{},{},{},{}",
+        "{i},{},{},{},{},{:.4},{:.3},{},{},{},{},{},{},{},{},{},{},{:.2}",
         r.controller,
         world.discs.len(),
         r.reached,
@@ -498,10 +574,11 @@ fn outcome_row(i: usize, world: &World, r: &RunResult) -> String {
         opt(c.map(|c| format!("{:.1}", c.bearing_deg))),
         opt(c.map(|c| c.avoiding.to_string())),
         opt(c.and_then(|c| c.steps_since_avoidance.map(|s| s.to_string()))),
+        r.time_s,
     )
 }
 
-const OUTCOMES_HEADER: &str = "scenario,controller,obstacles,reached,collided,min_clearance_m,path_length_m,steps,turns,turn_sides,obstacle_offsets_m,obstacle_diameters_m,hit_obstacle,hit_offset_m,hit_bearing_deg,hit_while_avoiding,hit_steps_since_avoidance";
+const OUTCOMES_HEADER: &str = "scenario,controller,obstacles,reached,collided,min_clearance_m,path_length_m,steps,turns,turn_sides,obstacle_offsets_m,obstacle_diameters_m,hit_obstacle,hit_offset_m,hit_bearing_deg,hit_while_avoiding,hit_steps_since_avoidance,time_s";
 
 fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Result<(), CliError> {
     let RandomArgs {
@@ -541,11 +618,14 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
     let mut vision_s = 0.0;
     let count = n.saturating_sub(first);
     let mut traces: Vec<RunResult> = Vec::new();
+    let mut options = None;
     for i in first..n {
         let mut scenario = random::scenario(seed, i);
         apply_policy(&mut scenario, policy);
-        let world = World::new(scenario, &format!("random scenario {i}"))
+        let mut world = World::new(scenario, &format!("random scenario {i}"))
             .map_err(|e| CliError::Runtime(e.into()))?;
+        args.options.apply(&mut world)?;
+        options.get_or_insert(world.control.avoid);
         let id = closed_loop::run(
             &world,
             &mut IdealEstimator {
@@ -634,6 +714,11 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
             "wall_time_s": secs, "vision_steps": steps,
             "vision_ms_per_step": 1e3 * vision_s / steps.max(1) as f64,
         });
+        if let Some(a) = &options {
+            obj["release_threshold"] = a.release_threshold.into();
+            obj["slow_from_presence"] = a.slow_from_presence.into();
+            obj["min_speed_fraction"] = a.min_speed_fraction.into();
+        }
         for (name, st) in &controllers {
             obj[*name] = serde_json::to_value(st).failed()?;
         }
@@ -643,16 +728,21 @@ fn run_random(args: &RandomArgs, model: &crate::perception::model::Model) -> Res
             "{count} random scenarios ({first}..{n}), seed {seed}, policy {}:",
             policy.name()
         );
+        if let Some(a) = &options {
+            println!("  options: {}", describe_options(a));
+        }
         for (name, s) in &controllers {
             println!(
-                "  {:<7} success {:>5.1} % ({} of {count}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}",
+                "  {:<7} success {:>5.1} % ({} of {count}), collisions {}, not reached {}, mean min clearance {:.2} m, mean path length / ideal {:.3}, worst min clearance {:.2} m, mean time to target {:.1} s",
                 name,
                 100.0 * s.success_rate,
                 s.successes,
                 s.collisions,
                 s.not_reached,
                 s.mean_min_clearance_m,
-                s.mean_path_length_ratio
+                s.mean_path_length_ratio,
+                s.worst_min_clearance_m,
+                s.mean_time_to_target_s
             );
         }
         for f in &failures {

@@ -10,6 +10,12 @@
 //! steering back into an obstacle that is still in the half of the view it was left in. The
 //! controller ([`super::controller`]) steps the [`Avoider`] once per tick and passes its
 //! navigation steering through [`Avoider::shape_nav`].
+//!
+//! Two options work with any policy: hysteresis (`release_threshold` below `threshold`: an
+//! episode runs until the presence falls to the lower value) and speed scaled by presence
+//! ([`AvoidParams::speed_fraction`]: slower as the presence rises towards the threshold, so an
+//! obstacle is seen in more frames per metre while it is near). Both are off in the thesis'
+//! rule ([`AvoidParams::default`]); docs/avoidance.md has what each buys in the simulator.
 
 use serde::{Deserialize, Serialize};
 
@@ -105,6 +111,25 @@ pub struct AvoidParams {
     /// the centre region, which avoidance watches.
     #[serde(default = "default_side_guard_max")]
     pub side_guard_max_m: f64,
+    /// Speed scaled by presence: at a centre presence at or below this the robot drives at
+    /// full speed; above it the speed falls linearly to `min_speed_fraction` of the commanded
+    /// speed at `threshold` (and stays there while the presence is above). Presence, [0,
+    /// threshold].
+    #[serde(default = "default_slow_from")]
+    pub slow_from_presence: f64,
+    /// Speed scaled by presence: the fraction of the commanded speed (navigation's or
+    /// `speed_mps` while avoiding) left at and above `threshold`, (0, 1]; 1 = off (the thesis).
+    #[serde(default = "default_min_speed_fraction")]
+    pub min_speed_fraction: f64,
+}
+
+fn default_slow_from() -> f64 {
+    0.3
+}
+
+// Off: the thesis drove at one speed.
+fn default_min_speed_fraction() -> f64 {
+    1.0
 }
 
 fn default_side_persist() -> u32 {
@@ -165,6 +190,37 @@ impl Default for AvoidParams {
             side_memory_m: default_side_memory(),
             side_persist_frames: default_side_persist(),
             side_guard_max_m: default_side_guard_max(),
+            slow_from_presence: default_slow_from(),
+            min_speed_fraction: default_min_speed_fraction(),
+        }
+    }
+}
+
+impl AvoidParams {
+    /// Whether speed scaling by presence is on (`min_speed_fraction` below 1).
+    pub fn scales_speed(&self) -> bool {
+        self.min_speed_fraction < 1.0
+    }
+
+    /// The fraction of the commanded speed to drive at, for the centre presence `presence`:
+    /// 1 at or below `slow_from_presence`, falling linearly to `min_speed_fraction` at
+    /// `threshold` and above. 1 whenever scaling is off; a non-finite presence (never from
+    /// the perception stage) counts as the slowest.
+    pub fn speed_fraction(&self, presence: f64) -> f64 {
+        if !self.scales_speed() {
+            return 1.0;
+        }
+        let slowest = self.min_speed_fraction.clamp(0.0, 1.0);
+        if !presence.is_finite() {
+            return slowest;
+        }
+        let span = self.threshold - self.slow_from_presence;
+        if presence <= self.slow_from_presence {
+            1.0
+        } else if presence >= self.threshold || span <= 0.0 {
+            slowest
+        } else {
+            1.0 - (1.0 - slowest) * (presence - self.slow_from_presence) / span
         }
     }
 }
@@ -529,6 +585,42 @@ mod tests {
             AvoidStep::Avoid { started: false, .. }
         ));
         assert_eq!(a.step(&p, reading(0.3)), AvoidStep::Ended);
+    }
+
+    #[test]
+    fn speed_fraction_falls_from_slow_from_to_the_threshold_and_is_one_when_off() {
+        let off = AvoidParams::default();
+        for p in [0.0, 0.3, 0.5, 0.9, f64::NAN] {
+            assert_eq!(off.speed_fraction(p), 1.0, "off at {p}");
+        }
+        let on = AvoidParams {
+            slow_from_presence: 0.25,
+            min_speed_fraction: 0.4,
+            ..AvoidParams::default()
+        };
+        assert_eq!(on.speed_fraction(0.1), 1.0);
+        assert_eq!(on.speed_fraction(0.25), 1.0);
+        assert!(
+            (on.speed_fraction(0.4) - 0.7).abs() < 1e-12,
+            "half way: 1 - 0.6 / 2"
+        );
+        assert_eq!(on.speed_fraction(0.55), 0.4);
+        assert_eq!(on.speed_fraction(0.95), 0.4);
+        assert_eq!(on.speed_fraction(f64::INFINITY), 0.4);
+        assert_eq!(on.speed_fraction(f64::NAN), 0.4, "unknown = slowest");
+        let mut prev = 1.0;
+        for i in 0..=100 {
+            let f = on.speed_fraction(f64::from(i) / 100.0);
+            assert!(f <= prev && (0.4..=1.0).contains(&f), "monotone, bounded");
+            prev = f;
+        }
+        // slow_from at the threshold: a step to the slowest speed above it.
+        let step = AvoidParams {
+            slow_from_presence: 0.55,
+            ..on
+        };
+        assert_eq!(step.speed_fraction(0.55), 1.0);
+        assert_eq!(step.speed_fraction(0.56), 0.4);
     }
 
     #[test]

@@ -565,7 +565,7 @@ impl Controller {
             }
             NavStep::Idle => return MotorCommand::STOP,
         };
-        let command = match self.avoider.step_nav(
+        let mut command = match self.avoider.step_nav(
             &self.params.avoid,
             per.presence,
             per.frame,
@@ -617,6 +617,9 @@ impl Controller {
                 }
             }
         };
+        // Speed scaled by presence (off = 1): slower the nearer the centre presence is to the
+        // threshold, while navigating and while avoiding alike.
+        command.speed_mps *= self.params.avoid.speed_fraction(per.presence.centre);
         self.last_auto = Some((t_ms, command.speed_mps));
         command
     }
@@ -684,6 +687,91 @@ mod tests {
         let o = tick(&mut c, 200, 0.2, &[]);
         assert_eq!(o.command.steer_deg, 0.0);
         assert_eq!(kinds(&o), vec![EventKind::AvoidanceEnd]);
+    }
+
+    /// Auto controller with speed scaling from presence 0.3 down to half speed at 0.55.
+    fn slowing() -> Controller {
+        let mut params = ControlParams::default();
+        params.avoid.slow_from_presence = 0.3;
+        params.avoid.min_speed_fraction = 0.5;
+        Controller::new(params, Mode::Auto, vec![Enu::new(0.0, 10.0)])
+    }
+
+    #[test]
+    fn with_speed_scaling_the_robot_drives_slower_as_presence_rises() {
+        let mut c = slowing();
+        let far = tick(&mut c, 0, 0.2, &[]).command.speed_mps;
+        let near = tick(&mut c, 100, 0.5, &[]).command.speed_mps;
+        assert_eq!(far, 1.0, "full speed below slow_from_presence");
+        assert!(near < far, "{near} at 0.5 vs {far} at 0.2");
+        // Linear: 0.5 is 80 % of the way from 0.3 to 0.55, so 1 - 0.8 * 0.5 = 0.6 of 1 m/s.
+        assert!((near - 0.6).abs() < 1e-9, "{near}");
+        // Avoiding (presence above the threshold): the slowest fraction of the avoid speed.
+        let o = tick(&mut c, 200, 0.8, &[]);
+        assert!(o.snapshot.avoiding);
+        assert_eq!(o.command.speed_mps, 0.5);
+        assert_eq!(o.command.steer_deg, 30.0, "steering is not scaled");
+        // Clear again: back to full speed.
+        assert_eq!(tick(&mut c, 300, 0.1, &[]).command.speed_mps, 1.0);
+    }
+
+    #[test]
+    fn with_the_options_off_speed_and_avoidance_are_the_thesis_rule() {
+        // The defaults (the thesis): one speed whatever the presence, and an episode ends as
+        // soon as the presence is back at the threshold.
+        let mut c = auto();
+        for (t, p) in [(0, 0.2), (100, 0.5), (200, 0.54)] {
+            let o = tick(&mut c, t, p, &[]);
+            assert_eq!(
+                o.command,
+                MotorCommand {
+                    speed_mps: 1.0,
+                    steer_deg: 0.0
+                },
+                "{p}"
+            );
+        }
+        let o = tick(&mut c, 300, 0.6, &[]);
+        assert_eq!(
+            o.command,
+            MotorCommand {
+                speed_mps: 1.0,
+                steer_deg: 30.0
+            }
+        );
+        let o = tick(&mut c, 400, 0.5, &[]);
+        assert!(!o.snapshot.avoiding, "no hysteresis: 0.5 ends the episode");
+        assert_eq!(kinds(&o), vec![EventKind::AvoidanceEnd]);
+        assert_eq!(o.command.speed_mps, 1.0);
+        // A scaling start point with min_speed_fraction 1 is still off.
+        let mut params = ControlParams::default();
+        params.avoid.slow_from_presence = 0.0;
+        let mut c = Controller::new(params, Mode::Auto, vec![Enu::new(0.0, 10.0)]);
+        assert_eq!(tick(&mut c, 0, 0.5, &[]).command.speed_mps, 1.0);
+    }
+
+    #[test]
+    fn with_hysteresis_a_presence_dipping_below_the_threshold_keeps_avoiding() {
+        let mut params = ControlParams::default();
+        params.avoid.release_threshold = 0.35;
+        let mut c = Controller::new(params, Mode::Auto, vec![Enu::new(0.0, 10.0)]);
+        assert!(
+            !tick(&mut c, 0, 0.5, &[]).snapshot.avoiding,
+            "0.5 does not start"
+        );
+        let o = tick(&mut c, 100, 0.6, &[]);
+        assert_eq!(kinds(&o), vec![EventKind::AvoidanceStart]);
+        for (t, p) in [(200, 0.5), (300, 0.4), (400, 0.36)] {
+            let o = tick(&mut c, t, p, &[]);
+            assert!(
+                o.snapshot.avoiding && o.command.steer_deg == 30.0,
+                "{p}: {o:?}"
+            );
+            assert_eq!(kinds(&o), vec![], "one episode");
+        }
+        let o = tick(&mut c, 500, 0.35, &[]);
+        assert_eq!(kinds(&o), vec![EventKind::AvoidanceEnd]);
+        assert_eq!(o.command.steer_deg, 0.0);
     }
 
     #[test]

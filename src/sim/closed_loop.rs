@@ -205,6 +205,10 @@ pub struct RunResult {
     pub turn_sides: Vec<Side>,
     /// Where and how the run collided (extra field; `null` without a collision).
     pub collision: Option<Collision>,
+    /// Virtual time of the run's last tick: the time to target when it was reached (not in
+    /// the JSON of interfaces.md; the `--random` summary and outcomes report it).
+    #[serde(skip)]
+    pub time_s: f64,
     #[serde(skip)]
     pub trace: Vec<StepRecord>,
     #[serde(skip)]
@@ -289,6 +293,7 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
         steps: 0,
         turn_sides: Vec::new(),
         collision: None,
+        time_s: 0.0,
         trace: Vec::new(),
         render_ms: 0.0,
         estimate_ms: 0.0,
@@ -391,6 +396,7 @@ pub fn run(world: &World, estimator: &mut dyn Estimator) -> RunResult {
             clearance_m: clearance,
         });
         result.steps = step + 1;
+        result.time_s = t_ms as f64 / 1000.0;
         if result.reached {
             break;
         }
