@@ -166,27 +166,30 @@ fn random_outcomes_name_every_scenario_and_the_side_policy_beats_the_thesis_on_t
     );
 }
 
+/// `odbot simulate --random COUNT --seed SEED --ideal-only --json` plus `extra`: the summary.
+fn ideal_batch(count: &str, seed: &str, extra: &[&str]) -> Value {
+    let mut args = vec![
+        "simulate",
+        "--random",
+        count,
+        "--seed",
+        seed,
+        "--ideal-only",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let out = odbot(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice::<Value>(&out.stdout).expect("simulate --json output")
+}
+
 #[test]
 fn a_random_batch_defaults_to_the_side_aware_policy() {
-    let batch = |extra: &[&str]| {
-        let mut args = vec![
-            "simulate",
-            "--random",
-            "4",
-            "--seed",
-            "3",
-            "--ideal-only",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        let out = odbot(&args);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice::<Value>(&out.stdout).unwrap()
-    };
+    let batch = |extra: &[&str]| ideal_batch("4", "3", extra);
     let default = batch(&[]);
     assert_eq!(
         default["policy"], "freer_side",
@@ -203,25 +206,7 @@ fn a_random_batch_defaults_to_the_side_aware_policy() {
 
 #[test]
 fn speed_scaling_slows_the_robot_near_obstacles_and_the_batch_reports_its_cost() {
-    let batch = |extra: &[&str]| {
-        let mut args = vec![
-            "simulate",
-            "--random",
-            "12",
-            "--seed",
-            "5",
-            "--ideal-only",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        let out = odbot(&args);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice::<Value>(&out.stdout).unwrap()
-    };
+    let batch = |extra: &[&str]| ideal_batch("12", "5", extra);
     let off = batch(&["--min-speed-fraction", "1"]);
     let on = batch(&["--slow-from", "0.3", "--min-speed-fraction", "0.5"]);
     assert_eq!(on["min_speed_fraction"], 0.5, "{on}");
