@@ -1,0 +1,9 @@
+//! AFL++ harness for the `mjpeg` target (fuzz/targets.rs).
+
+#[path = "../../targets.rs"]
+#[allow(dead_code)]
+mod targets;
+
+fn main() {
+    afl::fuzz!(|data: &[u8]| targets::mjpeg(data));
+}
