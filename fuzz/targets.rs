@@ -96,12 +96,15 @@ pub fn frame_names(data: &[u8]) {
         .iter()
         .map(|n| String::from_utf8_lossy(n).into_owned())
         .collect();
-    for a in &lossy {
+    // The order checks are cubic in the names: on the first 24 only (the first campaign's
+    // "hangs" of this target were this loop over 50-200 long names, not the code under test).
+    let checked = &lossy[..lossy.len().min(24)];
+    for a in checked {
         assert_eq!(frame_order(a, a), Ordering::Equal, "{a:?} against itself");
-        for b in &lossy {
+        for b in checked {
             let ab = frame_order(a, b);
             assert_eq!(ab, frame_order(b, a).reverse(), "{a:?} vs {b:?}");
-            for c in &lossy {
+            for c in checked {
                 if ab != Ordering::Greater && frame_order(b, c) != Ordering::Greater {
                     assert_ne!(frame_order(a, c), Ordering::Greater, "{a:?} {b:?} {c:?}");
                 }
