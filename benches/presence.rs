@@ -53,5 +53,42 @@ fn presence_throughput(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, presence_throughput);
+/// What the robot computes per frame with its defaults (the `robust` model, the side
+/// presences its `freer_side` policy reads): centre and sides, on both DCD paths and on one,
+/// two and three threads, in one group so the ratios come from one run. Frames: video C's,
+/// in turn (the first is the reference).
+///
+/// Run: `cargo bench --bench presence -- robot_frame`
+fn robot_frame(c: &mut Criterion) {
+    use odbot::vision::dcd::fast::DcdPath;
+    let frames: Vec<_> = synth::generate(SynthKind::C).map(|f| f.image).collect();
+    let model = odbot::perception::model::builtin_by_name("robust")
+        .expect("a built-in name")
+        .expect("built-in model");
+    let mut g = c.benchmark_group("robot_frame");
+    for path in [DcdPath::Exact, DcdPath::Fast] {
+        for threads in [1, 2, 3] {
+            let mut p = Perception::with_dcd_path(&model, None, None, Some(path)).expect("model");
+            p.enable_sides();
+            p.set_threads(threads);
+            p.process(&frames[0]).expect("reference");
+            let mut i = 0;
+            g.bench_function(format!("{}/threads_{threads}", path.name()), |b| {
+                b.iter(|| {
+                    i = i % (frames.len() - 1) + 1;
+                    let f = &frames[i];
+                    let centre = p.process(f).expect("features").presence;
+                    let sides = p
+                        .process_sides(f)
+                        .expect("sides on")
+                        .expect("side features");
+                    black_box(centre + sides.left + sides.right)
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, presence_throughput, robot_frame);
 criterion_main!(benches);

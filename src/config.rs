@@ -220,6 +220,23 @@ pub struct PerceptionConfig {
     /// DCD extractor of the per-frame features: exact (conformance) or fast (histogram).
     #[serde(default)]
     pub dcd_path: crate::vision::dcd::fast::DcdPath,
+    /// Threads one frame's descriptors may use (0 = the available cores, at most
+    /// [`MAX_FRAME_PARTS`](crate::perception::features::MAX_FRAME_PARTS)): the centre and the
+    /// side regions at once, for a lower capture-to-command latency. 1 = one thread.
+    #[serde(default)]
+    pub threads: u32,
+}
+
+impl PerceptionConfig {
+    /// `threads` resolved: 0 becomes the available cores; capped at the frame's parts.
+    pub fn frame_threads(&self) -> usize {
+        let cap = crate::perception::features::MAX_FRAME_PARTS;
+        match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n as usize,
+        }
+        .clamp(1, cap)
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -408,6 +425,7 @@ impl Default for Config {
             perception: PerceptionConfig {
                 model: crate::perception::model::DEFAULT_MODEL_NAME.to_string(),
                 dcd_path: crate::vision::dcd::fast::DcdPath::Exact,
+                threads: 0,
             },
             control: ControlConfig {
                 rate_hz: 20.0,
@@ -698,6 +716,7 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("avoidance.slow_from_presence", 0.0, 1.0),
     // Not 0: a robot that stops at the threshold never drives out of an avoidance episode.
     ("avoidance.min_speed_fraction", 0.05, 1.0),
+    ("perception.threads", 0.0, 3.0),
     ("limits.max_speed_mps", 0.0, 100.0),
     ("limits.max_reverse_mps", 0.0, 100.0),
     ("limits.max_steer_deg", 0.0, 90.0),

@@ -1,7 +1,8 @@
 //! Index-ordered work on a few threads: `count` independent jobs, each worker taking the next
 //! index when it is done with one, results filed by index so the output does not depend on the
 //! thread count or on which job finished first. The recipes describe their sequences and
-//! `odbot evaluate` runs its sequences through it.
+//! `odbot evaluate` runs its sequences through it. [`run_parts`] is the small-grained twin:
+//! the few parts of one frame's descriptors at once.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -51,6 +52,47 @@ pub fn map_indexed<T: Send, E: Send>(
     Ok(slots.into_inner().unwrap_or_else(|p| p.into_inner()))
 }
 
+/// One part of a piece of work for [`run_parts`].
+pub type Part<'a> = Box<dyn FnOnce() + Send + 'a>;
+
+/// Runs `first` on this thread and every part of `rest` on a scoped thread of its own, all at
+/// once, and returns when all are done (the regions of one frame: milliseconds each, so a
+/// thread per part and frame costs little next to them; tens of microseconds). A part whose
+/// thread cannot be started runs on this thread after `first`, so the work is always done; a
+/// part that panicked re-raises its panic here, as it would have run here.
+pub fn run_parts<'a>(first: impl FnOnce(), rest: Vec<Part<'a>>) {
+    // Each part waits in a cell its thread takes it from: a thread that fails to start
+    // leaves it there for this thread.
+    let cells: Vec<Mutex<Option<Part<'a>>>> =
+        rest.into_iter().map(|p| Mutex::new(Some(p))).collect();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = cells
+            .iter()
+            .map(|cell| {
+                std::thread::Builder::new()
+                    .name("odbot-part".into())
+                    .spawn_scoped(scope, move || {
+                        let part = cell.lock().ok().and_then(|mut c| c.take());
+                        if let Some(part) = part {
+                            part();
+                        }
+                    })
+                    .ok()
+            })
+            .collect();
+        first();
+        for (cell, handle) in cells.iter().zip(handles) {
+            if let Some(Err(panic)) = handle.map(|h| h.join()) {
+                std::panic::resume_unwind(panic);
+            }
+            let left = cell.lock().ok().and_then(|mut c| c.take());
+            if let Some(part) = left {
+                part();
+            }
+        }
+    });
+}
+
 /// A worker thread of [`map_indexed`] panicked (a bug, not bad input).
 #[derive(Debug, thiserror::Error)]
 #[error("a worker thread panicked")]
@@ -59,6 +101,31 @@ pub struct WorkerPanicked;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_part_runs_once_and_on_another_thread_than_the_first() {
+        let here = std::thread::current().id();
+        let (mut a, mut b, mut c) = (None, None, None);
+        run_parts(
+            || a = Some(std::thread::current().id()),
+            vec![
+                Box::new(|| b = Some(std::thread::current().id())),
+                Box::new(|| c = Some(std::thread::current().id())),
+            ],
+        );
+        assert_eq!(a, Some(here));
+        let (b, c) = (b.expect("part 1 ran"), c.expect("part 2 ran"));
+        assert!(
+            b != here && c != here && b != c,
+            "each part has its own thread"
+        );
+    }
+
+    #[test]
+    #[should_panic(expected = "part failed")]
+    fn a_panic_in_a_part_reaches_the_caller() {
+        run_parts(|| {}, vec![Box::new(|| panic!("part failed"))]);
+    }
 
     #[test]
     fn results_come_back_in_index_order_whatever_the_thread_count() {

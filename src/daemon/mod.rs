@@ -303,8 +303,11 @@ pub fn load_perception(cfg: &Config) -> Result<Perception, DaemonError> {
     };
     let model = crate::perception::model::resolve(spec)
         .map_err(|e| setup(format!("perception.model: {e}")))?;
-    Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path))
-        .map_err(|e| setup(format!("perception.model: {e}")))
+    let mut perception =
+        Perception::with_dcd_path(&model, None, None, Some(cfg.perception.dcd_path))
+            .map_err(|e| setup(format!("perception.model: {e}")))?;
+    perception.set_threads(cfg.perception.frame_threads());
+    Ok(perception)
 }
 
 /// Reads the e-stop latch from `robot.state_dir`: the recorder that keeps the file current

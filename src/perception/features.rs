@@ -20,6 +20,8 @@
 //! [`super::condition`] halved its resolution and/or normalised its gain.
 
 use super::condition::{Conditioner, Conditioning};
+use super::sides::{SideDescriptors, SideExtractor};
+use crate::par::run_parts;
 use crate::vision::dcd::fast::DcdPath;
 use crate::vision::htd::{HtdError, HtdMode};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
@@ -223,7 +225,13 @@ pub struct FeatureExtractor {
     conditioner: Conditioner,
     x: Extractors,
     reference: Option<FrameDescriptors>,
+    /// Threads one frame's descriptors may use ([`FeatureExtractor::set_threads`]).
+    threads: usize,
 }
+
+/// Most threads one frame's descriptors are split over: the centre's DCDs, the centre's
+/// texture and edges, and the side regions (the parts of [`FeatureExtractor::describe_with_sides`]).
+pub const MAX_FRAME_PARTS: usize = 3;
 
 impl FeatureExtractor {
     pub fn new(settings: FeatureSettings) -> Self {
@@ -232,11 +240,25 @@ impl FeatureExtractor {
             conditioner: Conditioner::new(settings.conditioning),
             x: Extractors::new(settings),
             reference: None,
+            threads: 1,
         }
     }
 
     pub fn settings(&self) -> FeatureSettings {
         self.settings
+    }
+
+    /// Lets one frame's descriptors run on up to `threads` threads (1, the default, is all on
+    /// the caller's thread; more than [`MAX_FRAME_PARTS`] adds nothing). The values do not
+    /// depend on it: each part has its own extractor, and the parts are joined before the
+    /// features are computed. Worth it where one frame's latency counts (the daemon);
+    /// callers that already run many sequences in parallel keep 1.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
     }
 
     /// The frame the last [`FeatureExtractor::describe`] described, when conditioning changed
@@ -248,22 +270,69 @@ impl FeatureExtractor {
     /// Describes a frame (the per-frame descriptor set: DCD centre and whole, HTD and EHD
     /// centre), after the settings' conditioning. Sizes in the result are the camera frame's.
     pub fn describe(&mut self, frame: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
+        self.describe_with_sides(frame, None).0
+    }
+
+    /// [`FeatureExtractor::describe`], and with `sides` the side regions of the same
+    /// conditioned frame too, split over [`FeatureExtractor::threads`] threads: the centre's
+    /// two DCDs (one grouping of the frame's colours), the centre's HTD and EHD, and the
+    /// sides. With two threads the centre runs beside the sides (or, without sides, the DCDs
+    /// beside the texture); with three, each part has its own.
+    pub(crate) fn describe_with_sides(
+        &mut self,
+        frame: &RgbImage,
+        sides: Option<&mut SideExtractor>,
+    ) -> (
+        Result<FrameDescriptors, FeatureError>,
+        Option<Result<SideDescriptors, FeatureError>>,
+    ) {
         let (w, h) = (frame.width(), frame.height());
+        let threads = self.threads;
+        let Extractors { dcd, htd, ehd } = &mut self.x;
         let img = self.conditioner.apply(frame);
-        let (cw, ch) = (img.width(), img.height());
-        let centre_rect = Region::Center.rect(cw, ch);
+        let centre_rect = Region::Center.rect(img.width(), img.height());
         let centre = img.crop(centre_rect);
-        let centre_htd = self.x.htd.extract(&centre)?;
-        // Both DCDs from one grouping of the frame's colours.
-        let (whole_dcd, centre_dcd) = self.x.dcd.extract_frame(&img.view(), centre_rect);
-        Ok(FrameDescriptors {
-            width: w,
-            height: h,
-            centre_htd,
-            centre_dcd,
-            whole_dcd,
-            centre_ehd: self.x.ehd.extract(&centre),
-        })
+        let (mut dcds, mut texture, mut side) = (None, None, None);
+        {
+            let mut dcd_part = || dcds = Some(dcd.extract_frame(&img.view(), centre_rect));
+            let mut texture_part = || texture = Some((htd.extract(&centre), ehd.extract(&centre)));
+            let side_slot = &mut side;
+            let side_part = sides.map(|s| move || *side_slot = Some(s.describe(img)));
+            match (threads, side_part) {
+                (1, side_part) => {
+                    dcd_part();
+                    texture_part();
+                    if let Some(mut p) = side_part {
+                        p();
+                    }
+                }
+                (_, None) => run_parts(dcd_part, vec![Box::new(texture_part)]),
+                (2, Some(p)) => run_parts(
+                    || {
+                        dcd_part();
+                        texture_part();
+                    },
+                    vec![Box::new(p)],
+                ),
+                (_, Some(p)) => run_parts(dcd_part, vec![Box::new(texture_part), Box::new(p)]),
+            }
+        }
+        let centre = match (dcds, texture) {
+            (Some((whole_dcd, centre_dcd)), Some((Ok(centre_htd), centre_ehd))) => {
+                Ok(FrameDescriptors {
+                    width: w,
+                    height: h,
+                    centre_htd,
+                    centre_dcd,
+                    whole_dcd,
+                    centre_ehd,
+                })
+            }
+            (_, Some((Err(e), _))) => Err(e.into()),
+            // `run_parts` returns only after every part ran.
+            _ => unreachable!("every part of the frame ran"),
+        };
+        (centre, side)
     }
 
     /// The reference frame's descriptors, if one is set.

@@ -10,7 +10,7 @@
 use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET};
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::{Model, MAX_SMOOTHING_FRAMES};
-use super::sides::{SideExtractor, SidePresence};
+use super::sides::{SideDescriptors, SideExtractor, SidePresence};
 use crate::vision::dcd::fast::DcdPath;
 use crate::vision::dcd::DominantColor;
 use crate::vision::RgbImage;
@@ -69,6 +69,9 @@ pub struct Perception {
 struct SideState {
     extractor: SideExtractor,
     last_whole: Option<DominantColor>,
+    /// The last processed frame's side descriptors, when they were described beside its
+    /// centre (more than one thread): taken by the next [`Perception::process_sides`].
+    described: Option<Result<SideDescriptors, FeatureError>>,
 }
 
 impl Perception {
@@ -138,6 +141,7 @@ impl Perception {
             self.sides = Some(SideState {
                 extractor: SideExtractor::new(self.features.settings()),
                 last_whole: None,
+                described: None,
             });
         }
     }
@@ -153,9 +157,14 @@ impl Perception {
     pub fn process_sides(&mut self, img: &RgbImage) -> Option<Result<SidePresence, FeatureError>> {
         let state = self.sides.as_mut()?;
         let whole = state.last_whole.as_ref()?;
-        // The sides are described on the frame the centre was: the conditioned one.
-        let img = self.features.last_conditioned().unwrap_or(img);
-        let result = state.extractor.describe(img).and_then(|d| {
+        let described = match state.described.take() {
+            Some(d) => d,
+            // The sides are described on the frame the centre was: the conditioned one.
+            None => state
+                .extractor
+                .describe(self.features.last_conditioned().unwrap_or(img)),
+        };
+        let result = described.and_then(|d| {
             let [lf, rf] = state.extractor.features_of(&d, whole)?;
             let [wl, wr] = &mut self.recent_sides;
             Ok(SidePresence {
@@ -166,6 +175,15 @@ impl Perception {
             })
         });
         Some(result)
+    }
+
+    /// Lets one frame's descriptors use up to `threads` threads: the centre's parts, and the
+    /// side regions beside the centre when sides are enabled (then
+    /// [`Perception::process`] describes the sides too, and [`Perception::process_sides`]
+    /// only matches them). Same values whatever the count; see
+    /// [`FeatureExtractor::set_threads`](super::features::FeatureExtractor::set_threads).
+    pub fn set_threads(&mut self, threads: usize) {
+        self.features.set_threads(threads);
     }
 
     pub fn settings(&self) -> FeatureSettings {
@@ -181,13 +199,25 @@ impl Perception {
         if let Some(s) = &mut self.sides {
             s.extractor.clear_reference();
             s.last_whole = None;
+            s.described = None;
         }
     }
 
     /// Features and presence of one frame.
     pub fn process(&mut self, img: &RgbImage) -> Result<FrameResult, FeatureError> {
         let first = self.features.reference().is_none();
-        let described = self.features.describe(img)?;
+        // With more than one thread the sides are described beside the centre, now.
+        let beside = self.features.threads() > 1;
+        let (described, sides) = match self.sides.as_mut() {
+            Some(s) if beside => self
+                .features
+                .describe_with_sides(img, Some(&mut s.extractor)),
+            _ => (self.features.describe(img), None),
+        };
+        if let Some(s) = &mut self.sides {
+            s.described = sides;
+        }
+        let described = described?;
         let features = self.features.features_of(&described)?;
         if let Some(s) = &mut self.sides {
             s.last_whole = Some(described.whole_dcd.clone());
@@ -223,8 +253,12 @@ impl Perception {
     /// went through) as the side reference.
     fn take_side_reference(&mut self, img: &RgbImage) -> Result<(), FeatureError> {
         if let Some(s) = &mut self.sides {
-            let img = self.features.last_conditioned().unwrap_or(img);
-            let d = s.extractor.describe(img)?;
+            let d = match &s.described {
+                Some(Ok(d)) => d.clone(),
+                _ => s
+                    .extractor
+                    .describe(self.features.last_conditioned().unwrap_or(img))?,
+            };
             s.extractor.set_reference(d);
         }
         Ok(())
@@ -353,6 +387,46 @@ mod tests {
                 s.left,
                 s.right
             );
+        }
+    }
+
+    #[test]
+    fn frames_split_over_threads_give_the_same_presences_bit_for_bit() {
+        // The default model (half resolution, gain) with a reference refresh, so a new
+        // reference is also taken from a frame described on several threads.
+        let model = crate::perception::model::resolve("robust").expect("built-in model");
+        let renderer = Renderer::new(
+            Camera::default(),
+            Backdrop::default_with_seed(11, GroundColors::default()),
+        );
+        let frames: Vec<RgbImage> = [None, Some(-0.55), Some(0.0), None, None, Some(0.55)]
+            .into_iter()
+            .map(|x| frame(&renderer, x))
+            .collect();
+        let run = |threads: usize| {
+            let refresh = RefreshPolicy {
+                below: 0.5,
+                frames: 2,
+            };
+            let mut p = Perception::new(&model, None, Some(refresh)).expect("model");
+            p.enable_sides();
+            p.set_threads(threads);
+            frames
+                .iter()
+                .map(|f| {
+                    let r = p.process(f).expect("features");
+                    let s = p.process_sides(f).expect("enabled").expect("side features");
+                    (r, s)
+                })
+                .collect::<Vec<_>>()
+        };
+        let one = run(1);
+        assert!(
+            one.iter().skip(1).any(|(r, _)| r.new_reference),
+            "a later frame became the reference"
+        );
+        for threads in [2, 3, 8] {
+            assert_eq!(run(threads), one, "{threads} threads");
         }
     }
 
