@@ -84,3 +84,134 @@ fn fast_path_presence_stays_within_0_02_of_exact_on_c_d_e_r2_r3_and_decisions_ag
         "{flipped} of {frames} frames change side of {THRESHOLD}"
     );
 }
+
+/// Per-frame presence differences of one model between the two paths, over named sequences.
+#[derive(Default)]
+struct Gap {
+    frames: usize,
+    over: usize,
+    flipped: usize,
+    worst: f64,
+}
+
+impl Gap {
+    fn add(&mut self, name: &str, exact: &[f64], fast: &[f64]) {
+        assert_eq!(exact.len(), fast.len(), "{name}: same frames");
+        assert!(!exact.is_empty(), "{name} has frames");
+        let d: Vec<f64> = exact.iter().zip(fast).map(|(e, q)| (e - q).abs()).collect();
+        let over = d.iter().filter(|&&x| x > MAX_PER_FRAME).count();
+        let flips = exact
+            .iter()
+            .zip(fast)
+            .filter(|(e, q)| (**e > THRESHOLD) != (**q > THRESHOLD))
+            .count();
+        let max = d.iter().cloned().fold(0.0, f64::max);
+        println!(
+            "{name:>14}: {:4} frames, max {max:.4}, mean {:.5}, over {MAX_PER_FRAME}: {over:3}, decision differs: {flips}",
+            d.len(),
+            d.iter().sum::<f64>() / d.len() as f64
+        );
+        self.frames += d.len();
+        self.over += over;
+        self.flipped += flips;
+        self.worst = self.worst.max(max);
+    }
+}
+
+/// The default model (`robust`: half resolution, gain) on both paths, over what issue 16
+/// names: the synthetic and rendered videos, six randomised sequences of the test seed and
+/// the Himax real footage (ROC AUC too). Measured on 2026-12-18: 53 of 1618 frames beyond
+/// 0.02 (max 0.10, all on the colour videos), 5 decisions differ (0.31 %); on Himax, whose
+/// grey frames the fast path clusters colour by colour, the presence is the exact one (AUC
+/// 0.9349 both; before that mode: 6 of 220 decisions differed, AUC 0.9385). Issue 16's 0.02
+/// bound is not met on colour frames, which is why `exact` stays the default; its decision
+/// and AUC bounds are, and the other two bounds hold today's envelope so a regression of the
+/// fast path fails here.
+#[test]
+fn the_default_model_on_the_fast_path_keeps_decisions_and_the_himax_auc() {
+    use odbot::eval::{metrics, sequence, truth};
+    use odbot::synth::random;
+    const MAX_OVER_FRACTION: f64 = 0.05;
+    const MAX_WORST: f64 = 0.12;
+    const MAX_AUC_CHANGE: f64 = 0.005;
+    let exact_model = odbot::perception::model::resolve("robust").expect("built-in model");
+    let mut fast_model = exact_model.clone();
+    fast_model
+        .descriptors
+        .extra
+        .insert("dcd_path".into(), "fast".into());
+    let run = |model: &Model, frames: &[odbot::vision::RgbImage]| -> Vec<f64> {
+        let mut p = Perception::new(model, None, None).expect("model");
+        frames
+            .iter()
+            .map(|f| p.process(f).expect("features").presence)
+            .collect()
+    };
+    let mut gap = Gap::default();
+    for kind in [
+        SynthKind::C,
+        SynthKind::D,
+        SynthKind::E,
+        SynthKind::Rendered(1),
+        SynthKind::Rendered(2),
+        SynthKind::Rendered(3),
+    ] {
+        let frames: Vec<_> = generate(kind).map(|f| f.image).collect();
+        gap.add(
+            &kind.name(),
+            &run(&exact_model, &frames),
+            &run(&fast_model, &frames),
+        );
+    }
+    for i in 0..6 {
+        let r = random::SequenceRenderer::new(&random::spec(1503, i)).expect("spec");
+        let frames: Vec<_> = (0..r.frame_count())
+            .map(|k| r.frame(k).expect("rendered"))
+            .collect();
+        gap.add(
+            &format!("random 1503/{i}"),
+            &run(&exact_model, &frames),
+            &run(&fast_model, &frames),
+        );
+    }
+    let himax = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/himax"));
+    let (mut pe, mut pf, mut labels) = (Vec::new(), Vec::new(), Vec::new());
+    for name in ["test_2", "test_10", "test_15", "test_23"] {
+        let dir = himax.join(name);
+        let e = sequence::presence_of(&dir, &exact_model).expect("exact presence");
+        let f = sequence::presence_of(&dir, &fast_model).expect("fast presence");
+        gap.add(&format!("himax {name}"), &e, &f);
+        let l = truth::read_labels(&dir.join("labels.txt")).expect("labels");
+        labels.extend(l.labels.iter().copied());
+        pe.extend(e);
+        pf.extend(f);
+    }
+    let auc_exact = metrics::roc_auc(&pe, &labels).expect("both classes");
+    let auc_fast = metrics::roc_auc(&pf, &labels).expect("both classes");
+    println!(
+        "all: {} frames, max {:.4}, over {MAX_PER_FRAME}: {} ({:.1} %), decisions differing {} ({:.2} %); Himax AUC exact {auc_exact:.4} fast {auc_fast:.4}",
+        gap.frames,
+        gap.worst,
+        gap.over,
+        100.0 * gap.over as f64 / gap.frames as f64,
+        gap.flipped,
+        100.0 * gap.flipped as f64 / gap.frames as f64
+    );
+    assert!(
+        gap.flipped as f64 <= MAX_FLIPPED_FRACTION * gap.frames as f64,
+        "{} of {} frames change side of {THRESHOLD}",
+        gap.flipped,
+        gap.frames
+    );
+    assert!(
+        (auc_exact - auc_fast).abs() <= MAX_AUC_CHANGE,
+        "Himax AUC {auc_exact} exact vs {auc_fast} fast"
+    );
+    assert!(gap.worst <= MAX_WORST, "worst frame {}", gap.worst);
+    assert!(
+        gap.over as f64 <= MAX_OVER_FRACTION * gap.frames as f64,
+        "{} of {} frames beyond {MAX_PER_FRAME}",
+        gap.over,
+        gap.frames
+    );
+}

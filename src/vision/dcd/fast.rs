@@ -15,12 +15,16 @@
 //! - the Lloyd passes run over the occupied bins (a few hundred to a few thousand on camera
 //!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments; above
 //!   [`MAX_POINTS`] bins (pure noise: twenty thousand) they are first merged into coarser bins
-//!   that keep the exact moments. A pass costs O(bins x clusters) and every buffer is reused.
+//!   that keep the exact moments. A pass costs O(bins x clusters) and every buffer is reused;
+//! - a frame of few colours (at most [`FEW_BINS`] occupied bins and [`MAX_EXACT_COLOURS`]
+//!   distinct colours: a grey-scale camera, a flat scene) is clustered on its distinct
+//!   colours at their exact L*u*v*, which gives the exact extractor's DCD (on the Himax
+//!   grey-scale footage, every frame; a second pass over the pixels, hashed).
 //!
 //! Measured (`cargo bench --bench descriptors -- robot_describe_path`, `docs/performance.md`):
-//! the DCDs of frame and centre 7-9x faster than the exact path; on the synthetic and rendered
-//! videos the presence stays within 0.02 of the exact path's except on r1 (up to 0.089, see
-//! `tests/dcd_fast.rs`), which is why `exact` stays the default.
+//! the DCDs of frame and centre 7-9x faster than the exact path. With the default model the
+//! presence moves by more than 0.02 on 3.3 % of the frames of the test set of
+//! `tests/dcd_fast.rs` (up to 0.10, on colour frames), which is why `exact` stays the default.
 //!
 //! The per-frame working set is the 1 MiB count array (32 bytes per bin), the occupied part
 //! of the 1.5 MiB table and the point lists; the exact path streams 4.7 MB per frame.
@@ -391,6 +395,8 @@ pub struct FastDcd {
     /// The points merged to coarser bins when there are too many (see [`coarsen`]).
     coarse: Points,
     acc: Vec<Acc>,
+    /// The frame's distinct colours when it has few (see [`FastDcd::exact_colours`]).
+    colours: ColourTable,
 }
 
 impl Default for FastDcd {
@@ -408,6 +414,7 @@ impl FastDcd {
             centre: Points::default(),
             coarse: Points::default(),
             acc: Vec::new(),
+            colours: ColourTable::new(),
         }
     }
 
@@ -472,6 +479,109 @@ impl FastDcd {
             }
             *c = Cell::default();
         }
+        if self.whole.len() <= FEW_BINS {
+            self.exact_colours(view, r);
+        }
+    }
+
+    /// On a frame of few colours (a grey-scale camera: 32 occupied bins on the grey axis; a
+    /// flat scene), clusters its distinct colours themselves, each at its exact L*u*v*, as the
+    /// exact extractor does: there a bin of eight grey levels assigned as one moves a
+    /// cluster's mean and its share by whole bins, and the DCD flips where the exact one does
+    /// not. Leaves the bin points as they are when the frame has more than
+    /// [`MAX_EXACT_COLOURS`] distinct colours (then the bins are fine enough).
+    fn exact_colours(&mut self, view: &RgbView, r: Option<(usize, usize, usize, usize)>) {
+        let t = &mut self.colours;
+        t.clear();
+        let (w, h) = (view.width(), view.height());
+        for y in 0..h {
+            let row = view.row(y);
+            let inside = |x: usize| match r {
+                Some((x0, x1, y0, y1)) => (y0..y1).contains(&y) && (x0..x1).contains(&x),
+                None => false,
+            };
+            for (x, p) in row.chunks_exact(3).enumerate().take(w) {
+                let code = (u32::from(p[0]) << 16) | (u32::from(p[1]) << 8) | u32::from(p[2]);
+                if !t.add(code, inside(x) as usize) {
+                    t.clear();
+                    return;
+                }
+            }
+        }
+        t.used.sort_unstable_by_key(|&slot| t.key[slot as usize]);
+        self.whole.clear();
+        self.centre.clear();
+        for &slot in &t.used {
+            let (code, [out, inside]) = (t.key[slot as usize], t.n[slot as usize]);
+            let rgb = [(code >> 16) as u8, (code >> 8) as u8, code as u8];
+            let luv = rgb_to_luv(rgb);
+            let bin = bin_of(&rgb) as u32;
+            self.whole.push(bin, (luv, [0.0; 3]), out + inside);
+            if inside != 0 {
+                self.centre.push(bin, (luv, [0.0; 3]), inside);
+            }
+        }
+        t.clear();
+    }
+}
+
+/// Occupied bins at or below which a frame's distinct colours are counted
+/// ([`FastDcd::exact_colours`]).
+const FEW_BINS: usize = 512;
+/// Most distinct colours clustered one by one.
+const MAX_EXACT_COLOURS: usize = MAX_POINTS;
+/// Slots of the colour table: a power of two, four per colour it may hold (short probes).
+const COLOUR_SLOTS: usize = 4 * MAX_EXACT_COLOURS;
+const EMPTY_SLOT: u32 = u32::MAX;
+
+/// An open-addressing count table of 24-bit colours (outside and inside the centre), at most
+/// [`MAX_EXACT_COLOURS`] of them; reused between frames (48 KiB).
+struct ColourTable {
+    key: Vec<u32>,
+    n: Vec<[u32; 2]>,
+    /// The slots in use, for the gather and for clearing only what was used.
+    used: Vec<u32>,
+}
+
+impl ColourTable {
+    fn new() -> Self {
+        Self {
+            key: vec![EMPTY_SLOT; COLOUR_SLOTS],
+            n: vec![[0; 2]; COLOUR_SLOTS],
+            used: Vec::with_capacity(MAX_EXACT_COLOURS),
+        }
+    }
+
+    /// Counts one pixel; `false` when it would be colour number `MAX_EXACT_COLOURS + 1`.
+    #[inline]
+    fn add(&mut self, code: u32, side: usize) -> bool {
+        // Fibonacci hashing: neighbouring colours land far apart.
+        let mut slot = (code.wrapping_mul(0x9E37_79B1) >> 20) as usize & (COLOUR_SLOTS - 1);
+        loop {
+            let k = self.key[slot];
+            if k == code {
+                self.n[slot][side] += 1;
+                return true;
+            }
+            if k == EMPTY_SLOT {
+                if self.used.len() == MAX_EXACT_COLOURS {
+                    return false;
+                }
+                self.key[slot] = code;
+                self.n[slot] = [0; 2];
+                self.n[slot][side] = 1;
+                self.used.push(slot as u32);
+                return true;
+            }
+            slot = (slot + 1) & (COLOUR_SLOTS - 1);
+        }
+    }
+
+    fn clear(&mut self) {
+        for &slot in &self.used {
+            self.key[slot as usize] = EMPTY_SLOT;
+        }
+        self.used.clear();
     }
 }
 
@@ -632,6 +742,44 @@ mod tests {
             };
             base.map(|b| (b + n).clamp(0, 255) as u8)
         })
+    }
+
+    #[test]
+    fn a_grey_scale_cameras_frames_get_the_exact_extractors_dcds() {
+        // Real grey-scale footage (the Himax collision set): 32 occupied bins on the grey
+        // axis, where whole-bin assignment would move shares and colours by whole bins.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/himax");
+        let mut exact = super::super::DcdExtractor::new(super::super::DcdParams {
+            spatial_coherency: false,
+            ..Default::default()
+        });
+        let mut fast = FastDcd::default();
+        let mut frames = 0;
+        for seq in ["test_2", "test_15"] {
+            let mut names: Vec<_> = std::fs::read_dir(dir.join(seq))
+                .expect("himax sequence")
+                .map(|e| e.expect("entry").path())
+                .filter(|p| p.extension().is_some_and(|e| e == "pgm"))
+                .collect();
+            names.sort();
+            for path in names.iter().step_by(4) {
+                let img = RgbImage::open(path).expect("frame");
+                let rect = Region::Center.rect(img.width(), img.height());
+                assert_eq!(
+                    fast.extract_frame(&img.view(), rect),
+                    exact.extract_frame(&img.view(), rect),
+                    "{}",
+                    path.display()
+                );
+                frames += 1;
+                // A colourful frame in between: the bins again, the colour table left empty.
+                let (w, _) = fast.extract_frame(&noisy_frame(frames).view(), rect);
+                assert!(!w.colors.is_empty());
+                assert!(fast.colours.used.is_empty());
+                assert!(fast.colours.key.iter().all(|&k| k == EMPTY_SLOT));
+            }
+        }
+        assert!(frames >= 20, "{frames} frames compared");
     }
 
     #[test]
