@@ -6,9 +6,12 @@
 //!
 //! Two tokio tasks: the rumqttc event loop runs alone in a child task (so no `select!` ever
 //! cancels it halfway through writing a packet) and hands connection changes and incoming
-//! messages over a small bounded channel; `run` itself owns all state and never awaits
-//! anything but its `select!`, so a slow daemon, a flood of commands or a dead broker cannot
-//! stall it. Every queue is bounded; each one's doc comment says what happens when it is full.
+//! messages over a small bounded channel, and takes back the delay before each reconnect;
+//! `run` never awaits anything but its `select!`, so a slow daemon, a flood of commands or a
+//! dead broker cannot stall it. Every queue is bounded; each one's doc comment says what
+//! happens when it is full. All the decisions (what to publish, deliver, refuse, log, when to
+//! reconnect) are `super::link_state::LinkMachine`'s, tested without a broker; this module
+//! feeds it the network's and the daemon's events and performs its `Action`s.
 //!
 //! Behaviour (interfaces.md, "MQTT"): client id `odbot-<robot_id>`, last will `offline`
 //! (retained, QoS 1) on `status`; after each connect `online` (retained) and a QoS 1
@@ -16,21 +19,21 @@
 //! away is ever delivered late); `telemetry` at `telemetry_hz` and `route` every
 //! `route_period_s`, only while connected (dropped, never queued, while offline); `events` as
 //! they come. A command the broker delivers with the retain flag (stored by an earlier session,
-//! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command publishes `command_rejected` and logs a warning with topic and
-//! reason (both rate-limited during a flood: see `Throttle`). Reconnects back off exponentially
-//! from `reconnect_min_ms` to `reconnect_max_ms`. On cancel it publishes `offline` and
-//! disconnects; if it is dropped instead, the socket closes and the broker publishes the will.
+//! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command
+//! publishes `command_rejected` and logs a warning with topic and reason (both rate-limited
+//! during a flood: see `link_state`'s `Throttle`). Reconnects back off exponentially from
+//! `reconnect_min_ms` to `reconnect_max_ms`. On cancel it publishes `offline` and disconnects;
+//! if it is dropped instead, the socket closes and the broker publishes the will.
 
-use super::command::{decode, DecodeContext};
-use super::telemetry::{
-    event_json, LinkState, RouteMessage, RouteRecorder, Status, Telemetry, TelemetryMessage,
-};
-use crate::control::{Command, Event, EventKind};
+use super::command::DecodeContext;
+use super::link_state::{Action, LinkConfig, LinkMachine, Log, Now, Qos};
+pub use super::link_state::{RemoteInput, OFFLINE_EVENTS, RETAINED_REFUSED};
+use super::telemetry::{LinkState, Status, Telemetry};
+use crate::control::Event;
 use rumqttc::{
     AsyncClient, ClientError, ConnectionError, EventLoop, LastWill, MqttOptions, Outgoing, Packet,
     QoS,
 };
-use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -231,18 +234,6 @@ pub enum RemoteError {
     InputsClosed,
 }
 
-/// What the link hands to the daemon.
-#[derive(Clone, Debug, PartialEq)]
-pub enum RemoteInput {
-    /// A decoded, range-checked operator command.
-    Command(Command),
-    /// Connected (after each successful connect). The link starts down: no `LinkDown` is sent
-    /// before the first `LinkUp`.
-    LinkUp,
-    /// The connection was lost (the daemon applies the link-loss policy).
-    LinkDown,
-}
-
 /// Milliseconds since the Unix epoch, or the daemon's virtual clock in sim and replay. Stamps
 /// the link's own `command_rejected` events and the `route` messages.
 pub type Clock = Arc<dyn Fn() -> u64 + Send + Sync>;
@@ -311,30 +302,19 @@ impl RemoteLink {
     }
 }
 
-/// The `command_rejected` reason for a retained command.
-pub const RETAINED_REFUSED: &str = "retained publish refused: commands must be live operator \
-actions (clear it on the broker with an empty retained publish on the topic)";
-
-/// Events kept while offline; older ones are dropped (and counted in the log).
-pub const OFFLINE_EVENTS: usize = 64;
 /// Capacity of rumqttc's request channel (publishes waiting for the event loop). When full,
 /// the publish is dropped and counted (telemetry is QoS 0 anyway; a burst of events longer
 /// than this while the broker is slow loses the excess).
 const REQUEST_CAPACITY: usize = 256;
 /// Event-loop task to `run`: the event loop waits (TCP back-pressure to the broker) when full.
 const NET_CAPACITY: usize = 64;
-/// Points in the published route.
-const ROUTE_POINTS: usize = 1000;
-/// Route samples closer than this to the previous one are not recorded.
-const ROUTE_MIN_STEP_M: f64 = 0.05;
 /// How long a clean exit waits for the broker to take `offline` and the disconnect.
 const CLOSE_TIMEOUT: Duration = Duration::from_millis(1500);
 /// How long the event loop waits, after DISCONNECT, for the broker to close the connection
 /// (within `CLOSE_TIMEOUT`).
 const DRAIN_TIMEOUT: Duration = Duration::from_millis(1000);
-/// Rejections reported one by one per second during a flood (events and log lines); the
-/// rest are summed up once a second.
-const REJECTIONS_PER_S: f64 = 20.0;
+/// How often `LinkMachine::tick` runs (subscribe retries, held inputs, rejection summaries).
+const HOUSEKEEPING_PERIOD: Duration = Duration::from_millis(200);
 
 /// From the event-loop task to `run`.
 #[derive(Debug)]
@@ -360,107 +340,6 @@ impl Drop for AbortOnDrop {
     }
 }
 
-/// Exponential reconnect delay.
-#[derive(Clone, Copy, Debug)]
-struct Backoff {
-    min_ms: u64,
-    max_ms: u64,
-    next_ms: u64,
-}
-
-impl Backoff {
-    fn new(min_ms: u64, max_ms: u64) -> Self {
-        Self {
-            min_ms,
-            max_ms,
-            next_ms: min_ms,
-        }
-    }
-
-    fn next_delay(&mut self) -> Duration {
-        let d = self.next_ms;
-        self.next_ms = self.next_ms.saturating_mul(2).min(self.max_ms);
-        Duration::from_millis(d)
-    }
-
-    fn reset(&mut self) {
-        self.next_ms = self.min_ms;
-    }
-}
-
-/// Token bucket for reporting rejections: a burst of `rate` then `rate` per second; what does
-/// not fit is counted and summed up by `summary`.
-#[derive(Debug)]
-struct Throttle {
-    rate: f64,
-    tokens: f64,
-    refilled: Instant,
-    suppressed: u64,
-    last_detail: String,
-}
-
-impl Throttle {
-    fn new(rate: f64) -> Self {
-        Self {
-            rate,
-            tokens: rate,
-            refilled: Instant::now(),
-            suppressed: 0,
-            last_detail: String::new(),
-        }
-    }
-
-    fn refill(&mut self, now: Instant) {
-        let dt = now.saturating_duration_since(self.refilled).as_secs_f64();
-        self.tokens = (self.tokens + dt * self.rate).min(self.rate);
-        self.refilled = now;
-    }
-
-    /// True when this rejection may be reported on its own.
-    fn allow(&mut self, now: Instant, detail: &str) -> bool {
-        self.refill(now);
-        if self.tokens >= 1.0 {
-            self.tokens -= 1.0;
-            true
-        } else {
-            self.suppressed += 1;
-            self.last_detail.clear();
-            self.last_detail.push_str(detail);
-            false
-        }
-    }
-
-    /// The summary of the suppressed rejections, once there is a token for it.
-    fn summary(&mut self, now: Instant) -> Option<String> {
-        if self.suppressed == 0 {
-            return None;
-        }
-        self.refill(now);
-        if self.tokens < 1.0 {
-            return None;
-        }
-        self.tokens -= 1.0;
-        let s = format!(
-            "{} more commands rejected (not reported one by one); the latest: {}",
-            self.suppressed, self.last_detail
-        );
-        self.suppressed = 0;
-        Some(s)
-    }
-}
-
-/// Link counters, logged at exit.
-#[derive(Debug, Default, Clone, Copy)]
-struct Counters {
-    commands: u64,
-    rejected: u64,
-    busy: u64,
-    publishes_dropped: u64,
-    events_dropped_offline: u64,
-    events_lagged: u64,
-    connects: u64,
-}
-
 /// Runs the link until `cancel` (then `offline`, disconnect, `Ok`). Returns an error for
 /// invalid settings before connecting, and `InputsClosed` (after a clean disconnect) when the
 /// daemon drops its receiver. Broker trouble is never an error: it reconnects forever.
@@ -474,12 +353,13 @@ pub async fn run(
     let options = mqtt_options(&settings)?;
     let (client, eventloop) = AsyncClient::new(options, REQUEST_CAPACITY);
     let (net_tx, net_rx) = mpsc::channel(NET_CAPACITY);
+    // One delay per `NetEvent::Lost`, and the event loop waits for it before the next.
+    let (reconnect_tx, reconnect_rx) = mpsc::channel(1);
     let stop = CancellationToken::new();
-    let backoff = Backoff::new(settings.reconnect_min_ms, settings.reconnect_max_ms);
     let task = AbortOnDrop(tokio::spawn(drive_eventloop(
         eventloop,
         net_tx,
-        backoff,
+        reconnect_rx,
         stop.clone(),
     )));
     let RemoteLink {
@@ -489,12 +369,26 @@ pub async fn run(
         clock,
         estop,
     } = link;
-    let mut state = Link::new(settings, ctx, inputs, clock, client);
-    state.estop = estop;
-    let result = state.serve(&cancel, net_rx, &stop, telemetry, events).await;
+    let config = LinkConfig {
+        robot_id: settings.robot_id.clone(),
+        reconnect_min_ms: settings.reconnect_min_ms,
+        reconnect_max_ms: settings.reconnect_max_ms,
+        inbox_capacity: inputs.max_capacity(),
+    };
+    let mut shell = Link {
+        machine: LinkMachine::new(config, ctx, Instant::now().into_std()),
+        settings,
+        inputs,
+        clock,
+        estop,
+        client,
+        reconnect: reconnect_tx,
+        daemon_gone: false,
+    };
+    let result = shell.serve(&cancel, net_rx, &stop, telemetry, events).await;
     stop.cancel();
     drop(task);
-    info!(counters = ?state.counters, "mqtt link stopped");
+    info!(counters = ?shell.machine.counters(), "mqtt link stopped");
     result
 }
 
@@ -540,12 +434,13 @@ fn tls_transport(path: &std::path::Path) -> Result<rumqttc::Transport, RemoteErr
     Err(RemoteError::TlsNotBuilt(path.to_path_buf()))
 }
 
-/// The event-loop task: polls rumqttc, forwards what `run` needs, sleeps the backoff between
-/// failed connects. Nothing but `stop` cancels a poll.
+/// The event-loop task: polls rumqttc, forwards what `run` needs, and after each failure
+/// sleeps the delay `run` sends back (the machine's backoff) before polling again, which
+/// reconnects. Nothing but `stop` cancels a poll.
 async fn drive_eventloop(
     mut eventloop: EventLoop,
     net: mpsc::Sender<NetEvent>,
-    mut backoff: Backoff,
+    mut reconnect: mpsc::Receiver<Duration>,
     stop: CancellationToken,
 ) {
     loop {
@@ -554,10 +449,7 @@ async fn drive_eventloop(
             p = eventloop.poll() => p,
         };
         let forward = match polled {
-            Ok(rumqttc::Event::Incoming(Packet::ConnAck(_))) => {
-                backoff.reset();
-                NetEvent::Connected
-            }
+            Ok(rumqttc::Event::Incoming(Packet::ConnAck(_))) => NetEvent::Connected,
             Ok(rumqttc::Event::Incoming(Packet::Publish(p))) => NetEvent::Message {
                 topic: p.topic,
                 payload: p.payload.to_vec(),
@@ -574,7 +466,14 @@ async fn drive_eventloop(
                 if net.send(NetEvent::Lost(reason)).await.is_err() {
                     return;
                 }
-                let delay = backoff.next_delay();
+                let delay = tokio::select! {
+                    _ = stop.cancelled() => return,
+                    d = reconnect.recv() => match d {
+                        Some(d) => d,
+                        // `run` has ended.
+                        None => return,
+                    },
+                };
                 tokio::select! {
                     _ = stop.cancelled() => return,
                     _ = tokio::time::sleep(delay) => {},
@@ -618,59 +517,20 @@ fn describe(e: &ConnectionError) -> String {
     }
 }
 
-/// The state `run` owns.
+/// The shell `run` owns: the machine plus the means to perform its actions.
 struct Link {
     settings: MqttSettings,
-    ctx: DecodeContext,
+    machine: LinkMachine,
     inputs: mpsc::Sender<RemoteInput>,
     clock: Clock,
     estop: Option<EstopHook>,
     client: AsyncClient,
-    cmd_prefix: String,
-    connected: bool,
-    need_subscribe: bool,
-    telemetry_open: bool,
-    events_open: bool,
-    /// Inputs that must not be dropped, waiting for room in `inputs`.
-    urgent: VecDeque<RemoteInput>,
-    offline_events: VecDeque<Event>,
-    route: RouteRecorder,
-    seq: u64,
-    throttle: Throttle,
+    /// Reconnect delays to the event-loop task.
+    reconnect: mpsc::Sender<Duration>,
     daemon_gone: bool,
-    counters: Counters,
 }
 
 impl Link {
-    fn new(
-        settings: MqttSettings,
-        ctx: DecodeContext,
-        inputs: mpsc::Sender<RemoteInput>,
-        clock: Clock,
-        client: AsyncClient,
-    ) -> Self {
-        Self {
-            cmd_prefix: settings.topic("cmd/"),
-            settings,
-            ctx,
-            inputs,
-            clock,
-            estop: None,
-            client,
-            connected: false,
-            need_subscribe: false,
-            telemetry_open: true,
-            events_open: true,
-            urgent: VecDeque::with_capacity(3),
-            offline_events: VecDeque::with_capacity(OFFLINE_EVENTS),
-            route: RouteRecorder::new(ROUTE_POINTS, ROUTE_MIN_STEP_M),
-            seq: 0,
-            throttle: Throttle::new(REJECTIONS_PER_S),
-            daemon_gone: false,
-            counters: Counters::default(),
-        }
-    }
-
     async fn serve(
         &mut self,
         cancel: &CancellationToken,
@@ -690,10 +550,12 @@ impl Link {
                 .map_err(settings_err)?;
         let mut route_tick = tokio::time::interval_at(Instant::now() + route_period, route_period);
         route_tick.set_missed_tick_behavior(MissedTickBehavior::Skip);
-        let mut housekeeping = tokio::time::interval(Duration::from_millis(200));
+        let mut housekeeping = tokio::time::interval(HOUSEKEEPING_PERIOD);
         housekeeping.set_missed_tick_behavior(MissedTickBehavior::Skip);
         // A clone so `reserve` does not borrow `self` across the select.
         let inputs = self.inputs.clone();
+        let mut telemetry_open = true;
+        let mut events_open = true;
 
         loop {
             if self.daemon_gone {
@@ -702,36 +564,39 @@ impl Link {
             tokio::select! {
                 biased;
                 _ = cancel.cancelled() => break,
-                permit = inputs.reserve(), if !self.urgent.is_empty() => match permit {
-                    Ok(p) => {
-                        if let Some(i) = self.urgent.pop_front() {
-                            p.send(i);
-                        }
+                // Urgent inputs go as soon as there is room; the permit carries the first.
+                permit = inputs.reserve(), if self.machine.holds_urgent() => match permit {
+                    Ok(permit) => {
+                        let now = self.now();
+                        let mut out = Vec::new();
+                        // The permit is one slot more than `capacity` shows.
+                        self.machine.set_daemon_room(self.inputs.capacity() + 1);
+                        self.machine.on_daemon_ready(&mut out);
+                        self.perform(now, out, Some(permit));
                     }
                     Err(_) => self.daemon_gone = true,
                 },
                 _ = inputs.closed() => self.daemon_gone = true,
-                ev = events.recv(), if self.events_open => self.on_event(ev),
-                changed = telemetry.changed(), if self.telemetry_open => {
+                ev = events.recv(), if events_open => match ev {
+                    Ok(e) => self.step(|m, _, out| m.on_event(e, out)),
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        self.step(|m, _, out| m.on_events_lagged(n, out));
+                    }
+                    Err(broadcast::error::RecvError::Closed) => events_open = false,
+                },
+                changed = telemetry.changed(), if telemetry_open => {
                     if changed.is_err() {
-                        self.telemetry_open = false;
+                        telemetry_open = false;
                     } else {
-                        let p = telemetry.borrow_and_update().as_ref().and_then(Telemetry::position);
-                        if let Some(p) = p {
-                            self.route.record(p);
-                        }
+                        self.machine.on_telemetry_changed(telemetry.borrow_and_update().as_ref());
                     }
                 }
                 // Disabled while offline: telemetry is dropped, never queued.
-                _ = telemetry_tick.tick(), if self.connected => {
-                    let payload = telemetry.borrow().as_ref().map(|t| TelemetryMessage {
-                        seq: self.seq + 1,
-                        telemetry: t,
-                    }.to_json());
-                    self.publish_telemetry(payload);
+                _ = telemetry_tick.tick(), if self.machine.is_connected() => {
+                    self.step(|m, _, out| m.on_telemetry_tick(telemetry.borrow().as_ref(), out));
                 }
-                _ = route_tick.tick() => self.publish_route(),
-                _ = housekeeping.tick() => self.housekeeping(),
+                _ = route_tick.tick() => self.step(|m, now, out| m.on_route_tick(now, out)),
+                _ = housekeeping.tick() => self.step(|m, now, out| m.tick(now, out)),
                 // Last in the biased order: a flood of incoming commands cannot starve the
                 // timers and the daemon's events (they fire rarely, so they cannot starve it).
                 ev = net.recv() => match ev {
@@ -749,25 +614,175 @@ impl Link {
         }
     }
 
+    fn now(&self) -> Now {
+        Now {
+            // tokio's clock, so a test with paused time controls the throttle too.
+            instant: Instant::now().into_std(),
+            clock_ms: (self.clock)(),
+        }
+    }
+
+    /// Feeds one input to the machine (telling it how much room the daemon has) and performs
+    /// what it asks for.
+    fn step(&mut self, input: impl FnOnce(&mut LinkMachine, Now, &mut Vec<Action>)) {
+        let now = self.now();
+        let mut out = Vec::new();
+        self.machine.set_daemon_room(self.inputs.capacity());
+        input(&mut self.machine, now, &mut out);
+        self.perform(now, out, None);
+    }
+
+    fn on_net(&mut self, ev: NetEvent) {
+        match ev {
+            NetEvent::Connected => self.step(|m, _, out| m.on_connected(out)),
+            NetEvent::Lost(reason) => self.step(|m, _, out| m.on_disconnected(&reason, out)),
+            NetEvent::Message {
+                topic,
+                payload,
+                retained,
+            } => self.step(|m, now, out| m.on_message(now, &topic, &payload, retained, out)),
+            NetEvent::Closed => {}
+        }
+    }
+
+    /// Performs `batch` in order, then what the machine says about what failed. `permit`, if
+    /// any, carries the first delivery.
+    fn perform(
+        &mut self,
+        now: Now,
+        mut batch: Vec<Action>,
+        mut permit: Option<mpsc::Permit<'_, RemoteInput>>,
+    ) {
+        // Follow-ups carry no deliveries (`on_daemon_full` leaves no room), so this ends.
+        while !batch.is_empty() {
+            let mut follow_up = Vec::new();
+            let mut refused = Vec::new();
+            for action in batch.drain(..) {
+                match action {
+                    Action::Publish {
+                        topic_suffix,
+                        qos,
+                        retain,
+                        payload,
+                    } => {
+                        let topic = self.settings.topic(topic_suffix);
+                        match self.client.try_publish(topic, qos_of(qos), retain, payload) {
+                            Ok(()) => {}
+                            Err(ClientError::TryRequest(_)) | Err(ClientError::Request(_)) => {
+                                self.machine
+                                    .on_publish_dropped(topic_suffix, &mut follow_up);
+                            }
+                        }
+                    }
+                    Action::Subscribe { topic_suffix, qos } => {
+                        let filter = self.settings.topic(topic_suffix);
+                        if let Err(e) = self.client.try_subscribe(filter, qos_of(qos)) {
+                            // Retried by `tick`: the request channel drains within milliseconds.
+                            warn!(error = %e, "subscribe to commands not queued yet; retrying");
+                            self.machine.on_subscribe_failed();
+                        }
+                    }
+                    Action::EngageEstop => {
+                        if let Some(estop) = &self.estop {
+                            estop();
+                        }
+                    }
+                    Action::Deliver(input) if !refused.is_empty() => refused.push(input),
+                    Action::Deliver(input) => {
+                        let sent = match permit.take() {
+                            Some(p) => {
+                                p.send(input);
+                                Ok(())
+                            }
+                            None => self.inputs.try_send(input),
+                        };
+                        match sent {
+                            Ok(()) => {}
+                            Err(mpsc::error::TrySendError::Full(input)) => refused.push(input),
+                            Err(mpsc::error::TrySendError::Closed(_)) => self.daemon_gone = true,
+                        }
+                    }
+                    Action::Reconnect { after } => {
+                        // Full or closed only once the event loop is gone.
+                        let _ = self.reconnect.try_send(after);
+                    }
+                    Action::Disconnect => {
+                        if let Err(e) = self.client.try_disconnect() {
+                            warn!(error = %e, "could not queue the disconnect");
+                        }
+                    }
+                    Action::Log(line) => self.log(line),
+                }
+            }
+            if !refused.is_empty() {
+                self.machine.on_daemon_full(now, refused, &mut follow_up);
+            }
+            batch = follow_up;
+        }
+    }
+
+    fn log(&self, line: Log) {
+        match line {
+            Log::Connected => info!(
+                host = %self.settings.host,
+                port = self.settings.port,
+                client_id = %self.settings.client_id(),
+                "mqtt connected"
+            ),
+            Log::Lost { reason } => warn!(%reason, "mqtt link lost; reconnecting with backoff"),
+            Log::ConnectFailed { reason } => debug!(%reason, "mqtt connect failed"),
+            Log::IgnoredTopic { topic } => {
+                debug!(topic = topic.as_str(), "ignoring a message outside cmd/");
+            }
+            Log::Rejected { topic, reason } => warn!(
+                topic = topic.as_str(),
+                reason = reason.as_str(),
+                "command rejected"
+            ),
+            Log::RejectedSummary { summary } => warn!(%summary, "commands rejected"),
+            Log::EventsLagged { lost } => {
+                warn!(lost, "mqtt link fell behind the controller's events");
+            }
+            Log::PublishQueueFull {
+                dropped,
+                topic_suffix,
+            } => warn!(
+                dropped,
+                suffix = topic_suffix,
+                "mqtt publish queue full: dropping"
+            ),
+        }
+    }
+
     /// Clean exit: `offline`, then DISCONNECT, and wait (bounded) until the event loop has
     /// written it. If the broker is unreachable the will does the job.
     async fn close(&mut self, net: &mut mpsc::Receiver<NetEvent>, stop: &CancellationToken) {
-        if !self.connected {
+        let mut out = Vec::new();
+        self.machine.close(&mut out);
+        if out.is_empty() {
             return;
         }
-        let offline = Status::new(LinkState::Offline).to_json();
-        let queued = self
-            .client
-            .try_publish(
-                self.settings.topic("status"),
-                QoS::AtLeastOnce,
-                true,
-                offline,
-            )
-            .and_then(|_| self.client.try_disconnect());
-        if let Err(e) = queued {
-            warn!(error = %e, "could not queue the offline status; the broker's last will reports it");
-            return;
+        for action in out {
+            let queued = match action {
+                Action::Publish {
+                    topic_suffix,
+                    qos,
+                    retain,
+                    payload,
+                } => self.client.try_publish(
+                    self.settings.topic(topic_suffix),
+                    qos_of(qos),
+                    retain,
+                    payload,
+                ),
+                Action::Disconnect => self.client.try_disconnect(),
+                // `close` asks for nothing else.
+                _ => Ok(()),
+            };
+            if let Err(e) = queued {
+                warn!(error = %e, "could not queue the offline status; the broker's last will reports it");
+                return;
+            }
         }
         let deadline = tokio::time::sleep(CLOSE_TIMEOUT);
         tokio::pin!(deadline);
@@ -786,348 +801,18 @@ impl Link {
         }
         stop.cancel();
     }
-
-    fn on_net(&mut self, ev: NetEvent) {
-        match ev {
-            NetEvent::Connected => {
-                self.counters.connects += 1;
-                self.connected = true;
-                info!(
-                    host = %self.settings.host,
-                    port = self.settings.port,
-                    client_id = %self.settings.client_id(),
-                    "mqtt connected"
-                );
-                self.need_subscribe = true;
-                self.subscribe();
-                self.publish(
-                    "status",
-                    QoS::AtLeastOnce,
-                    true,
-                    Status::new(LinkState::Online).to_json(),
-                );
-                self.urgent_input(RemoteInput::LinkUp);
-                while let Some(e) = self.offline_events.pop_front() {
-                    self.publish("events", QoS::AtLeastOnce, false, event_json(&e));
-                }
-            }
-            NetEvent::Lost(reason) => {
-                if self.connected {
-                    self.connected = false;
-                    warn!(%reason, "mqtt link lost; reconnecting with backoff");
-                    self.urgent_input(RemoteInput::LinkDown);
-                } else {
-                    debug!(%reason, "mqtt connect failed");
-                }
-            }
-            NetEvent::Message {
-                topic,
-                payload,
-                retained,
-            } => self.on_message(&topic, &payload, retained),
-            NetEvent::Closed => {}
-        }
-    }
-
-    fn subscribe(&mut self) {
-        if !self.need_subscribe || !self.connected {
-            return;
-        }
-        match self
-            .client
-            .try_subscribe(self.settings.topic("cmd/#"), QoS::AtLeastOnce)
-        {
-            Ok(()) => self.need_subscribe = false,
-            // Retried by `housekeeping`: the request channel drains within milliseconds.
-            Err(e) => warn!(error = %e, "subscribe to commands not queued yet; retrying"),
-        }
-    }
-
-    fn on_message(&mut self, topic: &str, payload: &[u8], retained: bool) {
-        let Some(suffix) = topic.strip_prefix(&self.cmd_prefix) else {
-            // Only `cmd/#` is subscribed: anything else is the broker's doing, not a command.
-            debug!(topic, "ignoring a message outside cmd/");
-            return;
-        };
-        self.counters.commands += 1;
-        if retained {
-            // A retained command was left on the broker by an earlier session: obeying it
-            // on connect would replay an old operator's action (a `mode auto` that drives off,
-            // a `estop release`). Commands are live actions only (interfaces.md, "MQTT").
-            self.reject(topic, RETAINED_REFUSED);
-            return;
-        }
-        match decode(suffix, payload, &self.ctx) {
-            Ok(cmd) => self.deliver(topic, cmd),
-            Err(r) => self.reject(topic, &r.to_string()),
-        }
-    }
-
-    fn deliver(&mut self, topic: &str, cmd: Command) {
-        self.flush_urgent();
-        if cmd == Command::EstopEngage {
-            // The motors first, then the control loop's bookkeeping.
-            if let Some(estop) = &self.estop {
-                estop();
-            }
-            self.urgent_input(RemoteInput::Command(cmd));
-            return;
-        }
-        if !self.urgent.is_empty() {
-            self.counters.busy += 1;
-            self.reject(
-                topic,
-                "controller busy: e-stop or link change still waiting for the control loop",
-            );
-            return;
-        }
-        match self.inputs.try_send(RemoteInput::Command(cmd)) {
-            Ok(()) => {}
-            Err(mpsc::error::TrySendError::Full(_)) => {
-                self.counters.busy += 1;
-                let capacity = self.inputs.max_capacity();
-                self.reject(
-                    topic,
-                    &format!("controller busy: {capacity} commands already waiting"),
-                );
-            }
-            Err(mpsc::error::TrySendError::Closed(_)) => self.daemon_gone = true,
-        }
-    }
-
-    /// Sends an input that must not be lost, or keeps it until there is room.
-    fn urgent_input(&mut self, input: RemoteInput) {
-        self.flush_urgent();
-        if self.urgent.is_empty() {
-            match self.inputs.try_send(input) {
-                Ok(()) => return,
-                Err(mpsc::error::TrySendError::Closed(_)) => {
-                    self.daemon_gone = true;
-                    return;
-                }
-                Err(mpsc::error::TrySendError::Full(i)) => {
-                    hold_urgent(&mut self.urgent, i);
-                    return;
-                }
-            }
-        }
-        hold_urgent(&mut self.urgent, input);
-    }
-
-    fn flush_urgent(&mut self) {
-        while let Some(i) = self.urgent.pop_front() {
-            match self.inputs.try_send(i) {
-                Ok(()) => {}
-                Err(mpsc::error::TrySendError::Full(i)) => {
-                    self.urgent.push_front(i);
-                    return;
-                }
-                Err(mpsc::error::TrySendError::Closed(_)) => {
-                    self.daemon_gone = true;
-                    self.urgent.clear();
-                    return;
-                }
-            }
-        }
-    }
-
-    fn reject(&mut self, topic: &str, reason: &str) {
-        self.counters.rejected += 1;
-        let detail = format!(
-            "{}: {reason}",
-            topic
-                .strip_prefix(&format!("odbot/{}/", self.settings.robot_id))
-                .unwrap_or(topic)
-        );
-        if self.throttle.allow(Instant::now(), &detail) {
-            warn!(topic, reason, "command rejected");
-            self.publish_rejection(detail);
-        }
-    }
-
-    fn publish_rejection(&mut self, detail: String) {
-        let e = Event {
-            t_ms: (self.clock)(),
-            kind: EventKind::CommandRejected,
-            detail,
-        };
-        self.publish("events", QoS::AtLeastOnce, false, event_json(&e));
-    }
-
-    fn on_event(&mut self, ev: Result<Event, broadcast::error::RecvError>) {
-        match ev {
-            Ok(e) if self.connected => {
-                self.publish("events", QoS::AtLeastOnce, false, event_json(&e));
-            }
-            Ok(e) => {
-                if self.offline_events.len() == OFFLINE_EVENTS {
-                    self.offline_events.pop_front();
-                    self.counters.events_dropped_offline += 1;
-                }
-                self.offline_events.push_back(e);
-            }
-            Err(broadcast::error::RecvError::Lagged(n)) => {
-                self.counters.events_lagged += n;
-                warn!(lost = n, "mqtt link fell behind the controller's events");
-            }
-            Err(broadcast::error::RecvError::Closed) => self.events_open = false,
-        }
-    }
-
-    /// `payload` is the latest snapshot encoded with `seq + 1` (`None`: no snapshot yet).
-    fn publish_telemetry(&mut self, payload: Option<Vec<u8>>) {
-        let Some(payload) = payload else { return };
-        if !self.connected {
-            return;
-        }
-        self.seq += 1;
-        self.publish("telemetry", QoS::AtMostOnce, false, payload);
-    }
-
-    fn publish_route(&mut self) {
-        if !self.connected {
-            return;
-        }
-        let points = self.route.points();
-        if points.is_empty() {
-            return;
-        }
-        let msg = RouteMessage::new((self.clock)(), &points);
-        self.publish("route", QoS::AtLeastOnce, false, msg.to_json());
-    }
-
-    fn housekeeping(&mut self) {
-        self.subscribe();
-        self.flush_urgent();
-        if let Some(summary) = self.throttle.summary(Instant::now()) {
-            warn!(%summary, "commands rejected");
-            if self.connected {
-                self.publish_rejection(summary);
-            }
-        }
-    }
-
-    /// Queues a publish without waiting; a full request queue drops it (counted).
-    fn publish(&mut self, suffix: &str, qos: QoS, retain: bool, payload: Vec<u8>) {
-        match self
-            .client
-            .try_publish(self.settings.topic(suffix), qos, retain, payload)
-        {
-            Ok(()) => {}
-            Err(ClientError::TryRequest(_)) | Err(ClientError::Request(_)) => {
-                self.counters.publishes_dropped += 1;
-                if self.counters.publishes_dropped.is_power_of_two() {
-                    warn!(
-                        dropped = self.counters.publishes_dropped,
-                        suffix, "mqtt publish queue full: dropping"
-                    );
-                }
-            }
-        }
-    }
 }
 
-/// Adds an input to the holder of never-dropped inputs, bounded at three: an e-stop already
-/// waiting absorbs another; a link change equal to the last waiting one is a repeat; a third
-/// link change undoes the second (down, up, down is down).
-fn hold_urgent(urgent: &mut VecDeque<RemoteInput>, input: RemoteInput) {
-    let is_link = |i: &RemoteInput| matches!(i, RemoteInput::LinkUp | RemoteInput::LinkDown);
-    if input == RemoteInput::Command(Command::EstopEngage) {
-        if !urgent.contains(&input) {
-            urgent.push_back(input);
-        }
-        return;
-    }
-    let links: Vec<usize> = (0..urgent.len()).filter(|&i| is_link(&urgent[i])).collect();
-    match links.last() {
-        Some(&last) if urgent[last] == input => {}
-        Some(&last) if links.len() == 2 => {
-            urgent.remove(last);
-        }
-        _ => urgent.push_back(input),
+fn qos_of(qos: Qos) -> QoS {
+    match qos {
+        Qos::AtMostOnce => QoS::AtMostOnce,
+        Qos::AtLeastOnce => QoS::AtLeastOnce,
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use RemoteInput::{LinkDown, LinkUp};
-
-    const ESTOP: RemoteInput = RemoteInput::Command(Command::EstopEngage);
-
-    #[tokio::test]
-    async fn a_retained_command_is_refused_and_never_reaches_the_daemon() {
-        use crate::control::controller::Limits;
-        use crate::control::{LatLon, LocalFrame};
-        let settings = MqttSettings::new("r1", "127.0.0.1", 1);
-        // The event loop is never polled: publishes just queue in the client's channel.
-        let (client, _eventloop) = AsyncClient::new(MqttOptions::new("t", "127.0.0.1", 1), 16);
-        let (tx, mut rx) = mpsc::channel(8);
-        let ctx = DecodeContext::new(LocalFrame::new(LatLon::new(0.0, 0.0)), Limits::default());
-        let mut link = Link::new(settings, ctx, tx, Arc::new(|| 0), client);
-        // What an earlier operator session left on the broker, delivered on subscribing.
-        for (topic, payload) in [
-            ("odbot/r1/cmd/mode", "auto"),
-            ("odbot/r1/cmd/estop", "release"),
-            ("odbot/r1/cmd/drive", r#"{"speed_mps":1.0,"steer_deg":0.0}"#),
-        ] {
-            link.on_message(topic, payload.as_bytes(), true);
-        }
-        assert!(
-            rx.try_recv().is_err(),
-            "no retained command reaches the daemon"
-        );
-        assert_eq!(link.counters.rejected, 3);
-        // The same command sent live is obeyed.
-        link.on_message("odbot/r1/cmd/estop", b"release", false);
-        assert_eq!(
-            rx.try_recv().ok(),
-            Some(RemoteInput::Command(Command::EstopRelease))
-        );
-    }
-
-    #[test]
-    fn backoff_doubles_up_to_the_maximum_and_resets() {
-        let mut b = Backoff::new(100, 1000);
-        let d: Vec<u64> = (0..6).map(|_| b.next_delay().as_millis() as u64).collect();
-        assert_eq!(d, vec![100, 200, 400, 800, 1000, 1000]);
-        b.reset();
-        assert_eq!(b.next_delay(), Duration::from_millis(100));
-    }
-
-    #[test]
-    fn urgent_holder_stays_bounded_and_keeps_the_net_link_state() {
-        let mut u = VecDeque::new();
-        hold_urgent(&mut u, LinkDown);
-        hold_urgent(&mut u, LinkDown);
-        assert_eq!(u, [LinkDown]);
-        hold_urgent(&mut u, LinkUp);
-        assert_eq!(u, [LinkDown, LinkUp]);
-        hold_urgent(&mut u, LinkDown);
-        assert_eq!(u, [LinkDown], "down, up, down is down");
-        for _ in 0..100 {
-            hold_urgent(&mut u, ESTOP);
-            hold_urgent(&mut u, LinkUp);
-            hold_urgent(&mut u, LinkDown);
-        }
-        assert!(u.len() <= 3, "{u:?}");
-        assert_eq!(u.iter().filter(|i| **i == ESTOP).count(), 1);
-        assert_eq!(u.iter().rev().find(|i| **i != ESTOP), Some(&LinkDown));
-    }
-
-    #[test]
-    fn throttle_reports_a_burst_then_sums_up_the_rest() {
-        let mut t = Throttle::new(20.0);
-        let now = Instant::now();
-        let allowed = (0..1000).filter(|i| t.allow(now, &format!("r{i}"))).count();
-        assert_eq!(allowed, 20);
-        assert_eq!(t.summary(now), None, "no token left for the summary yet");
-        let later = now + Duration::from_millis(100);
-        let s = t.summary(later).unwrap_or_default();
-        assert!(s.starts_with("980 more commands rejected"), "{s}");
-        assert!(s.ends_with("r999"), "{s}");
-        assert_eq!(t.summary(later), None, "summed up once");
-    }
 
     #[test]
     fn settings_validation_reports_every_problem() {
