@@ -22,6 +22,12 @@ use crate::control::{Command, Event, EventKind};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
+mod pacing;
+mod urgent;
+
+use pacing::{Backoff, Throttle};
+use urgent::{hold_urgent, URGENT_MAX};
+
 /// What the link hands to the daemon.
 #[derive(Clone, Debug, PartialEq)]
 pub enum RemoteInput {
@@ -32,18 +38,6 @@ pub enum RemoteInput {
     LinkUp,
     /// The connection was lost (the daemon applies the link-loss policy).
     LinkDown,
-}
-
-impl RemoteInput {
-    /// Inputs that are never dropped when the daemon is busy: they wait in the holder.
-    fn is_urgent(&self) -> bool {
-        matches!(
-            self,
-            RemoteInput::Command(Command::EstopEngage)
-                | RemoteInput::LinkUp
-                | RemoteInput::LinkDown
-        )
-    }
 }
 
 /// The `command_rejected` reason for a retained command.
@@ -59,8 +53,6 @@ const ROUTE_MIN_STEP_M: f64 = 0.05;
 /// Rejections reported one by one per second during a flood (events and log lines); the
 /// rest are summed up once a second.
 const REJECTIONS_PER_S: f64 = 20.0;
-/// Most inputs the urgent holder keeps: one e-stop and two link changes (see `hold_urgent`).
-const URGENT_MAX: usize = 3;
 
 /// The time of a call, on both clocks the link uses.
 #[derive(Clone, Copy, Debug)]
@@ -156,95 +148,6 @@ pub struct Counters {
     pub events_dropped_offline: u64,
     pub events_lagged: u64,
     pub connects: u64,
-}
-
-/// Exponential reconnect delay.
-#[derive(Clone, Copy, Debug)]
-struct Backoff {
-    min_ms: u64,
-    max_ms: u64,
-    next_ms: u64,
-}
-
-impl Backoff {
-    fn new(min_ms: u64, max_ms: u64) -> Self {
-        Self {
-            min_ms,
-            max_ms,
-            next_ms: min_ms,
-        }
-    }
-
-    fn next_delay(&mut self) -> Duration {
-        let d = self.next_ms;
-        self.next_ms = self.next_ms.saturating_mul(2).min(self.max_ms);
-        Duration::from_millis(d)
-    }
-
-    fn reset(&mut self) {
-        self.next_ms = self.min_ms;
-    }
-}
-
-/// Token bucket for reporting rejections: a burst of `rate` then `rate` per second; what does
-/// not fit is counted and summed up by `summary`.
-#[derive(Debug)]
-struct Throttle {
-    rate: f64,
-    tokens: f64,
-    refilled: Instant,
-    suppressed: u64,
-    last_detail: String,
-}
-
-impl Throttle {
-    fn new(rate: f64, now: Instant) -> Self {
-        Self {
-            rate,
-            tokens: rate,
-            refilled: now,
-            suppressed: 0,
-            last_detail: String::new(),
-        }
-    }
-
-    fn refill(&mut self, now: Instant) {
-        let dt = now.saturating_duration_since(self.refilled).as_secs_f64();
-        self.tokens = (self.tokens + dt * self.rate).min(self.rate);
-        self.refilled = now;
-    }
-
-    /// True when this rejection may be reported on its own.
-    fn allow(&mut self, now: Instant, detail: &str) -> bool {
-        self.refill(now);
-        if self.tokens >= 1.0 {
-            self.tokens -= 1.0;
-            true
-        } else {
-            self.suppressed += 1;
-            self.last_detail.clear();
-            self.last_detail.push_str(detail);
-            false
-        }
-    }
-
-    /// The summary of the suppressed rejections, once there is a token for it.
-    fn summary(&mut self, now: Instant) -> Option<String> {
-        if self.suppressed == 0 {
-            return None;
-        }
-        self.refill(now);
-        if self.tokens < 1.0 {
-            return None;
-        }
-        self.tokens -= 1.0;
-        let s = format!(
-            "{} more commands rejected (not reported one by one); the latest: {}",
-            self.suppressed, self.last_detail
-        );
-        self.suppressed = 0;
-        Some(s)
-    }
 }
 
 /// The link's state. See the module doc for how a shell drives it.
@@ -637,27 +540,6 @@ impl LinkMachine {
     }
 }
 
-/// Adds an input to the holder of never-dropped inputs, bounded at three: an e-stop already
-/// waiting absorbs another; a link change equal to the last waiting one is a repeat; a third
-/// link change undoes the second (down, up, down is down).
-fn hold_urgent(urgent: &mut VecDeque<RemoteInput>, input: RemoteInput) {
-    let is_link = |i: &RemoteInput| matches!(i, RemoteInput::LinkUp | RemoteInput::LinkDown);
-    if input == RemoteInput::Command(Command::EstopEngage) {
-        if !urgent.contains(&input) {
-            urgent.push_back(input);
-        }
-        return;
-    }
-    let links: Vec<usize> = (0..urgent.len()).filter(|&i| is_link(&urgent[i])).collect();
-    match links.last() {
-        Some(&last) if urgent[last] == input => {}
-        Some(&last) if links.len() == 2 => {
-            urgent.remove(last);
-        }
-        _ => urgent.push_back(input),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -852,20 +734,6 @@ mod tests {
     }
 
     #[test]
-    fn throttle_reports_a_burst_then_sums_up_the_rest() {
-        let now = Instant::now();
-        let mut t = Throttle::new(20.0, now);
-        let allowed = (0..1000).filter(|i| t.allow(now, &format!("r{i}"))).count();
-        assert_eq!(allowed, 20);
-        assert_eq!(t.summary(now), None, "no token left for the summary yet");
-        let later = now + Duration::from_millis(100);
-        let s = t.summary(later).unwrap_or_default();
-        assert!(s.starts_with("980 more commands rejected"), "{s}");
-        assert!(s.ends_with("r999"), "{s}");
-        assert_eq!(t.summary(later), None, "summed up once");
-    }
-
-    #[test]
     fn a_flood_of_bad_commands_reports_a_burst_then_one_summary() {
         let mut rig = Rig::new(8);
         rig.connect();
@@ -976,26 +844,6 @@ mod tests {
             !rig.machine.holds_urgent(),
             "an ordinary command is dropped, not held"
         );
-    }
-
-    #[test]
-    fn urgent_holder_stays_bounded_and_keeps_the_net_link_state() {
-        let mut u = VecDeque::new();
-        hold_urgent(&mut u, LinkDown);
-        hold_urgent(&mut u, LinkDown);
-        assert_eq!(u, [LinkDown]);
-        hold_urgent(&mut u, LinkUp);
-        assert_eq!(u, [LinkDown, LinkUp]);
-        hold_urgent(&mut u, LinkDown);
-        assert_eq!(u, [LinkDown], "down, up, down is down");
-        for _ in 0..100 {
-            hold_urgent(&mut u, ESTOP);
-            hold_urgent(&mut u, LinkUp);
-            hold_urgent(&mut u, LinkDown);
-        }
-        assert!(u.len() <= URGENT_MAX, "{u:?}");
-        assert_eq!(u.iter().filter(|i| **i == ESTOP).count(), 1);
-        assert_eq!(u.iter().rev().find(|i| **i != ESTOP), Some(&LinkDown));
     }
 
     #[test]
