@@ -228,15 +228,21 @@ pub struct PerceptionConfig {
 }
 
 impl PerceptionConfig {
-    /// `threads` resolved: 0 becomes the available cores; capped at the frame's parts.
+    /// `threads` resolved by [`frame_threads`].
     pub fn frame_threads(&self) -> usize {
-        let cap = crate::perception::features::MAX_FRAME_PARTS;
-        match self.threads {
-            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
-            n => n as usize,
-        }
-        .clamp(1, cap)
+        frame_threads(self.threads)
     }
+}
+
+/// A `perception.threads` (or `--threads`) value resolved: 0 becomes the available cores;
+/// capped at the parts of a frame.
+pub fn frame_threads(threads: u32) -> usize {
+    let cap = crate::perception::features::MAX_FRAME_PARTS;
+    match threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n as usize,
+    }
+    .clamp(1, cap)
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -195,10 +195,15 @@ enum Command {
         /// BELOW (thesis future work; off by default), e.g. `0.1:30`.
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
-        /// DCD extractor of the features: `exact` (conformance) or `fast` (colour histogram,
-        /// measured to leave the presence within 0.02); default: the path the model records.
+        /// DCD extractor of the features: `exact` (conformance) or `fast` (colour histogram;
+        /// the same decisions on 99.7 % of the test frames, the presence within 0.02 on 96.7 %:
+        /// docs/performance.md); default: the path the model records.
         #[arg(long, value_name = "PATH", value_parser = ["exact", "fast"])]
         dcd_path: Option<String>,
+        /// Threads one frame's descriptors may use (1-3; 0 = the available cores). The
+        /// output is the same whatever the count.
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=3))]
+        threads: u32,
     },
     /// Runs one model (or several: repeat `--model`) over many labelled sequences in
     /// parallel: a per-sequence table and totals over all frames (ROC AUC, F1, accuracy,
@@ -411,7 +416,9 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             refresh_reference,
             threshold,
             dcd_path,
+            threads,
         } => {
+            let threads = odbot::config::frame_threads(threads);
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
                 .transpose()
@@ -432,6 +439,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 dcd_path: dcd_path
                     .as_deref()
                     .and_then(odbot::vision::dcd::fast::DcdPath::parse),
+                threads,
             })
         }
         Command::Evaluate {

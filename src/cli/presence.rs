@@ -184,6 +184,8 @@ pub struct PresenceArgs<'a> {
     pub threshold: f64,
     /// DCD path of the features (`--dcd-path`); `None` = the one the model records.
     pub dcd_path: Option<crate::vision::dcd::fast::DcdPath>,
+    /// Threads one frame's descriptors may use (`--threads`, resolved: at least 1).
+    pub threads: usize,
 }
 
 /// Parses `--refresh-reference BELOW:FRAMES`, e.g. `0.1:30`.
@@ -210,7 +212,12 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let truth = find_truth(args.input, args.truth).bad_input()?;
     let mut perception =
         Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
-    let source = crate::video::open(args.input).bad_input()?;
+    perception.set_threads(args.threads);
+    // Decoding overlaps with perception: two frames ahead at most.
+    let source = crate::video::ahead::DecodeAhead::new(
+        crate::video::open(args.input).bad_input()?,
+        2,
+    );
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p)

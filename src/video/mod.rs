@@ -38,6 +38,7 @@
 //! count and log the bad frame and keep iterating (use [`VideoError::frame_index`] to tell
 //! a frame error from a fatal one; the iterator ends by itself when nothing more can come).
 
+pub mod ahead;
 pub mod frames_dir;
 pub mod mjpeg;
 pub mod y4m;
