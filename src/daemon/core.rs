@@ -5,8 +5,14 @@
 //!
 //! Inputs: perception results (newest frame wins; an older result arriving late is
 //! dropped), NMEA lines (through [`FixTracker`]), operator commands, link up/down and the
-//! motor link's state and the motor controller's faults. Each [`Core::tick`] steps the pure [`Controller`] and returns its
-//! command, events and the decision-trace record.
+//! motor link's state and the motor controller's faults. Each [`Core::tick`] steps the pure
+//! [`Controller`] and returns its command, events and the decision-trace record.
+//!
+//! One dispatch: the live loop and replay hand every timestamped input to [`Core::on_input`],
+//! whose [`Wake`] says whether the loop ticks at once (operator inputs and perception results,
+//! so a frame or a command never waits for the next period) or waits for the periodic tick
+//! (NMEA lines). A loop is then a merge of inputs plus the tick schedule; what only the shell
+//! does (the e-stop latch, logs, taps, latency) stays in the shell.
 //!
 //! Arming: entering `auto` passes the pre-arm checks of [`arming`](super::arming) first. A
 //! `cmd/mode auto` (also the one after an e-stop release) that fails them changes nothing and
@@ -27,6 +33,7 @@ use crate::control::{
     Command, ControlParams, Controller, Enu, Event, EventKind, LocalFrame, Mode, Perceived,
     TickInput, TickOutput,
 };
+use crate::io::remote::mqtt::RemoteInput;
 
 /// What the core is built from.
 #[derive(Clone, Debug)]
@@ -60,6 +67,40 @@ pub struct TickReport {
     pub trace: TraceRecord,
     /// The mission completed during this tick.
     pub mission_complete: bool,
+}
+
+/// One input to the core, as the control loop or replay takes it.
+#[derive(Clone, Debug)]
+pub enum Input<'a> {
+    /// An operator input: a decoded command, or the remote link going up or down.
+    Remote(RemoteInput),
+    /// A perception result.
+    Perceived(Perceived),
+    /// One NMEA line (the `t_ms` it comes with is its arrival stamp).
+    Nmea(&'a str),
+}
+
+/// What the core made of an input, for the shell's logs, counts and latency bookkeeping.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Taken {
+    /// An operator input, queued for the next tick (a repeated link state changes nothing).
+    Remote,
+    /// A perception result; `fresh` is `false` when it was older than the one held and was
+    /// dropped.
+    Perceived { fresh: bool },
+    /// An NMEA line and what the fix tracker did with it.
+    Nmea(LineOutcome),
+}
+
+/// The answer of [`Core::on_input`]: whether the loop ticks now, and what was taken.
+#[must_use]
+#[derive(Clone, Debug, PartialEq)]
+pub struct Wake {
+    /// Tick at once (operator inputs and perception results, even a stale result: the live
+    /// loop always has, and replay never sees one), or wait for the next periodic tick (NMEA
+    /// lines: a fix is used at the next tick, so a burst of sentences costs no ticks).
+    pub tick_now: bool,
+    pub taken: Taken,
 }
 
 /// The control core.
@@ -126,6 +167,34 @@ impl Core {
 
     pub fn perceived(&self) -> Option<&Perceived> {
         self.perceived.as_ref()
+    }
+
+    /// Takes one input at `t_ms` (its arrival time): the one dispatch of the live loop and of
+    /// replay, so both tick on the same inputs.
+    pub fn on_input(&mut self, t_ms: u64, input: Input<'_>) -> Wake {
+        match input {
+            Input::Remote(r) => {
+                match r {
+                    RemoteInput::Command(c) => self.on_command(c),
+                    RemoteInput::LinkUp => self.on_link(t_ms, true),
+                    RemoteInput::LinkDown => self.on_link(t_ms, false),
+                }
+                Wake {
+                    tick_now: true,
+                    taken: Taken::Remote,
+                }
+            }
+            Input::Perceived(p) => Wake {
+                tick_now: true,
+                taken: Taken::Perceived {
+                    fresh: self.on_perceived(p),
+                },
+            },
+            Input::Nmea(line) => Wake {
+                tick_now: false,
+                taken: Taken::Nmea(self.on_nmea(t_ms, line)),
+            },
+        }
     }
 
     /// A perception result; `false` when it was older than the one held.
@@ -473,6 +542,37 @@ mod tests {
             .events
             .iter()
             .any(|e| e.kind == EventKind::AvoidanceStart));
+    }
+
+    #[test]
+    fn on_input_ticks_now_for_remote_inputs_and_frames_but_not_for_nmea_lines() {
+        let mut core = armed_motor(settings(Mode::Hold, LinkLoss::Continue));
+        let wake = core.on_input(1000, Input::Remote(RemoteInput::LinkUp));
+        assert_eq!((wake.tick_now, wake.taken), (true, Taken::Remote));
+        let wake = core.on_input(
+            1000,
+            Input::Remote(RemoteInput::Command(Command::Heartbeat)),
+        );
+        assert!(wake.tick_now);
+        assert_eq!(core.counters.commands, 1);
+        let wake = core.on_input(1000, Input::Perceived(perceived(2, 1000, 0.1)));
+        assert_eq!(
+            (wake.tick_now, wake.taken),
+            (true, Taken::Perceived { fresh: true })
+        );
+        // A stale result is dropped, and still ticks (as the live loop always has).
+        let wake = core.on_input(1000, Input::Perceived(perceived(1, 990, 0.9)));
+        assert_eq!(
+            (wake.tick_now, wake.taken),
+            (true, Taken::Perceived { fresh: false })
+        );
+        let wake = core.on_input(1000, Input::Nmea("$GPGGA,garbage"));
+        assert!(!wake.tick_now);
+        assert!(
+            matches!(wake.taken, Taken::Nmea(LineOutcome::Rejected(_))),
+            "{wake:?}"
+        );
+        assert_eq!(core.counters.nmea_rejected, 1);
     }
 
     #[test]

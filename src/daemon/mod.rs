@@ -53,7 +53,7 @@ pub mod trace;
 
 use self::camera::LatestFrame;
 use self::clock::Clock;
-use self::core::{Core, CoreSettings};
+use self::core::{Core, CoreSettings, Input, Taken};
 use self::gps::GpsLine;
 use self::health::MotorHealth;
 use self::motor::{MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor};
@@ -675,8 +675,9 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
                 }
             }
         }
-        // Which input woke the loop: a new presence or a command acts at once.
-        tokio::select! {
+        // Which input woke the loop: the core's `on_input` says whether it ticks now (a new
+        // presence or an operator input acts at once; an NMEA line waits for the period).
+        let tick_now = tokio::select! {
             biased;
             sig = sigterm.recv() => break Ok(Outcome::Signal(sig)),
             _ = external.cancelled() => break Ok(Outcome::Cancelled),
@@ -696,39 +697,41 @@ pub async fn run(cfg: Config, mut hooks: Hooks) -> Result<Report, DaemonError> {
                 if let Some(tap) = &remote_tap {
                     let _ = tap.send((t_ms, input.clone()));
                 }
-                match input {
-                    RemoteInput::Command(c) => {
-                        // Heartbeats come at 2 Hz or more: not worth a line each.
-                        if c == Command::Heartbeat {
-                            tracing::trace!("operator heartbeat");
-                        } else {
-                            tracing::info!(command = ?c, "operator command");
-                        }
-                        if c == Command::EstopEngage {
-                            estop.taken();
-                        }
-                        core.on_command(c);
+                if let RemoteInput::Command(c) = &input {
+                    // Heartbeats come at 2 Hz or more: not worth a line each.
+                    if *c == Command::Heartbeat {
+                        tracing::trace!("operator heartbeat");
+                    } else {
+                        tracing::info!(command = ?c, "operator command");
                     }
-                    RemoteInput::LinkUp => core.on_link(t_ms, true),
-                    RemoteInput::LinkDown => core.on_link(t_ms, false),
+                    if *c == Command::EstopEngage {
+                        estop.taken();
+                    }
                 }
+                core.on_input(t_ms, Input::Remote(input)).tick_now
             }
             Some((p, captured_at)) = result_rx.recv() => {
-                if core.on_perceived(p) {
+                let wake = core.on_input(clock.now_ms(), Input::Perceived(p));
+                if wake.taken == (Taken::Perceived { fresh: true }) {
                     pending_latency = Some((p.frame, captured_at));
                 }
+                wake.tick_now
             }
             Some(line) = gps_rx.recv() => {
-                let outcome = core.on_nmea(line.t_ms, &line.line);
+                // Stamped on arrival by the GPS source, not when the loop gets to it.
+                let wake = core.on_input(line.t_ms, Input::Nmea(&line.line));
                 if let Some(tap) = &gps_tap {
                     let _ = tap.send(line);
                 }
-                if let position::LineOutcome::Refused(r) = &outcome {
+                if let Taken::Nmea(position::LineOutcome::Refused(r)) = &wake.taken {
                     tracing::debug!(reason = %r, "GPS fix refused");
                 }
-                continue;
+                wake.tick_now
             }
-            _ = tick.tick() => {}
+            _ = tick.tick() => true,
+        };
+        if !tick_now {
+            continue;
         }
         let t_ms = clock.now_ms();
         core.on_motor_link(motor_link(&cfg, &stats));

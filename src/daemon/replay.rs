@@ -4,10 +4,12 @@
 //! A fixture ([`super::fixture`] owns the format and reads it) is fed through the same
 //! [`Core`] and the same [`Perception`] stage `odbot run` uses, and the traces are compared. The CLI (`cli::replay`, `cli::record`) owns arguments and output.
 //!
-//! Equivalence with the live loop (`daemon::run`). The live control loop ticks the core (1) at
-//! `control.rate_hz` from its start and (2) at once after each perception result and each
-//! operator input; NMEA lines update the fix without a tick. Replay does the same on a virtual
-//! clock: periodic ticks at `start_ms + round(k * 1000 / rate_hz)`, a tick at the frame's
+//! Equivalence with the live loop (`daemon::run`). Both hand every input to the same
+//! [`Core::on_input`], whose [`Wake`](super::core::Wake) says whether to tick now, so replay
+//! is a merge of the fixture's timestamped inputs with the tick schedule. The live control
+//! loop ticks the core (1) at `control.rate_hz` from its start and (2) at once after each
+//! perception result and each operator input; NMEA lines update the fix without a tick.
+//! Replay does the same on a virtual clock: periodic ticks at `start_ms + round(k * 1000 / rate_hz)`, a tick at the frame's
 //! arrival time after its result (perception runs synchronously with latency 0, so the result
 //! is "at" the frame's time and the perception deadline never trips; a live robot adds its
 //! real latency), a tick at a command's time after it. Inputs at the same millisecond are
@@ -15,7 +17,12 @@
 //! NMEA lines, each in file order, and a periodic tick due at that millisecond comes after
 //! them. Unlike the live perception thread, which skips frames when it falls behind the
 //! camera, replay processes every recorded frame; a corrupt frame is counted and skipped as
-//! the camera thread does (no result, no tick). The live loop ends at mission completion when
+//! the camera thread does (no result, no tick), and so is a command the MQTT decoder refuses
+//! (the live link answers it and the loop never sees it). What differs on purpose: the live
+//! loop passes the motor link's state and the motor controller's faults before every tick,
+//! replay has no motor (its link counts as up, no fault ever stands); the live loop ticks on a
+//! stale perception result too (an older frame arriving late), which replay, taking frames in
+//! order, never produces. The live loop ends at mission completion when
 //! `mission.exit_on_complete` is set: so does replay, otherwise at `end_ms`.
 //!
 //! Comparison: discrete fields (`t_ms`, `frame`, `mode`, `avoiding`, `waypoint_index`,
@@ -24,8 +31,9 @@
 //! deg, heading 0.01 deg), so that a last-digit flip from another CPU's floating point does
 //! not fail a fixture while any real change of decision does.
 
-use super::core::{Core, TickReport};
-use super::fixture::{CommandRow, Fixture, ReplayError};
+use super::core::{Core, Input, Taken};
+use super::fixture::{CommandRow, Fixture, FrameRow, ReplayError};
+use super::position::LineOutcome;
 use super::recorder::VideoRecorder;
 use super::trace::TraceRecord;
 use super::{core_settings, load_perception, DaemonError, RemoteInput};
@@ -33,6 +41,7 @@ use crate::config::Config;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
 use crate::io::camera::Delivered;
 use crate::io::remote::command::{decode, DecodeContext};
+use crate::perception::pipeline::Perception;
 use crate::video::{FrameProblem, VideoError};
 use std::path::Path;
 
@@ -162,155 +171,197 @@ pub fn replay_recording(
     );
     inputs.sort(); // by time, then select order, then file order
 
-    let period_ms = 1000.0 / cfg.control.rate_hz;
-    let start_ms = fx.meta.start_ms;
+    let mut schedule = TickSchedule::new(fx.meta.start_ms, cfg.control.rate_hz);
     let end_ms = fx.meta.end_ms;
-    let tick_at = |k: u64| start_ms + (k as f64 * period_ms).round() as u64;
     let exit_on_complete = cfg.mission.exit_on_complete;
-    let mut k = 0u64;
     let mut out = Replayed {
         trace: Vec::new(),
         counts: ReplayCounts::default(),
         mission_complete: false,
     };
-    let take = |r: TickReport, out: &mut Replayed| {
+    // One tick; `true` when it ends the replay (mission complete with `exit_on_complete`).
+    let tick = |core: &mut Core, at: u64, out: &mut Replayed| {
         out.counts.ticks += 1;
+        let r = core.tick(at);
         out.trace.push(r.trace);
-        r.mission_complete
+        out.mission_complete = r.mission_complete && exit_on_complete;
+        out.mission_complete
     };
-    let mut video_index = 0u64;
+    let mut frames = Frames {
+        video,
+        video_path: &video_path,
+        frames_csv: &frames_csv,
+        perception: &mut perception,
+        taken: 0,
+    };
     'inputs: for (t_ms, kind, i) in inputs {
         if t_ms > end_ms {
             break;
         }
         // Periodic ticks due strictly before this input (at the same ms the input goes first).
-        while tick_at(k) < t_ms {
-            let at = tick_at(k);
-            k += 1;
-            if take(core.tick(at), &mut out) && exit_on_complete {
-                out.mission_complete = true;
+        while let Some(at) = schedule.next_before(t_ms) {
+            if tick(&mut core, at, &mut out) {
                 break 'inputs;
             }
         }
-        let ticks_now = match kind {
+        // The shell's part (decoding, the video, perception, the recorder, the counts) turns
+        // a row into the core's input; a row that yields none (a command the MQTT decoder
+        // refuses, a corrupt frame, a failed perception) does not reach the core and does not
+        // tick, as such an input never reaches the live loop.
+        let input = match kind {
             Kind::Nmea => {
                 let g = &fx.gps[i];
                 out.counts.nmea_lines += 1;
                 if let Some(r) = record.as_deref_mut() {
                     r.gps.push((g.t_ms, g.line.clone()));
                 }
-                if let super::position::LineOutcome::Rejected(_) = core.on_nmea(g.t_ms, &g.line) {
-                    out.counts.nmea_rejected += 1;
-                }
-                false
+                Some(Input::Nmea(&g.line))
             }
             Kind::Command => {
                 let c = &fx.commands[i];
                 out.counts.commands += 1;
-                let input = command_input(c, &ctx);
-                if let (Some(r), Ok(i)) = (record.as_deref_mut(), &input) {
-                    r.inputs.push((c.t_ms, i.clone()));
-                }
-                match input {
-                    Ok(RemoteInput::Command(cmd)) => {
-                        core.on_command(cmd);
-                        true
-                    }
-                    Ok(RemoteInput::LinkUp) => {
-                        core.on_link(c.t_ms, true);
-                        true
-                    }
-                    Ok(RemoteInput::LinkDown) => {
-                        core.on_link(c.t_ms, false);
-                        true
+                match command_input(c, &ctx) {
+                    Ok(input) => {
+                        if let Some(r) = record.as_deref_mut() {
+                            r.inputs.push((c.t_ms, input.clone()));
+                        }
+                        Some(Input::Remote(input))
                     }
                     Err(why) => {
+                        // The live link answers it with command_rejected; the loop never sees it.
                         out.counts.commands_rejected += 1;
                         tracing::info!(line = c.line, topic = %c.topic, %why, "replay: command rejected");
-                        false
+                        None
                     }
                 }
             }
-            Kind::Frame => {
-                let row = fx.frames[i];
-                video_index += 1;
-                match video.next() {
-                    None => {
-                        return Err(ReplayError::at(
-                            &frames_csv,
-                            Some(row.line),
-                            format!(
-                            "frame {} has no picture: {} ends after {} frames (truncated video)",
-                            row.frame,
-                            video_path.display(),
-                            video_index - 1
-                        ),
-                        ))
-                    }
-                    Some(Err(VideoError::Frame {
-                        problem: p @ FrameProblem::Truncated { .. },
-                        index,
-                        ..
-                    })) => {
-                        return Err(ReplayError::at(
-                            &video_path,
-                            None,
-                            format!(
-                                "frame {index} (frames.csv line {}): {p} (truncated video)",
-                                row.line
-                            ),
-                        ))
-                    }
-                    Some(Err(e)) if e.frame_index().is_some() => {
-                        out.counts.bad_frames += 1;
-                        tracing::warn!(error = %e, "replay: bad frame skipped");
-                        false
-                    }
-                    Some(Err(e)) => {
-                        return Err(ReplayError::at(&video_path, None, e.to_string()));
-                    }
-                    Some(Ok(f)) => {
-                        if let Some(r) = record.as_deref_mut() {
-                            let delivered = Delivered::of_stored(f.stored.as_ref());
-                            r.video.push(row.frame, row.t_ms, &f.image, delivered)?;
-                        }
-                        match super::perceive::reading(&mut perception, &f.image, row.frame) {
-                            Ok(presence) => {
-                                out.counts.frames += 1;
-                                core.on_perceived(Perceived {
-                                    presence,
-                                    frame: row.frame,
-                                    captured_ms: row.t_ms,
-                                    latency_ms: 0.0,
-                                });
-                                true
-                            }
-                            Err(e) => {
-                                out.counts.perception_errors += 1;
-                                tracing::warn!(frame = row.frame, error = %e, "replay: perception failed");
-                                false
-                            }
-                        }
-                    }
-                }
-            }
+            Kind::Frame => frames
+                .perceive(fx.frames[i], &mut out.counts, record.as_deref_mut())?
+                .map(Input::Perceived),
         };
-        if ticks_now && take(core.tick(t_ms), &mut out) && exit_on_complete {
-            out.mission_complete = true;
+        let Some(input) = input else { continue };
+        let wake = core.on_input(t_ms, input);
+        if let Taken::Nmea(LineOutcome::Rejected(_)) = wake.taken {
+            out.counts.nmea_rejected += 1;
+        }
+        if wake.tick_now && tick(&mut core, t_ms, &mut out) {
             break;
         }
     }
     if !out.mission_complete {
-        while tick_at(k) <= end_ms {
-            let at = tick_at(k);
-            k += 1;
-            if take(core.tick(at), &mut out) && exit_on_complete {
-                out.mission_complete = true;
+        while let Some(at) = schedule.next_before(end_ms + 1) {
+            if tick(&mut core, at, &mut out) {
                 break;
             }
         }
     }
     Ok(out)
+}
+
+/// The live loop's periodic ticks on the virtual clock: `start_ms + round(k * 1000 / rate_hz)`.
+struct TickSchedule {
+    start_ms: u64,
+    period_ms: f64,
+    k: u64,
+}
+
+impl TickSchedule {
+    fn new(start_ms: u64, rate_hz: f64) -> Self {
+        Self {
+            start_ms,
+            period_ms: 1000.0 / rate_hz,
+            k: 0,
+        }
+    }
+
+    /// The next periodic tick if it is due strictly before `t_ms` (and consumes it).
+    fn next_before(&mut self, t_ms: u64) -> Option<u64> {
+        let at = self.start_ms + (self.k as f64 * self.period_ms).round() as u64;
+        (at < t_ms).then(|| {
+            self.k += 1;
+            at
+        })
+    }
+}
+
+/// The fixture's video in step with `frames.csv`, and the perception stage that reads it (the
+/// replay's stand-in for the camera and perception threads).
+struct Frames<'a> {
+    video: crate::video::VideoSource,
+    video_path: &'a Path,
+    frames_csv: &'a Path,
+    perception: &'a mut Perception,
+    /// Pictures taken from the video so far.
+    taken: u64,
+}
+
+impl Frames<'_> {
+    /// The next picture, perceived as `row`: `None` for a corrupt frame (skipped and counted,
+    /// as the camera thread does) or a failed perception (as the perception thread does); an
+    /// error when the video ends early or cannot be read.
+    fn perceive(
+        &mut self,
+        row: FrameRow,
+        counts: &mut ReplayCounts,
+        record: Option<&mut Consumed>,
+    ) -> Result<Option<Perceived>, ReplayError> {
+        self.taken += 1;
+        let f = match self.video.next() {
+            None => {
+                return Err(ReplayError::at(
+                    self.frames_csv,
+                    Some(row.line),
+                    format!(
+                        "frame {} has no picture: {} ends after {} frames (truncated video)",
+                        row.frame,
+                        self.video_path.display(),
+                        self.taken - 1
+                    ),
+                ))
+            }
+            Some(Err(VideoError::Frame {
+                problem: p @ FrameProblem::Truncated { .. },
+                index,
+                ..
+            })) => {
+                return Err(ReplayError::at(
+                    self.video_path,
+                    None,
+                    format!(
+                        "frame {index} (frames.csv line {}): {p} (truncated video)",
+                        row.line
+                    ),
+                ))
+            }
+            Some(Err(e)) if e.frame_index().is_some() => {
+                counts.bad_frames += 1;
+                tracing::warn!(error = %e, "replay: bad frame skipped");
+                return Ok(None);
+            }
+            Some(Err(e)) => return Err(ReplayError::at(self.video_path, None, e.to_string())),
+            Some(Ok(f)) => f,
+        };
+        if let Some(r) = record {
+            let delivered = Delivered::of_stored(f.stored.as_ref());
+            r.video.push(row.frame, row.t_ms, &f.image, delivered)?;
+        }
+        match super::perceive::reading(self.perception, &f.image, row.frame) {
+            Ok(presence) => {
+                counts.frames += 1;
+                Ok(Some(Perceived {
+                    presence,
+                    frame: row.frame,
+                    captured_ms: row.t_ms,
+                    latency_ms: 0.0,
+                }))
+            }
+            Err(e) => {
+                counts.perception_errors += 1;
+                tracing::warn!(frame = row.frame, error = %e, "replay: perception failed");
+                Ok(None)
+            }
+        }
+    }
 }
 
 /// Decodes one `commands.jsonl` row as the MQTT link would.
