@@ -941,23 +941,9 @@ fn start_remote(
     // Operator inputs: 64 deep; the link rejects commands ("controller busy") when full and
     // never drops an e-stop or a link change (see `RemoteLink::inputs`).
     let (tx, rx) = mpsc::channel(64);
-    if let Some(mut hook) = hook {
-        let (tx, cancel) = (tx.clone(), cancel.clone());
-        // Ends on cancel too: the caller may hold its sender past the daemon's end.
-        let forward = tokio::spawn(async move {
-            loop {
-                let input = tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    i = hook.recv() => i,
-                };
-                let Some(i) = input else { return };
-                if tx.send(i).await.is_err() {
-                    return;
-                }
-            }
-        });
-        let work = forward.abort_handle();
-        tracked.task("remote-hook", forward, work);
+    if let Some(hook) = hook {
+        // The hook's inputs join MQTT's on the one channel the loop reads.
+        forward_inputs("remote-hook", hook, tx.clone(), cancel, tracked, |_| {});
     }
     tracing::info!(host = %m.host, port = m.port, robot = %cfg.robot.id, "MQTT remote link enabled");
     Ok(Some((
@@ -976,31 +962,49 @@ fn start_remote(
 /// The operator hook's inputs, passed on in order, with the direct e-stop path: an e-stop
 /// engages the motor side's latch as it goes by, before the control loop takes it.
 fn direct_estop(
-    mut hook: mpsc::Receiver<RemoteInput>,
+    hook: mpsc::Receiver<RemoteInput>,
     latch: EstopLatch,
     cancel: &CancellationToken,
     tracked: &mut Tracked,
 ) -> mpsc::Receiver<RemoteInput> {
     let (tx, rx) = mpsc::channel(64);
+    forward_inputs("remote-estop", hook, tx, cancel, tracked, move |i| {
+        if *i == RemoteInput::Command(Command::EstopEngage) {
+            latch.engage();
+        }
+    });
+    rx
+}
+
+/// Starts the task `name` that passes `rx`'s inputs on to `tx` in order, handing each to
+/// `on_input` as it goes by. It ends when `rx` ends, when `tx`'s reader is gone, or on
+/// `cancel`: the caller of a hook may hold its sender past the daemon's end, and shutdown
+/// awaits the task through `tracked`. A full `tx` holds the input back until the loop makes
+/// room, so nothing is dropped or reordered here (an e-stop's `on_input` has run by then).
+fn forward_inputs(
+    name: &'static str,
+    mut rx: mpsc::Receiver<RemoteInput>,
+    tx: mpsc::Sender<RemoteInput>,
+    cancel: &CancellationToken,
+    tracked: &mut Tracked,
+    mut on_input: impl FnMut(&RemoteInput) + Send + 'static,
+) {
     let cancel = cancel.clone();
     let forward = tokio::spawn(async move {
         loop {
             let input = tokio::select! {
                 _ = cancel.cancelled() => return,
-                i = hook.recv() => i,
+                i = rx.recv() => i,
             };
             let Some(i) = input else { return };
-            if i == RemoteInput::Command(Command::EstopEngage) {
-                latch.engage();
-            }
+            on_input(&i);
             if tx.send(i).await.is_err() {
                 return;
             }
         }
     });
     let work = forward.abort_handle();
-    tracked.task("remote-estop", forward, work);
-    rx
+    tracked.task(name, forward, work);
 }
 
 /// The telemetry snapshot after a tick.
