@@ -7,7 +7,9 @@
 //! in steps of at most `MAX_STEP_MS`, checking for collisions on the way. The camera
 //! renders the view from the vehicle's pose outside the lock (the renderer is read-only).
 
+use super::clock::Clock;
 use crate::control::{Enu, MotorCommand};
+use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
 use crate::rng::Rng;
 use crate::sim::closed_loop::frame_effects;
 use crate::sim::gps::SimGps;
@@ -198,6 +200,45 @@ impl SimWorld {
             min_clearance_m: st.min_clearance_m,
             path_length_m: st.path_length_m,
         }
+    }
+}
+
+/// The sim camera backend: renders the view from the vehicle's pose at the daemon's clock.
+pub struct SimCamera {
+    sim: Arc<SimWorld>,
+    clock: Clock,
+    fps: f64,
+    buf: Vec<u8>,
+}
+
+impl SimCamera {
+    pub fn new(sim: Arc<SimWorld>, clock: Clock, fps: f64) -> Self {
+        Self {
+            sim,
+            clock,
+            fps,
+            buf: Vec::new(),
+        }
+    }
+}
+
+impl FrameSource for SimCamera {
+    fn describe(&self) -> String {
+        "sim (scene renderer)".into()
+    }
+
+    fn next_frame(&mut self) -> Result<Option<CapturedFrame>, CameraError> {
+        match self.sim.render(self.clock.now_ms(), &mut self.buf) {
+            Some(image) => Ok(Some(CapturedFrame { image, raw: None })),
+            None => Err(CameraError::BadFrame {
+                source_name: self.describe(),
+                reason: "renderer produced a frame of the wrong size".into(),
+            }),
+        }
+    }
+
+    fn pace_fps(&self) -> Option<f64> {
+        Some(self.fps)
     }
 }
 
