@@ -2,10 +2,10 @@
 //! pseudo-terminal pairs, every failsafe, shutdown, and configuration errors.
 
 use odbot::config::Config;
+use odbot::control::trace::TraceRecord;
 use odbot::control::{Command, Event, EventKind, Mode};
 use odbot::daemon::motor::MockLog;
 use odbot::daemon::stats::Stats;
-use odbot::daemon::trace::TraceRecord;
 use odbot::daemon::{self, DaemonError, Hooks, Outcome, RemoteInput};
 use odbot::io::camera::{CameraError, CapturedFrame, FrameSource};
 use odbot::vision::RgbImage;

@@ -14,9 +14,9 @@
 mod support;
 
 use odbot::config::Config;
+use odbot::control::trace::TraceRecord;
 use odbot::control::{Enu, Event, EventKind};
 use odbot::daemon::motor::{MockLog, RecordedCommand};
-use odbot::daemon::trace::TraceRecord;
 use odbot::daemon::{self, DaemonError, Hooks, RemoteInput, Report};
 use serde_json::Value;
 use std::future::Future;

@@ -23,6 +23,7 @@
 use super::replay::write_failed;
 use super::CliError;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
+use crate::control::trace::TraceRecord;
 use crate::control::LocalFrame;
 use crate::daemon::camera::CameraFrame;
 use crate::daemon::fixture::{self, CommandRow, FixtureMeta, RecordError, FIXTURE_FORMAT};
@@ -30,7 +31,6 @@ use crate::daemon::gps::GpsLine;
 use crate::daemon::journal::{self, LineLog};
 use crate::daemon::recorder::{self, RecordedVideo, VideoRecorder};
 use crate::daemon::replay;
-use crate::daemon::trace::TraceRecord;
 use crate::daemon::{self, Hooks, RemoteInput};
 use crate::io::camera::Delivered;
 use std::path::PathBuf;

@@ -14,7 +14,7 @@
 //! (NMEA lines). A loop is then a merge of inputs plus the tick schedule; what only the shell
 //! does (the e-stop latch, logs, taps, latency) stays in the shell.
 //!
-//! Arming: entering `auto` passes the pre-arm checks of [`arming`](super::arming) first. A
+//! Arming: entering `auto` passes the pre-arm checks of [`arming`] first. A
 //! `cmd/mode auto` (also the one after an e-stop release) that fails them changes nothing and
 //! is answered with `command_rejected` naming the failed checks. `control.start_mode =
 //! "auto"` starts the robot in `hold`, waiting to arm: it enters `auto` at the first tick
@@ -23,12 +23,12 @@
 //! again whenever the set of failed checks changes). An operator's `hold`, `manual` or
 //! e-stop ends the wait: the operator has taken over.
 
-use super::arming::{self, ArmingPolicy, MotorLink};
 use super::health::MotorFault;
 use super::position::{FixPolicy, FixTracker, LineOutcome};
-use super::trace::{round, TraceRecord};
 use crate::config::LinkLoss;
+use crate::control::arming::{self, ArmingPolicy, MotorLink};
 use crate::control::mode::{transition, ModeRequest};
+use crate::control::trace::{round, TraceRecord};
 use crate::control::{
     Command, ControlParams, Controller, Enu, Event, EventKind, LocalFrame, Mode, Perceived,
     TickInput, TickOutput,

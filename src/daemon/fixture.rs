@@ -18,9 +18,9 @@
 //! is the complete configuration of the recording with the mission resolved (origin and
 //! waypoints, so replay needs no simulator). Replay's own `--set`s apply over `[config]`.
 
-use super::trace::TraceRecord;
 use super::RemoteInput;
 use crate::config::Config;
+use crate::control::trace::TraceRecord;
 use crate::control::{Command, LocalFrame};
 use std::path::{Path, PathBuf};
 

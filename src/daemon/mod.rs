@@ -35,7 +35,6 @@
 //! [`camera`], [`perceive`], [`gps`], [`motor`] and [`sim`]; [`replay`] drives the same core
 //! from a fixture.
 
-pub mod arming;
 pub mod camera;
 pub mod clock;
 mod control_loop;
@@ -60,7 +59,6 @@ pub mod sim;
 pub mod stats;
 pub mod systemd;
 mod tasks;
-pub mod trace;
 mod wiring;
 
 pub use wiring::{core_settings, load_perception};
@@ -120,7 +118,7 @@ pub struct Hooks {
     /// Operator inputs (in addition to MQTT when enabled).
     pub remote: Option<mpsc::Receiver<RemoteInput>>,
     /// Receives every decision-trace record (as well as the configured log file).
-    pub trace: Option<mpsc::UnboundedSender<trace::TraceRecord>>,
+    pub trace: Option<mpsc::UnboundedSender<crate::control::trace::TraceRecord>>,
     /// Receives every event.
     pub events: Option<broadcast::Sender<Event>>,
     /// Shared counters (for tests that look inside).

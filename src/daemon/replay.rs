@@ -35,9 +35,9 @@ use super::core::{Core, Input, Taken};
 use super::fixture::{CommandRow, Fixture, FrameRow, ReplayError};
 use super::position::LineOutcome;
 use super::recorder::VideoRecorder;
-use super::trace::TraceRecord;
 use super::{core_settings, load_perception, DaemonError, RemoteInput};
 use crate::config::Config;
+use crate::control::trace::TraceRecord;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
 use crate::io::camera::Delivered;
 use crate::io::remote::command::{decode, DecodeContext};
@@ -140,7 +140,7 @@ pub fn replay_recording(
     let ctx = decode_context(cfg, frame);
     let mut core = Core::new(core_settings(cfg, frame, waypoints));
     // No motor in the loop: its link counts as up, so arming depends on the recorded inputs.
-    core.on_motor_link(super::arming::MotorLink::UP);
+    core.on_motor_link(crate::control::arming::MotorLink::UP);
     let video_path = fx.video_path();
     let mut video = crate::video::open(&video_path)
         .map_err(|e| ReplayError::at(&video_path, None, e.to_string()))?;

@@ -4,14 +4,14 @@
 //! each with the reason in words, so the refusal event can name them.
 //!
 //! The checks: a valid GPS fix (fresh within `failsafe.fix_timeout_ms`, and passing the
-//! quality and HDOP checks of [`FixPolicy`](super::position::FixPolicy)); camera frames
+//! quality and HDOP checks of the daemon's fix policy, applied before a fix is held); camera frames
 //! arriving (the newest perceived frame captured within `failsafe.frame_timeout_ms`); the
 //! motor link open (and, with `motor.arm_requires_ack`, an `$ODACK` seen since it opened);
 //! the MQTT link connected when the policy requires it (MQTT enabled and
 //! `mqtt.on_link_loss` not `continue`: a robot that would hold on losing the link must not
 //! drive off without one).
 
-use crate::control::{Located, Perceived};
+use super::{Located, Perceived};
 
 /// What arming needs besides a fix and frames (those are always required).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
