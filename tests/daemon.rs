@@ -35,6 +35,10 @@ fn runtime() -> tokio::runtime::Runtime {
 /// 44 sentences in 2 s at 25 Hz.
 static CPU_BOUND: Mutex<()> = Mutex::new(());
 
+/// The depth of the trace and input taps (bounded: a full one drops, counted in
+/// `Stats::tap_records_dropped`): far more ticks than any test runs.
+const TAP_DEPTH: usize = 1 << 16;
+
 fn cpu_bound() -> MutexGuard<'static, ()> {
     // A failed test poisons the lock; the others still run.
     CPU_BOUND
@@ -44,13 +48,14 @@ fn cpu_bound() -> MutexGuard<'static, ()> {
 
 /// Collects traces and events while a daemon runs.
 struct Observed {
-    traces: mpsc::UnboundedReceiver<TraceRecord>,
+    traces: mpsc::Receiver<TraceRecord>,
     events: broadcast::Receiver<Event>,
 }
 
 impl Observed {
     fn hooks() -> (Hooks, Observed) {
-        let (ttx, traces) = mpsc::unbounded_channel();
+        // Drained at the end of a run: deep enough for every tick of the longest test.
+        let (ttx, traces) = mpsc::channel(TAP_DEPTH);
         let (etx, events) = broadcast::channel(4096);
         (
             Hooks {

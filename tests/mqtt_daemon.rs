@@ -31,6 +31,10 @@ use tokio_util::sync::CancellationToken;
 /// perception for the CPU.
 static SERIAL: Mutex<()> = Mutex::new(());
 
+/// The depth of the trace and input taps (bounded: a full one drops, counted in
+/// `Stats::tap_records_dropped`): far more ticks than any test runs.
+const TAP_DEPTH: usize = 1 << 16;
+
 fn serial(test: impl Future<Output = ()>) {
     let _guard = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -54,9 +58,9 @@ struct Daemon {
     id: String,
     cancel: CancellationToken,
     handle: tokio::task::JoinHandle<Result<Report, DaemonError>>,
-    traces: mpsc::UnboundedReceiver<TraceRecord>,
+    traces: mpsc::Receiver<TraceRecord>,
     events: broadcast::Receiver<Event>,
-    inputs: mpsc::UnboundedReceiver<(u64, RemoteInput)>,
+    inputs: mpsc::Receiver<(u64, RemoteInput)>,
     log: MockLog,
 }
 
@@ -80,9 +84,10 @@ impl Daemon {
         ];
         sets.extend(extra.iter().map(|s| s.to_string()));
         let cfg = Config::load(None, &sets).expect("config");
-        let (trace_tx, traces) = mpsc::unbounded_channel();
+        // The taps are drained now and then: deep enough for every tick of the longest test.
+        let (trace_tx, traces) = mpsc::channel(TAP_DEPTH);
         let (events_tx, events) = broadcast::channel(16384);
-        let (tap_tx, inputs) = mpsc::unbounded_channel();
+        let (tap_tx, inputs) = mpsc::channel(TAP_DEPTH);
         let log = MockLog::default();
         let cancel = CancellationToken::new();
         let hooks = Hooks {

@@ -41,6 +41,10 @@ use tokio_util::sync::CancellationToken;
 
 /// Frames queued for the writer thread before the tap drops (counted by the daemon).
 const FRAME_QUEUE: usize = 256;
+/// NMEA lines, operator inputs and ticks queued for the journal before a tap drops (counted
+/// in `Stats::tap_records_dropped`): a few minutes of a GPS at 10 Hz or ticks at 20 Hz, so
+/// only a stalled disk loses any.
+const LINE_QUEUE: usize = 4096;
 
 /// The arguments of `odbot record`.
 #[derive(Clone, Debug, Default)]
@@ -171,9 +175,9 @@ struct Journal {
 impl Journal {
     async fn run(
         self,
-        mut gps_rx: mpsc::UnboundedReceiver<GpsLine>,
-        mut remote_rx: mpsc::UnboundedReceiver<(u64, RemoteInput)>,
-        mut trace_rx: mpsc::UnboundedReceiver<TraceRecord>,
+        mut gps_rx: mpsc::Receiver<GpsLine>,
+        mut remote_rx: mpsc::Receiver<(u64, RemoteInput)>,
+        mut trace_rx: mpsc::Receiver<TraceRecord>,
         done: CancellationToken,
     ) -> Result<Journaled, RecordError> {
         let mut gps = LineLog::create(&self.out.join("gps.log"), None)?;
@@ -325,9 +329,9 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             .spawn(move || write_frames(out, frame_rx, name))
             .map_err(|e| CliError::Runtime(anyhow::anyhow!("frame writer thread: {e}")))?
     };
-    let (gps_tx, gps_rx) = mpsc::unbounded_channel::<GpsLine>();
-    let (remote_tap_tx, remote_tap_rx) = mpsc::unbounded_channel::<(u64, RemoteInput)>();
-    let (trace_tx, trace_rx) = mpsc::unbounded_channel::<TraceRecord>();
+    let (gps_tx, gps_rx) = mpsc::channel::<GpsLine>(LINE_QUEUE);
+    let (remote_tap_tx, remote_tap_rx) = mpsc::channel::<(u64, RemoteInput)>(LINE_QUEUE);
+    let (trace_tx, trace_rx) = mpsc::channel::<TraceRecord>(LINE_QUEUE);
     let (remote_tx, remote_rx) = mpsc::channel::<RemoteInput>(64);
     let cancel = CancellationToken::new();
     let stats = Arc::new(daemon::stats::Stats::default());
@@ -405,6 +409,13 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             kept();
             CliError::Runtime(anyhow::anyhow!("recording frames: {e}"))
         })?;
+    let lost = daemon::stats::Stats::get(&stats.tap_records_dropped);
+    if lost > 0 {
+        tracing::warn!(
+            lost,
+            "NMEA lines, operator inputs or ticks the journal was too slow to take are missing from the fixture"
+        );
+    }
     let dropped = daemon::stats::Stats::get(&stats.tap_dropped);
     if dropped > 0 {
         tracing::warn!(

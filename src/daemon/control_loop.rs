@@ -60,12 +60,24 @@ pub(super) struct ControlLoop<'a> {
     pub taps: Taps,
 }
 
-/// The test and recorder taps (`Hooks::trace`, `gps_tap`, `remote_tap`).
+/// The test and recorder taps (`Hooks::trace`, `gps_tap`, `remote_tap`): bounded by the
+/// caller, offered each record without waiting (see [`offer`]).
 #[derive(Default)]
 pub(super) struct Taps {
-    pub trace: Option<mpsc::UnboundedSender<TraceRecord>>,
-    pub gps: Option<mpsc::UnboundedSender<GpsLine>>,
-    pub remote: Option<mpsc::UnboundedSender<(u64, RemoteInput)>>,
+    pub trace: Option<mpsc::Sender<TraceRecord>>,
+    pub gps: Option<mpsc::Sender<GpsLine>>,
+    pub remote: Option<mpsc::Sender<(u64, RemoteInput)>>,
+}
+
+/// Hands `value` to `tap` if it has room: a full tap drops it and counts it in
+/// `Stats::tap_records_dropped` (the loop never waits for a reader); a closed tap (its reader
+/// gone) is no loss worth counting.
+fn offer<T>(tap: &Option<mpsc::Sender<T>>, value: T, stats: &Stats) {
+    if let Some(tap) = tap {
+        if let Err(mpsc::error::TrySendError::Full(_)) = tap.try_send(value) {
+            Stats::bump(&stats.tap_records_dropped);
+        }
+    }
 }
 
 /// What woke the loop.
@@ -146,8 +158,8 @@ impl ControlLoop<'_> {
             }
             Some(input) = recv_remote(&mut self.remote) => {
                 let t_ms = clock.now_ms();
-                if let Some(tap) = &self.taps.remote {
-                    let _ = tap.send((t_ms, input.clone()));
+                if self.taps.remote.is_some() {
+                    offer(&self.taps.remote, (t_ms, input.clone()), &self.stats);
                 }
                 if let RemoteInput::Command(c) = &input {
                     // Heartbeats come at 2 Hz or more: not worth a line each.
@@ -172,9 +184,7 @@ impl ControlLoop<'_> {
             Some(line) = self.gps.recv() => {
                 // Stamped on arrival by the GPS source, not when the loop gets to it.
                 let wake = self.core.on_input(line.t_ms, Input::Nmea(&line.line));
-                if let Some(tap) = &self.taps.gps {
-                    let _ = tap.send(line);
-                }
+                offer(&self.taps.gps, line, &self.stats);
                 if let Taken::Nmea(LineOutcome::Refused(r)) = &wake.taken {
                     tracing::debug!(reason = %r, "GPS fix refused");
                 }
@@ -224,8 +234,8 @@ impl ControlLoop<'_> {
                 Stats::bump(&stats.trace_dropped);
             }
         }
-        if let Some(tx) = &self.taps.trace {
-            let _ = tx.send(report.trace.clone());
+        if self.taps.trace.is_some() {
+            offer(&self.taps.trace, report.trace.clone(), stats);
         }
         if self.telemetry.receiver_count() > 0 {
             self.telemetry
@@ -350,4 +360,25 @@ fn log_summary(core: &Core, stats: &Stats, last: &TraceRecord) {
         latency_p99_ms = l.map(|l| l.p99_ms),
         "status"
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_tap_drops_and_counts_and_a_closed_one_is_ignored() {
+        let stats = Stats::default();
+        let (tx, mut rx) = mpsc::channel(2);
+        let tap = Some(tx);
+        for i in 0..5u32 {
+            offer(&tap, i, &stats);
+        }
+        assert_eq!(Stats::get(&stats.tap_records_dropped), 3);
+        assert_eq!((rx.try_recv().ok(), rx.try_recv().ok()), (Some(0), Some(1)));
+        drop(rx);
+        offer(&tap, 9, &stats);
+        offer(&None::<mpsc::Sender<u32>>, 9, &stats);
+        assert_eq!(Stats::get(&stats.tap_records_dropped), 3);
+    }
 }

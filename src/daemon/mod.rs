@@ -118,7 +118,13 @@ pub struct Hooks {
     /// Operator inputs (in addition to MQTT when enabled).
     pub remote: Option<mpsc::Receiver<RemoteInput>>,
     /// Receives every decision-trace record (as well as the configured log file).
-    pub trace: Option<mpsc::UnboundedSender<crate::control::trace::TraceRecord>>,
+    ///
+    /// This tap and `gps_tap` and `remote_tap` are bounded by the caller (make them deep
+    /// enough for what is read at the end, if the reader drains only then). The control loop
+    /// never waits for one: a full tap misses the record, counted in
+    /// `Stats::tap_records_dropped`; a closed one is ignored. So a slow or absent reader costs
+    /// the loop nothing and never grows without bound.
+    pub trace: Option<mpsc::Sender<crate::control::trace::TraceRecord>>,
     /// Receives every event.
     pub events: Option<broadcast::Sender<Event>>,
     /// Shared counters (for tests that look inside).
@@ -126,10 +132,12 @@ pub struct Hooks {
     /// Receives every camera frame as captured (the recorder). Bounded by the caller; a
     /// full tap drops the frame for the tap only and counts it in `Stats::tap_dropped`.
     pub frame_tap: Option<std::sync::mpsc::SyncSender<Arc<camera::CameraFrame>>>,
-    /// Receives every NMEA line as the control loop takes it (the recorder).
-    pub gps_tap: Option<mpsc::UnboundedSender<GpsLine>>,
+    /// Receives every NMEA line as the control loop takes it (the recorder). Bounded, as
+    /// `trace` says.
+    pub gps_tap: Option<mpsc::Sender<GpsLine>>,
     /// Receives every operator input with the time the control loop took it (the recorder).
-    pub remote_tap: Option<mpsc::UnboundedSender<(u64, RemoteInput)>>,
+    /// Bounded, as `trace` says.
+    pub remote_tap: Option<mpsc::Sender<(u64, RemoteInput)>>,
     /// Test-only: while it holds `true` the control loop stops at the top of its next
     /// iteration (takes no input, hands the motor thread no command, feeds no watchdog), as
     /// a deadlocked or starved loop would, so that tests can show what the motor side does

@@ -38,6 +38,9 @@ pub struct Stats {
     pub trace_dropped: AtomicU64,
     /// Frames the recorder's tap was too slow to take.
     pub tap_dropped: AtomicU64,
+    /// Trace records, NMEA lines and operator inputs a full tap (`Hooks::trace`, `gps_tap`,
+    /// `remote_tap`) did not take.
+    pub tap_records_dropped: AtomicU64,
     latency: Mutex<LatencyWindow>,
 }
 
@@ -62,6 +65,7 @@ impl Default for Stats {
             gps_open: AtomicBool::new(false),
             trace_dropped: AtomicU64::new(0),
             tap_dropped: AtomicU64::new(0),
+            tap_records_dropped: AtomicU64::new(0),
             latency: Mutex::new(LatencyWindow::new(LATENCY_WINDOW)),
         }
     }
