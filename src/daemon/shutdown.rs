@@ -1,6 +1,6 @@
-//! Shutdown: the stop first, then the teardown ([`Teardown::finish`]), and its bookkeeping:
+//! Shutdown: the stop first, then the teardown (`Teardown::finish`), and its bookkeeping:
 //! every thread and tokio task the daemon starts, by name, awaited against one deadline once
-//! the daemon has been cancelled ([`Tracked`]), so nothing (the MQTT link's `offline` status,
+//! the daemon has been cancelled (`Tracked`), so nothing (the MQTT link's `offline` status,
 //! the decision log's last lines) is cut off by the runtime's drop.
 
 use super::clock::Clock;
