@@ -188,7 +188,7 @@ pub fn replay_recording(
         out.mission_complete
     };
     let mut frames = Frames {
-        video,
+        video: crate::video::ahead::DecodeAhead::new(video, 2),
         video_path: &video_path,
         frames_csv: &frames_csv,
         perception: &mut perception,
@@ -287,7 +287,9 @@ impl TickSchedule {
 /// The fixture's video in step with `frames.csv`, and the perception stage that reads it (the
 /// replay's stand-in for the camera and perception threads).
 struct Frames<'a> {
-    video: crate::video::VideoSource,
+    /// Decoded a frame ahead on a thread of its own: decoding a PNG overlaps with
+    /// perceiving the previous one.
+    video: crate::video::ahead::DecodeAhead,
     video_path: &'a Path,
     frames_csv: &'a Path,
     perception: &'a mut Perception,
