@@ -9,17 +9,38 @@
 use crate::rng::lattice_hash;
 use crate::vision::RgbImage;
 
-/// One mip level: float RGB (0..255), row-major. Sides are powers of two (see
+/// A texel as a level stores it: level 0 holds the image's own 8-bit colours (a quarter of
+/// the memory of floats: the default ground and sky take 0.8 MiB each instead of 3.1), the
+/// levels above hold the float means of four texels below. Both read as the same floats.
+trait Texel: Copy {
+    fn rgb(self) -> [f32; 3];
+}
+
+impl Texel for [u8; 3] {
+    #[inline]
+    fn rgb(self) -> [f32; 3] {
+        self.map(f32::from)
+    }
+}
+
+impl Texel for [f32; 3] {
+    #[inline]
+    fn rgb(self) -> [f32; 3] {
+        self
+    }
+}
+
+/// One mip level: RGB (0..255), row-major. Sides are powers of two (see
 /// [`MipTexture::from_image`]) so wrapping is a mask, not a division: the renderer samples
 /// several texels per pixel and this is its inner loop.
 #[derive(Clone, Debug)]
-struct Level {
+struct Level<T> {
     width: usize,
     height: usize,
-    texels: Vec<[f32; 3]>,
+    texels: Vec<T>,
 }
 
-impl Level {
+impl<T: Texel> Level<T> {
     #[inline]
     fn texel(&self, x: i64, y: i64, wrap_y: bool) -> [f32; 3] {
         let xi = (x as usize) & (self.width - 1);
@@ -28,7 +49,7 @@ impl Level {
         } else {
             y.clamp(0, self.height as i64 - 1) as usize
         };
-        self.texels[yi * self.width + xi]
+        self.texels[yi * self.width + xi].rgb()
     }
 
     /// Bilinear sample at texel coordinates of level 0 scaled to this level.
@@ -48,7 +69,7 @@ impl Level {
         })
     }
 
-    fn halve(&self) -> Level {
+    fn halve(&self) -> Level<[f32; 3]> {
         let width = (self.width / 2).max(1);
         let height = (self.height / 2).max(1);
         let mut texels = Vec::with_capacity(width * height);
@@ -58,7 +79,7 @@ impl Level {
                 for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                     let sx = (2 * x + dx).min(self.width - 1);
                     let sy = (2 * y + dy).min(self.height - 1);
-                    let t = self.texels[sy * self.width + sx];
+                    let t = self.texels[sy * self.width + sx].rgb();
                     for k in 0..3 {
                         acc[k] += t[k] * 0.25;
                     }
@@ -89,7 +110,10 @@ fn floor_i64(x: f64) -> i64 {
 /// A texture with its mip pyramid; wraps horizontally always, vertically if `wrap_y`.
 #[derive(Clone, Debug)]
 pub struct MipTexture {
-    levels: Vec<Level>,
+    /// Level 0: the image's colours.
+    base: Level<[u8; 3]>,
+    /// Levels 1.. (half the size each, down to 1x1).
+    levels: Vec<Level<[f32; 3]>>,
     wrap_y: bool,
 }
 
@@ -117,50 +141,62 @@ impl MipTexture {
             );
             resized.as_raw()
         };
-        let texels = data
-            .chunks_exact(3)
-            .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
-            .collect();
-        let mut levels = vec![Level {
+        let base = Level {
             width: pw,
             height: ph,
-            texels,
-        }];
-        while levels.last().is_some_and(|l| l.width > 1 || l.height > 1) {
-            let next = levels[levels.len() - 1].halve();
+            texels: data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect(),
+        };
+        let mut levels: Vec<Level<[f32; 3]>> = Vec::new();
+        loop {
+            let next = match levels.last() {
+                None if base.width > 1 || base.height > 1 => base.halve(),
+                Some(l) if l.width > 1 || l.height > 1 => l.halve(),
+                _ => break,
+            };
             levels.push(next);
         }
-        Self { levels, wrap_y }
+        Self {
+            base,
+            levels,
+            wrap_y,
+        }
     }
 
     /// Width of level 0 in texels (a power of two).
     pub fn width(&self) -> usize {
-        self.levels[0].width
+        self.base.width
     }
 
     pub fn height(&self) -> usize {
-        self.levels[0].height
+        self.base.height
     }
 
     /// The mean colour (the top of the pyramid).
     pub fn mean(&self) -> [f32; 3] {
-        self.levels[self.levels.len() - 1].texels[0]
+        match self.levels.last() {
+            Some(top) => top.texels[0],
+            None => self.base.texels[0].rgb(),
+        }
     }
 
     /// Trilinear sample at level-0 texel coordinates (u across, v down) for a pixel whose
     /// footprint covers `footprint_texels` level-0 texels.
     pub fn sample(&self, u: f64, v: f64, footprint_texels: f64) -> [f32; 3] {
         let lod = footprint_texels.max(1.0).log2();
-        let max_lod = (self.levels.len() - 1) as f64;
+        let count = self.levels.len() + 1;
+        let max_lod = (count - 1) as f64;
         let lod = lod.min(max_lod);
         let l0 = lod as usize;
         let frac = (lod - l0 as f64) as f32;
         let at = |l: usize| {
             let s = (1u64 << l) as f64;
-            self.levels[l].bilinear(u / s, v / s, self.wrap_y)
+            match l {
+                0 => self.base.bilinear(u, v, self.wrap_y),
+                _ => self.levels[l - 1].bilinear(u / s, v / s, self.wrap_y),
+            }
         };
         let a = at(l0);
-        if frac <= 0.0 || l0 + 1 >= self.levels.len() {
+        if frac <= 0.0 || l0 + 1 >= count {
             return a;
         }
         let b = at(l0 + 1);
