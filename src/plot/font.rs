@@ -1,149 +1,147 @@
-//! The embedded 5x7 bitmap font the PNG renderer draws all text with, so that plots render
-//! the same on a robot without fonts installed as on a desktop. Only `raster` draws
-//! glyphs; `scene` uses the metrics here to size text boxes for both renderers (the
-//! SVG renderer picks a monospace font size whose advance matches [`ADVANCE`]).
+//! The text face of all plots: DejaVu Sans Mono (regular and bold, `assets/fonts/`), embedded
+//! so that plots render the same on a robot without fonts installed as on a desktop. `raster`
+//! draws its outlines by coverage (anti-aliased); `scene` sizes text boxes with the metrics
+//! here for both renderers, and the SVG renderer names the same family at the same size.
 //!
-//! Glyphs cover printable ASCII 32..=126 in the classic HD44780-style 5x7 design, with true
-//! descenders on g, j, p, q and y so they do not read as 9 or P; any other
-//! character is drawn as `?` so a stray Unicode label never fails a plot.
+//! Text is monospace on purpose: the layout measures a label as characters times one
+//! advance, which holds for the PNG exactly and for an SVG viewer's monospace fallback
+//! closely (they all advance about 0.6 em).
+//!
+//! A text `scale` (the figure's font scale, titles one more) is `scale * PX_PER_SCALE`
+//! pixels per em. The text box of a label has its top at the cap height and its bottom at
+//! the lowest descender of printable ASCII; [`Metrics::overshoot`] is how far round and
+//! tall glyphs (`(`, `|`, `d`) reach above it.
 
-/// Glyph columns (ink width) in font units.
-pub const GLYPH_W: u32 = 5;
-/// Glyph rows in font units: a 7-row cap height plus one descender row (g, j, p, q, y).
-pub const GLYPH_H: u32 = 8;
-/// Rows from the top of a glyph to the baseline.
-pub const CAP_H: u32 = 7;
-/// Horizontal advance per character in font units (one column of spacing).
-pub const ADVANCE: u32 = 6;
+use ab_glyph::{Font, FontRef, GlyphId};
+use std::sync::OnceLock;
 
-/// Column-major glyphs, bit 0 is the top row, for ASCII 32..=126.
-const GLYPHS: [[u8; 5]; 95] = [
-    [0x00, 0x00, 0x00, 0x00, 0x00], // ' '
-    [0x00, 0x00, 0x5F, 0x00, 0x00], // !
-    [0x00, 0x07, 0x00, 0x07, 0x00], // "
-    [0x14, 0x7F, 0x14, 0x7F, 0x14], // #
-    [0x24, 0x2A, 0x7F, 0x2A, 0x12], // $
-    [0x23, 0x13, 0x08, 0x64, 0x62], // %
-    [0x36, 0x49, 0x55, 0x22, 0x50], // &
-    [0x00, 0x05, 0x03, 0x00, 0x00], // '
-    [0x00, 0x1C, 0x22, 0x41, 0x00], // (
-    [0x00, 0x41, 0x22, 0x1C, 0x00], // )
-    [0x08, 0x2A, 0x1C, 0x2A, 0x08], // *
-    [0x08, 0x08, 0x3E, 0x08, 0x08], // +
-    [0x00, 0x50, 0x30, 0x00, 0x00], // ,
-    [0x08, 0x08, 0x08, 0x08, 0x08], // -
-    [0x00, 0x60, 0x60, 0x00, 0x00], // .
-    [0x20, 0x10, 0x08, 0x04, 0x02], // /
-    [0x3E, 0x51, 0x49, 0x45, 0x3E], // 0
-    [0x00, 0x42, 0x7F, 0x40, 0x00], // 1
-    [0x42, 0x61, 0x51, 0x49, 0x46], // 2
-    [0x21, 0x41, 0x45, 0x4B, 0x31], // 3
-    [0x18, 0x14, 0x12, 0x7F, 0x10], // 4
-    [0x27, 0x45, 0x45, 0x45, 0x39], // 5
-    [0x3C, 0x4A, 0x49, 0x49, 0x30], // 6
-    [0x01, 0x71, 0x09, 0x05, 0x03], // 7
-    [0x36, 0x49, 0x49, 0x49, 0x36], // 8
-    [0x06, 0x49, 0x49, 0x29, 0x1E], // 9
-    [0x00, 0x36, 0x36, 0x00, 0x00], // :
-    [0x00, 0x56, 0x36, 0x00, 0x00], // ;
-    [0x08, 0x14, 0x22, 0x41, 0x00], // <
-    [0x14, 0x14, 0x14, 0x14, 0x14], // =
-    [0x00, 0x41, 0x22, 0x14, 0x08], // >
-    [0x02, 0x01, 0x51, 0x09, 0x06], // ?
-    [0x32, 0x49, 0x79, 0x41, 0x3E], // @
-    [0x7E, 0x11, 0x11, 0x11, 0x7E], // A
-    [0x7F, 0x49, 0x49, 0x49, 0x36], // B
-    [0x3E, 0x41, 0x41, 0x41, 0x22], // C
-    [0x7F, 0x41, 0x41, 0x22, 0x1C], // D
-    [0x7F, 0x49, 0x49, 0x49, 0x41], // E
-    [0x7F, 0x09, 0x09, 0x09, 0x01], // F
-    [0x3E, 0x41, 0x49, 0x49, 0x7A], // G
-    [0x7F, 0x08, 0x08, 0x08, 0x7F], // H
-    [0x00, 0x41, 0x7F, 0x41, 0x00], // I
-    [0x20, 0x40, 0x41, 0x3F, 0x01], // J
-    [0x7F, 0x08, 0x14, 0x22, 0x41], // K
-    [0x7F, 0x40, 0x40, 0x40, 0x40], // L
-    [0x7F, 0x02, 0x0C, 0x02, 0x7F], // M
-    [0x7F, 0x04, 0x08, 0x10, 0x7F], // N
-    [0x3E, 0x41, 0x41, 0x41, 0x3E], // O
-    [0x7F, 0x09, 0x09, 0x09, 0x06], // P
-    [0x3E, 0x41, 0x51, 0x21, 0x5E], // Q
-    [0x7F, 0x09, 0x19, 0x29, 0x46], // R
-    [0x46, 0x49, 0x49, 0x49, 0x31], // S
-    [0x01, 0x01, 0x7F, 0x01, 0x01], // T
-    [0x3F, 0x40, 0x40, 0x40, 0x3F], // U
-    [0x1F, 0x20, 0x40, 0x20, 0x1F], // V
-    [0x3F, 0x40, 0x38, 0x40, 0x3F], // W
-    [0x63, 0x14, 0x08, 0x14, 0x63], // X
-    [0x07, 0x08, 0x70, 0x08, 0x07], // Y
-    [0x61, 0x51, 0x49, 0x45, 0x43], // Z
-    [0x00, 0x7F, 0x41, 0x41, 0x00], // [
-    [0x02, 0x04, 0x08, 0x10, 0x20], // backslash
-    [0x00, 0x41, 0x41, 0x7F, 0x00], // ]
-    [0x04, 0x02, 0x01, 0x02, 0x04], // ^
-    [0x40, 0x40, 0x40, 0x40, 0x40], // _
-    [0x00, 0x01, 0x02, 0x04, 0x00], // `
-    [0x20, 0x54, 0x54, 0x54, 0x78], // a
-    [0x7F, 0x48, 0x44, 0x44, 0x38], // b
-    [0x38, 0x44, 0x44, 0x44, 0x20], // c
-    [0x38, 0x44, 0x44, 0x48, 0x7F], // d
-    [0x38, 0x54, 0x54, 0x54, 0x18], // e
-    [0x08, 0x7E, 0x09, 0x01, 0x02], // f
-    [0x98, 0xA4, 0xA4, 0xA4, 0x7C], // g
-    [0x7F, 0x08, 0x04, 0x04, 0x78], // h
-    [0x00, 0x44, 0x7D, 0x40, 0x00], // i
-    [0x40, 0x80, 0x84, 0x7D, 0x00], // j
-    [0x7F, 0x10, 0x28, 0x44, 0x00], // k
-    [0x00, 0x41, 0x7F, 0x40, 0x00], // l
-    [0x7C, 0x04, 0x18, 0x04, 0x78], // m
-    [0x7C, 0x08, 0x04, 0x04, 0x78], // n
-    [0x38, 0x44, 0x44, 0x44, 0x38], // o
-    [0xFC, 0x24, 0x24, 0x24, 0x18], // p
-    [0x18, 0x24, 0x24, 0x24, 0xFC], // q
-    [0x7C, 0x08, 0x04, 0x04, 0x08], // r
-    [0x48, 0x54, 0x54, 0x54, 0x20], // s
-    [0x04, 0x3F, 0x44, 0x40, 0x20], // t
-    [0x3C, 0x40, 0x40, 0x20, 0x7C], // u
-    [0x1C, 0x20, 0x40, 0x20, 0x1C], // v
-    [0x3C, 0x40, 0x30, 0x40, 0x3C], // w
-    [0x44, 0x28, 0x10, 0x28, 0x44], // x
-    [0x9C, 0xA0, 0xA0, 0xA0, 0x7C], // y
-    [0x44, 0x64, 0x54, 0x4C, 0x44], // z
-    [0x00, 0x08, 0x36, 0x41, 0x00], // {
-    [0x00, 0x00, 0x7F, 0x00, 0x00], // |
-    [0x00, 0x41, 0x36, 0x08, 0x00], // }
-    [0x08, 0x04, 0x08, 0x10, 0x08], // ~
-];
+static REGULAR_TTF: &[u8] = include_bytes!("../../assets/fonts/DejaVuSansMono.ttf");
+static BOLD_TTF: &[u8] = include_bytes!("../../assets/fonts/DejaVuSansMono-Bold.ttf");
 
-/// The glyph columns for `c`; characters outside printable ASCII map to `?`.
-pub fn glyph(c: char) -> &'static [u8; 5] {
-    let code = c as u32;
-    let index = if (32..=126).contains(&code) {
-        code - 32
-    } else {
-        u32::from(b'?') - 32
-    };
-    &GLYPHS[index as usize]
+/// Pixels per em at text scale 1: ten, so one character advances about six pixels (the
+/// advance of the 5x7 bitmap font this face replaced, which the layout was tuned for).
+pub const PX_PER_SCALE: f64 = 10.0;
+
+/// What stands in for a character the face has no glyph for.
+const MISSING: char = '?';
+
+/// Face metrics in em, measured from the embedded regular face.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Metrics {
+    /// Horizontal advance of every glyph.
+    pub advance: f64,
+    /// Height of the capitals above the baseline (of `H`).
+    pub cap: f64,
+    /// Depth of the lowest printable ASCII ink below the baseline.
+    pub descent: f64,
+    /// Height of the tallest printable ASCII ink above the cap height.
+    pub overshoot: f64,
 }
 
-/// Whether the glyph of `c` has ink at column `col` (0..5), row `row` (0..8).
-pub fn ink(c: char, col: u32, row: u32) -> bool {
-    col < GLYPH_W && row < GLYPH_H && (glyph(c)[col as usize] >> row) & 1 == 1
+/// DejaVu Sans Mono 2.37's metrics, for laying out (SVG) if the embedded face does not
+/// parse; a test keeps them equal to what the face measures.
+const FALLBACK: Metrics = Metrics {
+    advance: 1233.0 / 2048.0,
+    cap: 1493.0 / 2048.0,
+    descent: 483.0 / 2048.0,
+    overshoot: (1638.0 - 1493.0) / 2048.0,
+};
+
+/// The two parsed faces and their metrics.
+pub(crate) struct Faces {
+    pub regular: FontRef<'static>,
+    pub bold: FontRef<'static>,
+    pub metrics: Metrics,
 }
 
-/// Width in pixels of `text` drawn at integer `scale`: the advances minus the trailing gap.
-pub fn text_width(text: &str, scale: u32) -> u32 {
-    let n = text.chars().count() as u32;
-    if n == 0 {
-        0
-    } else {
-        (n * ADVANCE - 1) * scale
+impl Faces {
+    fn parse() -> Result<Self, String> {
+        let parse = |name: &str, bytes: &'static [u8]| {
+            FontRef::try_from_slice(bytes).map_err(|e| format!("embedded font {name}: {e}"))
+        };
+        let regular = parse("DejaVuSansMono.ttf", REGULAR_TTF)?;
+        let bold = parse("DejaVuSansMono-Bold.ttf", BOLD_TTF)?;
+        let metrics = measure(&regular).ok_or("embedded font DejaVuSansMono.ttf: no metrics")?;
+        Ok(Self {
+            regular,
+            bold,
+            metrics,
+        })
+    }
+
+    /// The glyph `c` is drawn with in `face`, or the stand-in when the face lacks it.
+    pub fn glyph_id(face: &FontRef<'static>, c: char) -> GlyphId {
+        match face.glyph_id(c) {
+            GlyphId(0) => face.glyph_id(MISSING),
+            id => id,
+        }
     }
 }
 
-/// Height in pixels of one line of text at `scale`, descenders included.
-pub fn text_height(scale: u32) -> u32 {
-    GLYPH_H * scale
+/// Advance, cap height and the ink extremes of printable ASCII, in em.
+fn measure(face: &FontRef<'static>) -> Option<Metrics> {
+    let em = f64::from(face.units_per_em()?);
+    let advance = f64::from(face.h_advance_unscaled(face.glyph_id('H'))) / em;
+    // Outline bounds are in font units, y up from the baseline, but ab_glyph stores them
+    // top-left first: `min.y` is the top of the ink and `max.y` its bottom.
+    let cap = f64::from(face.outline(face.glyph_id('H'))?.bounds.min.y) / em;
+    let (mut top, mut bottom) = (cap, 0.0f64);
+    for c in (33u8..=126).map(char::from) {
+        if let Some(o) = face.outline(face.glyph_id(c)) {
+            top = top.max(f64::from(o.bounds.min.y) / em);
+            bottom = bottom.min(f64::from(o.bounds.max.y) / em);
+        }
+    }
+    Some(Metrics {
+        advance,
+        cap,
+        descent: -bottom,
+        overshoot: top - cap,
+    })
+}
+
+/// The embedded faces, parsed once; an error only if an embedded file is corrupt.
+pub(crate) fn faces() -> Result<&'static Faces, &'static str> {
+    static FACES: OnceLock<Result<Faces, String>> = OnceLock::new();
+    FACES
+        .get_or_init(Faces::parse)
+        .as_ref()
+        .map_err(String::as_str)
+}
+
+/// The metrics text is laid out with: the embedded face's, else [`FALLBACK`].
+pub fn metrics() -> Metrics {
+    faces().map_or(FALLBACK, |f| f.metrics)
+}
+
+/// Pixels per em of text at `scale`.
+pub fn size_px(scale: u32) -> f64 {
+    f64::from(scale) * PX_PER_SCALE
+}
+
+/// Horizontal advance of one character at `scale`, in pixels.
+pub fn advance(scale: u32) -> f64 {
+    metrics().advance * size_px(scale)
+}
+
+/// Cap height at `scale` in pixels: what a label is centred on.
+pub fn cap_height(scale: u32) -> f64 {
+    metrics().cap * size_px(scale)
+}
+
+/// How far tall glyphs reach above the cap height at `scale`, in pixels.
+pub fn overshoot(scale: u32) -> f64 {
+    metrics().overshoot * size_px(scale)
+}
+
+/// Width in pixels of `text` at `scale`: one advance per character.
+pub fn text_width(text: &str, scale: u32) -> f64 {
+    text.chars().count() as f64 * advance(scale)
+}
+
+/// Height in pixels of one line of text at `scale`: cap height plus descenders.
+pub fn text_height(scale: u32) -> f64 {
+    (metrics().cap + metrics().descent) * size_px(scale)
 }
 
 #[cfg(test)]
@@ -151,18 +149,44 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_printable_glyph_but_space_has_ink() {
-        for code in 33u8..=126 {
-            let c = code as char;
-            let any = (0..GLYPH_W).any(|x| (0..GLYPH_H).any(|y| ink(c, x, y)));
-            assert!(any, "glyph {c:?} is blank");
+    fn embedded_faces_parse_and_match_the_fallback_metrics() {
+        let faces = faces().unwrap();
+        let m = faces.metrics;
+        for (got, want) in [
+            (m.advance, FALLBACK.advance),
+            (m.cap, FALLBACK.cap),
+            (m.descent, FALLBACK.descent),
+            (m.overshoot, FALLBACK.overshoot),
+        ] {
+            assert!((got - want).abs() < 1e-9, "{m:?} vs {FALLBACK:?}");
         }
-        assert!(!(0..GLYPH_W).any(|x| (0..GLYPH_H).any(|y| ink(' ', x, y))));
+        // Bold advances exactly as regular, so bold titles measure like regular text.
+        let id = faces.bold.glyph_id('W');
+        let em = f64::from(faces.bold.units_per_em().unwrap_or(1.0));
+        assert_eq!(f64::from(faces.bold.h_advance_unscaled(id)) / em, m.advance);
     }
 
     #[test]
-    fn non_ascii_falls_back_to_question_mark() {
-        assert_eq!(glyph('é'), glyph('?'));
-        assert_eq!(text_width("é1", 2), (2 * ADVANCE - 1) * 2);
+    fn the_face_is_monospace_over_printable_ascii_and_latin1() {
+        let face = &faces().unwrap().regular;
+        let want = face.h_advance_unscaled(face.glyph_id('0'));
+        for c in (32u8..=126).map(char::from).chain(['é', 'µ', '°', '…']) {
+            let id = Faces::glyph_id(face, c);
+            assert_ne!(id, GlyphId(0), "{c:?} has no glyph");
+            assert_eq!(
+                face.h_advance_unscaled(id),
+                want,
+                "{c:?} advances differently"
+            );
+        }
+    }
+
+    #[test]
+    fn missing_glyphs_stand_in_as_question_marks() {
+        let face = &faces().unwrap().regular;
+        // A private-use code point no font maps.
+        assert_eq!(Faces::glyph_id(face, '\u{E123}'), face.glyph_id('?'));
+        assert!((text_width("é1", 2) - 2.0 * advance(2)).abs() < 1e-12);
+        assert!((advance(1) - 6.02).abs() < 0.01, "{}", advance(1));
     }
 }

@@ -71,6 +71,9 @@ pub enum PlotError {
         #[source]
         source: std::io::Error,
     },
+    /// Only if an embedded font file is corrupt (a broken build); SVG output still works.
+    #[error("cannot draw text in a PNG: {reason}")]
+    Font { reason: String },
     #[error("cannot encode PNG{}: {reason}", path.as_deref().map(|p| format!(" {p}")).unwrap_or_default())]
     Png {
         path: Option<String>,
@@ -116,8 +119,11 @@ impl Figure {
     /// The figure rasterised to an RGB image of exactly `width` x `height` pixels.
     pub fn render(&self) -> Result<RgbImage, PlotError> {
         let scene = scene::build(self)?;
+        let faces = font::faces().map_err(|reason| PlotError::Font {
+            reason: reason.to_string(),
+        })?;
         let (w, h) = (scene.width as usize, scene.height as usize);
-        RgbImage::new(w, h, raster::render(&scene)).map_err(|e| PlotError::Png {
+        RgbImage::new(w, h, raster::render(&scene, faces)).map_err(|e| PlotError::Png {
             path: None,
             reason: e.to_string(),
         })

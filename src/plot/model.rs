@@ -394,7 +394,7 @@ impl Figure {
         self
     }
 
-    /// Integer magnification of the 5x7 font for tick and axis labels (titles are one step
+    /// Text size of tick and axis labels in steps of 10 px per em (titles are one step
     /// larger); clamped to 1..=6.
     pub fn font_scale(mut self, scale: u32) -> Self {
         self.font_scale = scale.clamp(1, 6);

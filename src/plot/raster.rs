@@ -6,11 +6,12 @@
 //! markers are distance fields), which gives smooth edges without a supersampled buffer.
 //! A polyline first collects its coverage in a scratch mask and is blended once, so the
 //! overlapping ends of its segments do not darken the joins of thick or translucent lines.
-//! Text uses the embedded bitmap font of [`super::font`], scaled by whole pixels.
+//! Text is drawn from the outlines of the embedded face of [`super::font`], by coverage too.
 
 use super::font;
 use super::model::{Color, Dash};
 use super::scene::{Anchor, Prim, PxRect, Scene};
+use ab_glyph::{point, Font, PxScale};
 
 /// Most dash pieces drawn for one polyline; beyond that the rest is drawn solid, which
 /// bounds the work for pathological inputs (millions of points with a dotted style).
@@ -18,6 +19,8 @@ const MAX_DASH_PIECES: usize = 2_000_000;
 
 /// An RGB canvas with an optional clip rectangle.
 pub(crate) struct Canvas {
+    /// The face text is drawn with; without one (a test canvas) text is skipped.
+    faces: Option<&'static font::Faces>,
     w: i64,
     h: i64,
     buf: Vec<u8>,
@@ -79,6 +82,7 @@ impl Canvas {
     pub(crate) fn new(w: u32, h: u32) -> Self {
         let (w, h) = (i64::from(w), i64::from(h));
         Self {
+            faces: None,
             w,
             h,
             buf: vec![255; (w * h * 3) as usize],
@@ -237,14 +241,8 @@ impl Canvas {
         }
     }
 
-    fn block(&mut self, x: i64, y: i64, w: i64, h: i64, c: Color) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.blend(xx, yy, c, 1.0);
-            }
-        }
-    }
-
+    /// Draws `text` from the outlines of the embedded face, each pixel blended by how much
+    /// of it the glyph covers. A vertical text reads bottom to top and is centred on (x, y).
     #[allow(clippy::too_many_arguments)]
     fn text(
         &mut self,
@@ -257,45 +255,50 @@ impl Canvas {
         bold: bool,
         vertical: bool,
     ) {
-        let s = i64::from(scale);
-        let tw = f64::from(font::text_width(text, scale));
-        let th = f64::from(font::text_height(scale));
-        let adv = i64::from(font::ADVANCE);
-        let bold_px = if bold { 1 + s / 3 } else { 0 };
-        if vertical {
-            // Reads bottom to top: text direction is up, glyph "down" is to the right.
-            let ox = (x - th / 2.0).round() as i64;
-            let oy = (y + tw / 2.0).round() as i64;
-            for (i, ch) in text.chars().enumerate() {
-                for col in 0..font::GLYPH_W {
-                    for row in 0..font::GLYPH_H {
-                        if font::ink(ch, col, row) {
-                            let u = (i as i64 * adv + i64::from(col)) * s;
-                            let v = i64::from(row) * s;
-                            self.block(ox + v, oy - u - s - bold_px, s, s + bold_px, c);
-                        }
-                    }
-                }
-            }
+        let Some(faces) = self.faces else {
             return;
-        }
-        let x0 = match anchor {
-            Anchor::Start => x,
-            Anchor::Middle => x - tw / 2.0,
-            Anchor::End => x - tw,
-        }
-        .round() as i64;
-        let y0 = y.round() as i64;
+        };
+        let face = if bold { &faces.bold } else { &faces.regular };
+        // ab_glyph scales so that ascent - descent spans the given pixels; we size by em.
+        let em = f64::from(face.units_per_em().unwrap_or(2048.0));
+        let height = f64::from(face.height_unscaled());
+        let px_scale = PxScale::from((font::size_px(scale) * height / em) as f32);
+        let adv = font::advance(scale);
+        let cap = font::cap_height(scale);
+        let tw = font::text_width(text, scale);
+        let th = font::text_height(scale);
+        // Pen origin (baseline start) on whole pixels: stems and the baseline stay crisp,
+        // and glyphs keep their sub-pixel advances along the line.
+        let (ox, oy) = if vertical {
+            // Rotated a quarter turn counter-clockwise: the line runs up, glyph tops face left.
+            ((x - th / 2.0 + cap).round(), (y + tw / 2.0).round())
+        } else {
+            let x0 = match anchor {
+                Anchor::Start => x,
+                Anchor::Middle => x - tw / 2.0,
+                Anchor::End => x - tw,
+            };
+            (x0.round(), (y + cap).round())
+        };
+        let (ox, oy) = (ox as i64, oy as i64);
         for (i, ch) in text.chars().enumerate() {
-            for col in 0..font::GLYPH_W {
-                for row in 0..font::GLYPH_H {
-                    if font::ink(ch, col, row) {
-                        let u = (i as i64 * adv + i64::from(col)) * s;
-                        let v = i64::from(row) * s;
-                        self.block(x0 + u, y0 + v, s + bold_px, s, c);
-                    }
-                }
-            }
+            let id = font::Faces::glyph_id(face, ch);
+            let glyph = id.with_scale_and_position(px_scale, point((i as f64 * adv) as f32, 0.0));
+            let Some(outline) = face.outline_glyph(glyph) else {
+                continue; // a space
+            };
+            let b = outline.px_bounds();
+            let (bx, by) = (b.min.x as i64, b.min.y as i64);
+            outline.draw(|gx, gy, cov| {
+                // (u, v): pixel along the line and down the glyph, from the pen origin.
+                let (u, v) = (bx + i64::from(gx), by + i64::from(gy));
+                let (px, py) = if vertical {
+                    (ox + v, oy - u - 1)
+                } else {
+                    (ox + u, oy + v)
+                };
+                self.blend(px, py, c, f64::from(cov));
+            });
         }
     }
 
@@ -341,9 +344,11 @@ impl Canvas {
     }
 }
 
-/// Rasterises a scene into a packed RGB8 buffer of `scene.width * scene.height * 3` bytes.
-pub(crate) fn render(scene: &Scene) -> Vec<u8> {
+/// Rasterises a scene into a packed RGB8 buffer of `scene.width * scene.height * 3` bytes,
+/// its text in `faces`.
+pub(crate) fn render(scene: &Scene, faces: &'static font::Faces) -> Vec<u8> {
     let mut canvas = Canvas::new(scene.width, scene.height);
+    canvas.faces = Some(faces);
     for p in &scene.prims {
         canvas.draw(p);
     }

@@ -3,9 +3,10 @@
 //! and the PNG of a figure agree to the pixel on where every axis, tick, line and label is;
 //! they only differ in how a primitive becomes output.
 //!
-//! The layout owns every visual decision: margins from the bitmap font metrics, nice ticks,
-//! the equal-aspect widening of map panels, where legends go, and the clipping of data to
-//! the plot area (which also keeps far-off points from producing huge coordinates).
+//! The layout owns every visual decision: margins from the font metrics, nice ticks,
+//! the equal-aspect widening of map panels, where legends go, the clipping of data to
+//! the plot area (which also keeps far-off points from producing huge coordinates), and
+//! keeping every text inside the canvas ([`keep_inside`]).
 
 use super::font;
 use super::model::{AxisRange, Color, Dash, Figure, LegendPos, Marker, Panel, Series, SeriesKind};
@@ -97,6 +98,9 @@ pub struct PlotArea {
     pub y_range: (f64, f64),
 }
 
+/// The least distance in pixels (at font scale 1) between any text and the canvas edge.
+const EDGE: f64 = 4.0;
+
 /// Coordinates further out than this are pulled in before clipping, so infinities and
 /// overflow never reach the clipping arithmetic.
 const FAR: f64 = 1e7;
@@ -138,14 +142,14 @@ struct Metrics {
 
 impl Metrics {
     fn text_h(&self, scale: u32) -> f64 {
-        f64::from(font::text_height(scale))
+        font::text_height(scale)
     }
     /// Cap height: what text is centred on (descenders hang below it).
     fn cap_h(&self, scale: u32) -> f64 {
-        f64::from(font::CAP_H * scale)
+        font::cap_height(scale)
     }
     fn text_w(&self, text: &str, scale: u32) -> f64 {
-        f64::from(font::text_width(text, scale))
+        font::text_width(text, scale)
     }
     fn pad(&self) -> f64 {
         10.0 * self.sf
@@ -991,6 +995,90 @@ fn panel_prims(
     }
 }
 
+/// The box a text primitive's ink can occupy: the advances along the line, from the tallest
+/// glyph's top to the lowest descender. `None` for other primitives.
+pub(crate) fn text_bounds(p: &Prim) -> Option<PxRect> {
+    let Prim::Text {
+        x,
+        y,
+        text,
+        scale,
+        anchor,
+        vertical,
+        ..
+    } = p
+    else {
+        return None;
+    };
+    let len = font::text_width(text, *scale);
+    let depth = font::text_height(*scale);
+    let over = font::overshoot(*scale);
+    Some(if *vertical {
+        // Centred on (x, y), the glyph tops facing left.
+        PxRect {
+            x: x - depth / 2.0 - over,
+            y: y - len / 2.0,
+            w: depth + over,
+            h: len,
+        }
+    } else {
+        let left = match anchor {
+            Anchor::Start => *x,
+            Anchor::Middle => x - len / 2.0,
+            Anchor::End => x - len,
+        };
+        PxRect {
+            x: left,
+            y: y - over,
+            w: len,
+            h: depth + over,
+        }
+    })
+}
+
+/// Keeps every text at least `margin` inside a `width` x `height` canvas. A text that
+/// reaches past an edge (a long title centred over a narrow plot, a long y label) is moved
+/// inward; one longer than the canvas allows is first cut to fit and ends in an ellipsis,
+/// so a figure never loses the start or end of a label without saying so.
+fn keep_inside(prims: &mut [Prim], width: f64, height: f64, margin: f64) {
+    for p in prims.iter_mut() {
+        let Prim::Text {
+            text,
+            scale,
+            vertical,
+            ..
+        } = p
+        else {
+            continue;
+        };
+        let room = if *vertical { height } else { width } - 2.0 * margin;
+        if font::text_width(text, *scale) > room {
+            let keep = (room / font::advance(*scale)).floor().max(1.0) as usize - 1;
+            *text = text.chars().take(keep).chain(['\u{2026}']).collect();
+        }
+        let Some(b) = text_bounds(p) else {
+            continue;
+        };
+        let Prim::Text { x, y, .. } = p else {
+            continue;
+        };
+        // Moves [lo, lo + len] inside [margin, size - margin]; the start wins if both fail.
+        let shift = |lo: f64, len: f64, size: f64| {
+            if lo < margin {
+                margin - lo
+            } else if lo + len > size - margin {
+                (size - margin - lo - len).max(margin - lo)
+            } else {
+                0.0
+            }
+        };
+        // Whole pixels away from the edge, never towards it.
+        let away = |d: f64| if d > 0.0 { d.ceil() } else { d.floor() };
+        *x += away(shift(b.x, b.w, width));
+        *y += away(shift(b.y, b.h, height));
+    }
+}
+
 /// Lays out `fig` into primitives.
 pub(crate) fn build(fig: &Figure) -> Result<Scene, PlotError> {
     use super::model::{MAX_FIGURE_SIDE, MIN_FIGURE_SIDE};
@@ -1119,6 +1207,12 @@ pub(crate) fn build(fig: &Figure) -> Result<Scene, PlotError> {
         });
         panel_prims(&mut prims, panels[i], pl, &exts[i], legend, m.pad(), m);
     }
+    keep_inside(
+        &mut prims,
+        f64::from(fig.width),
+        f64::from(fig.height),
+        EDGE * m.sf,
+    );
     Ok(Scene {
         width: fig.width,
         height: fig.height,

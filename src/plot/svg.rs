@@ -1,7 +1,8 @@
 //! The SVG renderer: writes a laid-out `Scene` as hand-written SVG 1.1
 //! XML. [`super::Figure::to_svg`] calls it. Text stays text (`<text>`, searchable and sharp
-//! at any zoom) in a monospace font whose advance matches the bitmap font the layout was
-//! measured with, so labels occupy the same boxes as in the PNG.
+//! at any zoom) in DejaVu Sans Mono, the face the layout was measured with and the PNG is
+//! drawn with, at the same size, so labels occupy the same boxes as in the PNG (a viewer
+//! without it falls back to another monospace font of about the same advance).
 
 use super::font;
 use super::model::Color;
@@ -63,9 +64,9 @@ fn fill_stroke(fill: Option<(Color, f64)>, stroke: Option<(Color, f64)>) -> Stri
 
 const FONT_FAMILY: &str = "DejaVu Sans Mono, Menlo, Consolas, monospace";
 
-/// SVG font size whose 0.6 em monospace advance equals the bitmap font's advance.
+/// SVG font size (pixels per em) of text at `scale`: the PNG's.
 fn font_size(scale: u32) -> f64 {
-    f64::from(font::ADVANCE * scale) / 0.6
+    font::size_px(scale)
 }
 
 fn rect_attrs(r: &PxRect) -> String {
@@ -150,14 +151,15 @@ pub(crate) fn render(scene: &Scene) -> String {
                 vertical,
             } => {
                 let size = font_size(*scale);
-                let cap = f64::from(font::CAP_H * *scale);
+                let cap = font::cap_height(*scale);
                 let weight = if *bold { r#" font-weight="bold""# } else { "" };
                 let (anchor_attr, bx, by, transform) = if *vertical {
-                    // Centred on (x, y): baseline half a cap height below, then rotated.
+                    // Centred on (x, y) like the PNG: the text box (cap top to descenders)
+                    // centred on y before the quarter turn, which maps down to right.
                     (
                         "middle",
                         *x,
-                        *y + cap / 2.0,
+                        *y - font::text_height(*scale) / 2.0 + cap,
                         format!(r#" transform="rotate(-90 {} {})""#, n(*x), n(*y)),
                     )
                 } else {

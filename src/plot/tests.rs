@@ -204,20 +204,35 @@ fn text_renders_ink() {
         .panel(Panel::new().legend(LegendPos::Hidden));
     let (a, b) = (blank.render().unwrap(), titled.render().unwrap());
     let dark = |img: &RgbImage, x: usize, y: usize| img.pixel(x, y)[0] < 128;
-    // The title is drawn at 2x scale (font scale 1 + 1), top at y = 8, centred.
+    // The title is drawn at scale 2 (font scale 1 + 1), cap top at y = 8, centred.
+    let rows = 6..8 + font::text_height(2).ceil() as usize;
     let cols: Vec<usize> = (0..b.width())
-        .filter(|&x| (8..8 + 16).any(|y| dark(&b, x, y)))
+        .filter(|&x| rows.clone().any(|y| dark(&b, x, y)))
         .collect();
     assert!(!cols.is_empty(), "title left no ink");
     let (lo, hi) = (cols[0], cols[cols.len() - 1]);
-    let want = font::text_width("Hello", 2) as usize;
+    // The ink fills the five advances but for the side bearings, centred on the canvas.
+    let want = font::text_width("Hello", 2);
+    let span = (hi - lo + 1) as f64;
     assert!(
-        hi - lo + 1 >= want && hi - lo < want + 2,
-        "ink spans {lo}..={hi}"
+        span <= want + 1.0 && span >= want - font::advance(2),
+        "ink spans {lo}..={hi}, box {want}"
     );
     assert!(
         (98..=102).contains(&((lo + hi) / 2)),
         "not centred: {lo}..={hi}"
+    );
+    // Anti-aliased: the glyph edges are shades between paper and ink, not just the two.
+    let inked: Vec<u8> = rows
+        .flat_map(|y| (lo..=hi).map(move |x| (x, y)))
+        .map(|(x, y)| b.pixel(x, y)[0])
+        .filter(|&v| v < 250)
+        .collect();
+    let shades = inked.iter().filter(|&&v| (70..230).contains(&v)).count();
+    assert!(
+        shades * 5 >= inked.len(),
+        "{shades} of {} inked pixels are edge shades",
+        inked.len()
     );
     // Above the title, and in the blank figure's same rows, nothing is drawn.
     let ink_rows = |img: &RgbImage, rows: std::ops::Range<usize>| {
@@ -331,44 +346,246 @@ fn save_writes_both_formats() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The `(x, y)` pixels of `img` where `pick` holds.
+fn pixels_where(img: &RgbImage, pick: impl Fn([u8; 3]) -> bool) -> Vec<(usize, usize)> {
+    (0..img.height())
+        .flat_map(|y| (0..img.width()).map(move |x| (x, y)))
+        .filter(|&(x, y)| pick(img.pixel(x, y)))
+        .collect()
+}
+
+/// Value of attribute `name` in one SVG element line.
+fn svg_attr(line: &str, name: &str) -> Option<String> {
+    let key = format!(" {name}=\"");
+    let start = line.find(&key)? + key.len();
+    Some(line[start..].split('"').next()?.to_string())
+}
+
+fn svg_num(line: &str, name: &str) -> f64 {
+    svg_attr(line, name)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+/// Sum of the segment lengths of the SVG polylines stroked in `color`, as (along x, along y).
+fn svg_polyline_extent(svg: &str, color: Color) -> (f64, f64) {
+    let (mut ex, mut ey) = (0.0, 0.0);
+    for line in svg.lines().filter(|l| l.starts_with("<polyline")) {
+        if svg_attr(line, "stroke").as_deref() != Some(color.hex().as_str()) {
+            continue;
+        }
+        let pts: Vec<(f64, f64)> = svg_attr(line, "points")
+            .unwrap_or_default()
+            .split_whitespace()
+            .filter_map(|p| {
+                let (x, y) = p.split_once(',')?;
+                Some((x.parse().ok()?, y.parse().ok()?))
+            })
+            .collect();
+        for w in pts.windows(2) {
+            ex += (w[1].0 - w[0].0).abs();
+            ey += (w[1].1 - w[0].1).abs();
+        }
+    }
+    (ex, ey)
+}
+
 #[test]
 fn equal_aspect_map_has_square_metres() {
-    let fig = Figure::new(800, 400).panel(
-        Panel::new()
-            .equal_aspect(true)
-            .series(Series::line(
-                "route",
-                [(0.0, 0.0), (10.0, 1.0), (10.0, 3.0)],
-            ))
-            .series(Series::discs("obstacle", [(5.0, 2.15, 0.3)])),
-    );
+    // Table 6's layout: a wide map over a presence panel, legends outside on the right.
+    let (red, blue) = (Color::rgb(255, 0, 0), Color::rgb(0, 0, 255));
+    let map = Panel::new()
+        .title("Routes (top view, metres; x east, y north)")
+        .x_label("x (m)")
+        .y_label("y (m)")
+        .equal_aspect(true)
+        .legend(LegendPos::OutsideRight)
+        .height_weight(1.6)
+        .series(Series::line("route", [(0.0, 0.0), (7.7, 1.5), (8.0, 1.6)]))
+        .series(Series::discs("obstacle", [(5.0, 2.15, 0.3)]))
+        // Two metres east and two metres north, drawn in their own colours to be measured.
+        .series(
+            Series::line("east", [(1.0, -0.5), (3.0, -0.5)])
+                .color(red)
+                .no_legend(),
+        )
+        .series(
+            Series::line("north", [(6.5, -0.9), (6.5, 1.1)])
+                .color(blue)
+                .no_legend(),
+        );
+    let fig = Figure::new(1000, 900)
+        .title("odbot simulate: table6")
+        .panel(map)
+        .panel(
+            Panel::new()
+                .legend(LegendPos::OutsideRight)
+                .series(Series::line_y("presence", &[0.2, 0.6, 0.1])),
+        );
     let a = fig.plot_areas().unwrap()[0];
     let sx = a.width / (a.x_range.1 - a.x_range.0);
     let sy = a.height / (a.y_range.1 - a.y_range.0);
     assert!((sx - sy).abs() / sx < 1e-9, "{sx} vs {sy}");
     // The data still fits.
-    assert!(a.x_range.0 <= 0.0 && a.x_range.1 >= 10.0);
-    assert!(a.y_range.0 <= 0.0 && a.y_range.1 >= 3.0);
-    // A disc is round in pixels: as wide as tall.
+    assert!(a.x_range.0 <= 0.0 && a.x_range.1 >= 8.0);
+    assert!(a.y_range.0 < -0.9 && a.y_range.1 > 2.45);
+
+    // In the PNG: the red line's ink is as wide as the blue line's is tall (both 2 m plus
+    // the round caps), and that is two metres of the layout's scale.
+    let img = fig.render().unwrap();
+    let extent = |pick: fn([u8; 3]) -> bool| {
+        let px = pixels_where(&img, pick);
+        let (xs, ys): (Vec<usize>, Vec<usize>) = px.into_iter().unzip();
+        let span = |v: &[usize]| v.iter().max().unwrap_or(&0) - v.iter().min().unwrap_or(&0);
+        (span(&xs) as f64, span(&ys) as f64)
+    };
+    let (east_w, east_h) = extent(|p| p[0] > 200 && p[1] < 100 && p[2] < 100);
+    let (north_w, north_h) = extent(|p| p[2] > 200 && p[0] < 100 && p[1] < 100);
+    assert!(east_h < 4.0 && north_w < 4.0, "lines are not thin");
+    assert!(
+        (east_w - north_h).abs() <= 1.0,
+        "2 m east is {east_w} px, 2 m north {north_h} px"
+    );
+    assert!((east_w - 2.0 * sx).abs() <= 2.5, "{east_w} vs {}", 2.0 * sx);
+
+    // In the SVG: the same two lines are equally long in user units.
     let svg = fig.to_svg().unwrap();
-    let line = svg
+    let (ex, ey) = svg_polyline_extent(&svg, red);
+    let (nx, ny) = svg_polyline_extent(&svg, blue);
+    assert!(ey < 1e-9 && nx < 1e-9, "{ey} {nx}");
+    assert!(
+        (ex - ny).abs() < 0.02 && (ex - 2.0 * sx).abs() < 0.02,
+        "{ex} vs {ny}"
+    );
+    // A disc is round in pixels: as wide as tall.
+    let disc = svg
         .lines()
         .find(|l| l.starts_with("<ellipse"))
         .unwrap_or_default();
-    let attr = |name: &str| -> f64 {
-        let key = format!(" {name}=\"");
-        let start = line.find(&key).map_or(0, |i| i + key.len());
-        line[start..]
-            .split('"')
-            .next()
-            .unwrap_or("")
-            .parse()
-            .unwrap_or(f64::NAN)
-    };
+    let (rx, ry) = (svg_num(disc, "rx"), svg_num(disc, "ry"));
     assert!(
-        (attr("rx") - attr("ry")).abs() < 0.02 && attr("rx") > 1.0,
-        "{line}"
+        (rx - ry).abs() < 0.02 && (rx - 0.3 * sx).abs() < 0.02,
+        "{disc}"
     );
+}
+
+/// The ink box of each `<text>` of an SVG from its attributes, as (text, x0, y0, x1, y1).
+fn svg_text_boxes(svg: &str) -> Vec<(String, f64, f64, f64, f64)> {
+    let m = font::metrics();
+    svg.lines()
+        .filter(|l| l.starts_with("<text"))
+        .map(|l| {
+            let content =
+                l[l.find('>').unwrap_or(0) + 1..l.rfind("</text>").unwrap_or(l.len())].to_string();
+            let (x, y, size) = (svg_num(l, "x"), svg_num(l, "y"), svg_num(l, "font-size"));
+            let len = content.chars().count() as f64 * m.advance * size;
+            let x0 = match svg_attr(l, "text-anchor").as_deref() {
+                Some("middle") => x - len / 2.0,
+                Some("end") => x - len,
+                _ => x,
+            };
+            let (top, bottom) = (y - (m.cap + m.overshoot) * size, y + m.descent * size);
+            if l.contains("rotate(-90") {
+                // A quarter turn counter-clockwise about (x, y') where the anchor was.
+                let cy = svg_attr(l, "transform")
+                    .and_then(|t| {
+                        t.split_whitespace()
+                            .nth(2)
+                            .map(|v| v.trim_end_matches(')').to_string())
+                    })
+                    .and_then(|v| v.parse::<f64>().ok())
+                    .unwrap_or(f64::NAN);
+                (
+                    content,
+                    x + (top - cy),
+                    cy - len / 2.0,
+                    x + (bottom - cy),
+                    cy + len / 2.0,
+                )
+            } else {
+                (content, x0, top, x0 + len, bottom)
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn long_titles_and_labels_stay_inside_the_canvas() {
+    // Table 6's map title, which the 5x7 renderer cut off at the left edge.
+    let title = "Routes (top view, metres; x east, y north)";
+    let fig = |width: u32, height: u32| {
+        Figure::new(width, height)
+            .title("A figure title that is long as well")
+            .panel(
+                Panel::new()
+                    .title(title)
+                    .x_label("x east of the start in metres (m)")
+                    .y_label("y north of the start in metres, measured by GPS (m)")
+                    .equal_aspect(true)
+                    .legend(LegendPos::OutsideRight)
+                    .series(Series::line(
+                        "a long legend entry for the route",
+                        [(0.0, 0.0), (8.0, 1.6)],
+                    ))
+                    .series(Series::discs("obstacles", [(5.0, 2.15, 0.3)])),
+            )
+            .panel(Panel::new().series(Series::line_y("presence", &[0.2, 0.6])))
+    };
+    for (w, h) in [(1000, 900), (640, 300), (360, 500)] {
+        let fig = fig(w, h);
+        let (w, h) = (f64::from(w), f64::from(h));
+        let scene = scene::build(&fig).unwrap();
+        let mut texts = 0;
+        for p in &scene.prims {
+            if let Some(b) = scene::text_bounds(p) {
+                texts += 1;
+                assert!(
+                    b.x >= 0.0 && b.y >= 0.0 && b.x + b.w <= w && b.y + b.h <= h,
+                    "{w}x{h}: {p:?} at {b:?} is cut off"
+                );
+            }
+        }
+        assert!(texts > 10);
+        // The panel title is all there, or visibly shortened when even the canvas is narrower.
+        let shown = scene.prims.iter().find_map(|p| match p {
+            scene::Prim::Text { text, scale, .. } if text.starts_with("Routes") => {
+                Some((text.clone(), *scale))
+            }
+            _ => None,
+        });
+        let (shown, scale) = shown.unwrap_or_default();
+        // Titles are one scale up from the figure's; the edge margin is 4 px per figure scale.
+        let margin = 4.0 * f64::from(scale - 1);
+        let fits = font::text_width(title, scale) <= w - 2.0 * margin;
+        assert!(
+            if fits {
+                shown == title
+            } else {
+                shown.ends_with('\u{2026}') && shown.len() > 10
+            },
+            "{w}: {shown:?}"
+        );
+
+        // The SVG places the same boxes.
+        let svg = fig.to_svg().unwrap();
+        let boxes = svg_text_boxes(&svg);
+        assert_eq!(boxes.len(), texts);
+        for (text, x0, y0, x1, y1) in boxes {
+            assert!(
+                x0 >= -0.01 && y0 >= -0.01 && x1 <= w + 0.01 && y1 <= h + 0.01,
+                "{w}x{h}: SVG text {text:?} at ({x0}, {y0})-({x1}, {y1}) is cut off"
+            );
+        }
+
+        // In the PNG no ink touches the canvas edge.
+        let img = fig.render().unwrap();
+        let edge = pixels_where(&img, |p| p[0] < 200);
+        let touching: Vec<_> = edge
+            .iter()
+            .filter(|&&(x, y)| x < 2 || y < 2 || x as f64 >= w - 2.0 || y as f64 >= h - 2.0)
+            .collect();
+        assert!(touching.is_empty(), "{w}x{h}: ink at the edge {touching:?}");
+    }
 }
 
 #[test]
