@@ -1038,11 +1038,14 @@ pub(crate) fn text_bounds(p: &Prim) -> Option<PxRect> {
 
 /// Keeps every text at least `margin` inside a `width` x `height` canvas. A text that
 /// reaches past an edge (a long title centred over a narrow plot, a long y label) is moved
-/// inward; one longer than the canvas allows is first cut to fit and ends in an ellipsis,
-/// so a figure never loses the start or end of a label without saying so.
-fn keep_inside(prims: &mut [Prim], width: f64, height: f64, margin: f64) {
+/// inward. One longer than the canvas allows is first set smaller, down to `min_scale` (the
+/// tick labels' size; a title keeps its baseline), and only if that is not enough cut to fit
+/// with an ellipsis at the end, so a figure never loses the start or end of a label without
+/// saying so.
+fn keep_inside(prims: &mut [Prim], width: f64, height: f64, margin: f64, min_scale: u32) {
     for p in prims.iter_mut() {
         let Prim::Text {
+            y,
             text,
             scale,
             vertical,
@@ -1052,6 +1055,12 @@ fn keep_inside(prims: &mut [Prim], width: f64, height: f64, margin: f64) {
             continue;
         };
         let room = if *vertical { height } else { width } - 2.0 * margin;
+        while font::text_width(text, *scale) > room && *scale > min_scale {
+            if !*vertical {
+                *y += (font::cap_height(*scale) - font::cap_height(*scale - 1)).round();
+            }
+            *scale -= 1;
+        }
         if font::text_width(text, *scale) > room {
             let keep = (room / font::advance(*scale)).floor().max(1.0) as usize - 1;
             *text = text.chars().take(keep).chain(['\u{2026}']).collect();
@@ -1212,6 +1221,7 @@ pub(crate) fn build(fig: &Figure) -> Result<Scene, PlotError> {
         f64::from(fig.width),
         f64::from(fig.height),
         EDGE * m.sf,
+        m.s,
     );
     Ok(Scene {
         width: fig.width,

@@ -523,15 +523,13 @@ fn long_titles_and_labels_stay_inside_the_canvas() {
                     .y_label("y north of the start in metres, measured by GPS (m)")
                     .equal_aspect(true)
                     .legend(LegendPos::OutsideRight)
-                    .series(Series::line(
-                        "a long legend entry for the route",
-                        [(0.0, 0.0), (8.0, 1.6)],
-                    ))
+                    .series(Series::line("route (vision)", [(0.0, 0.0), (8.0, 1.6)]))
                     .series(Series::discs("obstacles", [(5.0, 2.15, 0.3)])),
             )
             .panel(Panel::new().series(Series::line_y("presence", &[0.2, 0.6])))
     };
-    for (w, h) in [(1000, 900), (640, 300), (360, 500)] {
+    // Wide enough for the title at its size; only at the labels' size; not even at that.
+    for (w, h) in [(1000, 900), (460, 300), (256, 500)] {
         let fig = fig(w, h);
         let (w, h) = (f64::from(w), f64::from(h));
         let scene = scene::build(&fig).unwrap();
@@ -546,7 +544,8 @@ fn long_titles_and_labels_stay_inside_the_canvas() {
             }
         }
         assert!(texts > 10);
-        // The panel title is all there, or visibly shortened when even the canvas is narrower.
+        // The panel title is all there (smaller if need be: down to the tick labels' size),
+        // or visibly shortened when even that is wider than the canvas.
         let shown = scene.prims.iter().find_map(|p| match p {
             scene::Prim::Text { text, scale, .. } if text.starts_with("Routes") => {
                 Some((text.clone(), *scale))
@@ -554,17 +553,20 @@ fn long_titles_and_labels_stay_inside_the_canvas() {
             _ => None,
         });
         let (shown, scale) = shown.unwrap_or_default();
-        // Titles are one scale up from the figure's; the edge margin is 4 px per figure scale.
-        let margin = 4.0 * f64::from(scale - 1);
-        let fits = font::text_width(title, scale) <= w - 2.0 * margin;
-        assert!(
-            if fits {
-                shown == title
-            } else {
-                shown.ends_with('\u{2026}') && shown.len() > 10
-            },
-            "{w}: {shown:?}"
-        );
+        let (label_scale, title_scale) = (fig.font_scale, fig.font_scale + 1);
+        let margin = 4.0 * f64::from(label_scale);
+        let room = w - 2.0 * margin;
+        if font::text_width(title, title_scale) <= room {
+            assert_eq!((shown.as_str(), scale), (title, title_scale));
+        } else if font::text_width(title, label_scale) <= room {
+            assert_eq!((shown.as_str(), scale), (title, label_scale));
+        } else {
+            assert!(
+                shown.ends_with('\u{2026}') && shown.len() > 10,
+                "{w}: {shown:?}"
+            );
+            assert!(font::text_width(&shown, scale) <= room);
+        }
 
         // The SVG places the same boxes.
         let svg = fig.to_svg().unwrap();
