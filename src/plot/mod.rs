@@ -20,8 +20,29 @@
 //! ```
 //!
 //! Layout happens once in `scene` and yields drawing primitives that the SVG writer
-//! (`svg`) and the built-in rasteriser (`raster`, with the embedded bitmap [`font`])
-//! both consume, so the two formats show the same picture and no system fonts are needed.
+//! (`svg`) and the built-in rasteriser (`raster`, with the embedded DejaVu Sans Mono of
+//! [`font`], drawn through `ab_glyph`) both consume, so the two formats show the same
+//! picture and no system fonts are needed. No text leaves the canvas: one that would is
+//! moved inside, set smaller, or as a last resort cut with an ellipsis (`scene`).
+//!
+//! # Why not `plotters`
+//!
+//! Issue 19 asked to switch to `plotters` or keep this with a measured reason; measured
+//! 2026-12-18 (`docs/performance.md`, "Plot stack"), in scratch projects built with
+//! `cargo build --release` that write an 800x400 line chart with a title to PNG, each next to a
+//! baseline that writes a PNG with `image` alone (odbot links that already):
+//!
+//! - binary size: `plotters` (`bitmap_backend`, `bitmap_encoder`, `line_series`, `ab_glyph`)
+//!   adds 765 KB stripped, `ab_glyph` alone 470 KB, both with the same 343 KB embedded font,
+//!   so 422 KB against 127 KB of code;
+//! - build: `plotters` adds 14 crates, among them a second `image` (0.24, with `png` 0.17 and
+//!   `jpeg-decoder`) beside odbot's 0.25; `ab_glyph` adds 4; the clean release build takes
+//!   27-29 s more CPU time with `plotters`, 5-6 s more with `ab_glyph`;
+//! - output: `plotters`' bitmap backend draws 1-pixel lines without anti-aliasing, and maps,
+//!   outside legends that dodge data and one layout for SVG and PNG would still be ours to
+//!   write. This stack anti-aliases every shape and, since issue 19, its text.
+//!
+//! So the stack stays, with `ab_glyph` for the one part a crate does better: font outlines.
 
 pub mod font;
 pub mod model;
