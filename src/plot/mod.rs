@@ -42,7 +42,9 @@
 //!   outside legends that dodge data and one layout for SVG and PNG would still be ours to
 //!   write. This stack anti-aliases every shape and, since issue 19, its text.
 //!
-//! So the stack stays, with `ab_glyph` for the one part a crate does better: font outlines.
+//! odbot's own release binary grew by 809 KB stripped with this change: 677 KB the two
+//! embedded faces, 132 KB `ab_glyph` and the text code. So the stack stays, with `ab_glyph`
+//! for the one part a crate does better: font outlines.
 
 pub mod font;
 pub mod model;
