@@ -20,8 +20,31 @@
 //! ```
 //!
 //! Layout happens once in `scene` and yields drawing primitives that the SVG writer
-//! (`svg`) and the built-in rasteriser (`raster`, with the embedded bitmap [`font`])
-//! both consume, so the two formats show the same picture and no system fonts are needed.
+//! (`svg`) and the built-in rasteriser (`raster`, with the embedded DejaVu Sans Mono of
+//! [`font`], drawn through `ab_glyph`) both consume, so the two formats show the same
+//! picture and no system fonts are needed. No text leaves the canvas: one that would is
+//! moved inside, set smaller, or as a last resort cut with an ellipsis (`scene`).
+//!
+//! # Why not `plotters`
+//!
+//! Issue 19 asked to switch to `plotters` or keep this with a measured reason; measured
+//! 2026-12-18 (`docs/performance.md`, "Plot stack"), in scratch projects built with
+//! `cargo build --release` that write an 800x400 line chart with a title to PNG, each next to a
+//! baseline that writes a PNG with `image` alone (odbot links that already):
+//!
+//! - binary size: `plotters` (`bitmap_backend`, `bitmap_encoder`, `line_series`, `ab_glyph`)
+//!   adds 765 KB stripped, `ab_glyph` alone 470 KB, both with the same 343 KB embedded font,
+//!   so 422 KB against 127 KB of code;
+//! - build: `plotters` adds 14 crates, among them a second `image` (0.24, with `png` 0.17 and
+//!   `jpeg-decoder`) beside odbot's 0.25; `ab_glyph` adds 4; the clean release build takes
+//!   27-29 s more CPU time with `plotters`, 5-6 s more with `ab_glyph`;
+//! - output: `plotters`' bitmap backend draws 1-pixel lines without anti-aliasing, and maps,
+//!   outside legends that dodge data and one layout for SVG and PNG would still be ours to
+//!   write. This stack anti-aliases every shape and, since issue 19, its text.
+//!
+//! odbot's own release binary grew by 809 KB stripped with this change: 677 KB the two
+//! embedded faces, 132 KB `ab_glyph` and the text code. So the stack stays, with `ab_glyph`
+//! for the one part a crate does better: font outlines.
 
 pub mod font;
 pub mod model;
@@ -71,6 +94,9 @@ pub enum PlotError {
         #[source]
         source: std::io::Error,
     },
+    /// Only if an embedded font file is corrupt (a broken build); SVG output still works.
+    #[error("cannot draw text in a PNG: {reason}")]
+    Font { reason: String },
     #[error("cannot encode PNG{}: {reason}", path.as_deref().map(|p| format!(" {p}")).unwrap_or_default())]
     Png {
         path: Option<String>,
@@ -116,8 +142,11 @@ impl Figure {
     /// The figure rasterised to an RGB image of exactly `width` x `height` pixels.
     pub fn render(&self) -> Result<RgbImage, PlotError> {
         let scene = scene::build(self)?;
+        let faces = font::faces().map_err(|reason| PlotError::Font {
+            reason: reason.to_string(),
+        })?;
         let (w, h) = (scene.width as usize, scene.height as usize);
-        RgbImage::new(w, h, raster::render(&scene)).map_err(|e| PlotError::Png {
+        RgbImage::new(w, h, raster::render(&scene, faces)).map_err(|e| PlotError::Png {
             path: None,
             reason: e.to_string(),
         })
