@@ -214,10 +214,8 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
         Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
     perception.set_threads(args.threads);
     // Decoding overlaps with perception: two frames ahead at most.
-    let source = crate::video::ahead::DecodeAhead::new(
-        crate::video::open(args.input).bad_input()?,
-        2,
-    );
+    let source =
+        crate::video::ahead::DecodeAhead::new(crate::video::open(args.input).bad_input()?, 2);
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p)

@@ -10,8 +10,9 @@
 //!   the L*u*v* of their mean colour, linearised around the bin's centre, and with the spread
 //!   of colours uniform over the bin (see [`luv_table`]);
 //! - one pass over the frame fills two count arrays (inside and outside the centre), so the
-//!   whole frame and its centre come from one histogram; the bins in use are gathered (and
-//!   the counts zeroed for the next frame) in one sweep;
+//!   whole frame and its centre come from one histogram; the bins in use are listed as their
+//!   first pixel arrives, then gathered in bin order (and their counts zeroed for the next
+//!   frame) without a sweep over all 32 768 cells;
 //! - the Lloyd passes run over the occupied bins (a few hundred to a few thousand on camera
 //!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments; above
 //!   [`MAX_POINTS`] bins (pure noise: twenty thousand) they are first merged into coarser bins
@@ -397,6 +398,8 @@ pub struct FastDcd {
     acc: Vec<Acc>,
     /// The frame's distinct colours when it has few (see [`FastDcd::exact_colours`]).
     colours: ColourTable,
+    /// The bins the current frame's pixels fell into.
+    occupied: Vec<u32>,
 }
 
 impl Default for FastDcd {
@@ -415,6 +418,7 @@ impl FastDcd {
             coarse: Points::default(),
             acc: Vec::new(),
             colours: ColourTable::new(),
+            occupied: Vec::new(),
         }
     }
 
@@ -449,26 +453,28 @@ impl FastDcd {
             let y1 = (r.y + r.h).min(h);
             (x0, x1, y0, y1)
         });
-        let counts = &mut self.counts;
+        let (counts, occupied) = (&mut self.counts, &mut self.occupied);
+        occupied.clear();
         for y in 0..h {
             let row = view.row(y);
             match r {
                 Some((x0, x1, y0, y1)) if y >= y0 && y < y1 => {
-                    add_pixels(counts, &row[..3 * x0], 0);
-                    add_pixels(counts, &row[3 * x0..3 * x1], 1);
-                    add_pixels(counts, &row[3 * x1..], 0);
+                    add_pixels(counts, occupied, &row[..3 * x0], 0);
+                    add_pixels(counts, occupied, &row[3 * x0..3 * x1], 1);
+                    add_pixels(counts, occupied, &row[3 * x1..], 0);
                 }
-                _ => add_pixels(counts, row, 0),
+                _ => add_pixels(counts, occupied, row, 0),
             }
         }
+        // In bin order, as a sweep over the whole array would gather them (the points' order
+        // is that of the sums in the passes), without visiting the 32 768 cells.
+        occupied.sort_unstable();
         let table = luv_table();
         self.whole.clear();
         self.centre.clear();
-        for (i, c) in counts.iter_mut().enumerate() {
+        for &i in occupied.iter() {
+            let (i, c) = (i as usize, &mut counts[i as usize]);
             let [out, inside] = c.n;
-            if out | inside == 0 {
-                continue;
-            }
             let t = &table[i];
             let off: [u32; 3] = std::array::from_fn(|k| c.off[0][k] + c.off[1][k]);
             self.whole
@@ -528,14 +534,15 @@ impl FastDcd {
 /// Occupied bins at or below which a frame's distinct colours are counted
 /// ([`FastDcd::exact_colours`]).
 const FEW_BINS: usize = 512;
-/// Most distinct colours clustered one by one.
-const MAX_EXACT_COLOURS: usize = MAX_POINTS;
+/// Most distinct colours clustered one by one: every grey level (a grey-scale camera), and no
+/// more points than the occupied bins of a colour frame, so the passes cost what they would.
+const MAX_EXACT_COLOURS: usize = 256;
 /// Slots of the colour table: a power of two, four per colour it may hold (short probes).
 const COLOUR_SLOTS: usize = 4 * MAX_EXACT_COLOURS;
 const EMPTY_SLOT: u32 = u32::MAX;
 
 /// An open-addressing count table of 24-bit colours (outside and inside the centre), at most
-/// [`MAX_EXACT_COLOURS`] of them; reused between frames (48 KiB).
+/// [`MAX_EXACT_COLOURS`] of them; reused between frames (12 KiB).
 struct ColourTable {
     key: Vec<u32>,
     n: Vec<[u32; 2]>,
@@ -644,12 +651,17 @@ fn coarsen<'a>(fine: &'a mut Points, coarse: &'a mut Points, acc: &mut Vec<Acc>)
     coarse
 }
 
-/// Counts a run of pixels into their bins (`side`: 0 outside the centre, 1 inside).
+/// Counts a run of pixels into their bins (`side`: 0 outside the centre, 1 inside), listing
+/// each bin in `occupied` when its first pixel arrives.
 #[inline]
-fn add_pixels(counts: &mut [Cell], run: &[u8], side: usize) {
+fn add_pixels(counts: &mut [Cell], occupied: &mut Vec<u32>, run: &[u8], side: usize) {
     let m = (1u8 << (8 - BIN_BITS)) - 1;
     for p in run.chunks_exact(3) {
-        let c = &mut counts[bin_of(p)];
+        let bin = bin_of(p);
+        let c = &mut counts[bin];
+        if c.n[0] | c.n[1] == 0 {
+            occupied.push(bin as u32);
+        }
         c.n[side] += 1;
         let o = &mut c.off[side];
         o[0] += (p[0] & m) as u32;
