@@ -14,7 +14,8 @@ pub enum DecodeAhead {
         frames: Option<Receiver<Result<Frame, VideoError>>>,
         decoder: Option<JoinHandle<()>>,
     },
-    Inline(VideoSource),
+    /// Boxed: a source is far larger than the channel's ends.
+    Inline(Box<VideoSource>),
 }
 
 impl DecodeAhead {
@@ -44,7 +45,7 @@ impl DecodeAhead {
             Err(e) => {
                 tracing::warn!(error = %e, "no decoding thread; decoding in line");
                 match cell.lock().ok().and_then(|mut s| s.take()) {
-                    Some(source) => Self::Inline(source),
+                    Some(source) => Self::Inline(Box::new(source)),
                     // Unreachable in practice: the thread never ran, so the source is there.
                     None => Self::Thread {
                         frames: None,
