@@ -21,21 +21,22 @@ const MAX_PER_FRAME: f64 = 0.02;
 const R1_MAX_PER_FRAME: f64 = 0.1;
 const THRESHOLD: f64 = 0.55;
 const MAX_FLIPPED_FRACTION: f64 = 0.005;
+/// The thesis' synthetic videos and the rendered approaches.
+const VIDEOS: [SynthKind; 6] = [
+    SynthKind::C,
+    SynthKind::D,
+    SynthKind::E,
+    SynthKind::Rendered(1),
+    SynthKind::Rendered(2),
+    SynthKind::Rendered(3),
+];
 
 #[test]
 fn fast_path_presence_stays_within_0_02_of_exact_on_c_d_e_r2_r3_and_decisions_agree() {
     let model = Model::builtin().expect("built-in model");
-    let kinds = [
-        SynthKind::C,
-        SynthKind::D,
-        SynthKind::E,
-        SynthKind::Rendered(1),
-        SynthKind::Rendered(2),
-        SynthKind::Rendered(3),
-    ];
     let (mut frames, mut flipped, mut worst) = (0usize, 0usize, 0.0f64);
     let mut over = Vec::new();
-    for kind in kinds {
+    for kind in VIDEOS {
         let mut exact =
             Perception::with_dcd_path(&model, None, None, Some(DcdPath::Exact)).expect("exact");
         let mut fast =
@@ -148,14 +149,7 @@ fn the_default_model_on_the_fast_path_keeps_decisions_and_the_himax_auc() {
             .collect()
     };
     let mut gap = Gap::default();
-    for kind in [
-        SynthKind::C,
-        SynthKind::D,
-        SynthKind::E,
-        SynthKind::Rendered(1),
-        SynthKind::Rendered(2),
-        SynthKind::Rendered(3),
-    ] {
+    for kind in VIDEOS {
         let frames: Vec<_> = generate(kind).map(|f| f.image).collect();
         gap.add(
             &kind.name(),

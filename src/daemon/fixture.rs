@@ -218,9 +218,7 @@ fn read_meta(dir: &Path) -> Result<(FixtureMeta, String), ReplayError> {
         ));
     }
     let config = match table.remove("config") {
-        Some(t @ toml::Value::Table(_)) => serde_json::to_value(&t)
-            .map_err(|e| e.to_string())
-            .and_then(|v| toml_text(&v, None))
+        Some(t @ toml::Value::Table(_)) => toml::to_string(&t)
             .map_err(|e| ReplayError::at(&path, None, format!("[config]: {e}")))?,
         Some(_) => return Err(ReplayError::at(&path, None, "[config] is not a table")),
         None => return Err(ReplayError::at(&path, None, "no [config] table")),
@@ -231,79 +229,32 @@ fn read_meta(dir: &Path) -> Result<(FixtureMeta, String), ReplayError> {
     Ok((meta, config))
 }
 
-/// TOML text of a JSON object of sections (`{"camera": {"fps": 5.0}, ...}`), each section's
-/// table under `[prefix.section]` (or `[section]`). The crate's `toml` is built without its
-/// writer, and a configuration is only tables of scalars and arrays, so this is all it takes.
-pub fn toml_text(sections: &serde_json::Value, prefix: Option<&str>) -> Result<String, String> {
-    let obj = sections
-        .as_object()
-        .ok_or_else(|| "not a table of sections".to_string())?;
-    let mut out = String::new();
-    for (name, table) in obj {
-        let keys = table
-            .as_object()
-            .ok_or_else(|| format!("{name} is not a table"))?;
-        match prefix {
-            Some(p) => out.push_str(&format!("[{p}.{name}]\n")),
-            None => out.push_str(&format!("[{name}]\n")),
-        }
-        for (k, v) in keys {
-            out.push_str(&format!("{k} = {}\n", toml_value(v)?));
-        }
-        out.push('\n');
-    }
-    Ok(out)
+/// What `fixture.toml` holds, in its order: `[fixture]`, then `[config.*]`.
+#[derive(serde::Serialize)]
+struct FixtureFile<'a> {
+    fixture: &'a FixtureMeta,
+    config: &'a Config,
 }
 
-pub fn toml_value(v: &serde_json::Value) -> Result<String, String> {
-    use serde_json::Value as J;
-    Ok(match v {
-        J::Null => return Err("null has no TOML form".into()),
-        J::Bool(b) => b.to_string(),
-        // Floats keep a decimal point (`5.0`), so they stay floats for the config's f64 keys.
-        J::Number(n) => match (n.as_i64(), n.as_u64(), n.as_f64()) {
-            (Some(i), _, _) => i.to_string(),
-            (None, Some(u), _) => u.to_string(),
-            (None, None, Some(f)) if f.is_finite() => format!("{f:?}"),
-            _ => return Err(format!("number {n} has no TOML form")),
-        },
-        // JSON string escapes are TOML basic-string escapes.
-        J::String(s) => serde_json::to_string(s).map_err(|e| e.to_string())?,
-        J::Array(a) => {
-            let items: Result<Vec<String>, String> = a.iter().map(toml_value).collect();
-            format!("[{}]", items?.join(", "))
-        }
-        J::Object(o) => {
-            let items: Result<Vec<String>, String> = o
-                .iter()
-                .map(|(k, v)| toml_value(v).map(|v| format!("{k} = {v}")))
-                .collect();
-            format!("{{{}}}", items?.join(", "))
-        }
-    })
-}
-
-/// The text of `fixture.toml`: `[fixture]` from `meta`, `[config.*]` from `config`.
+/// The text of `fixture.toml`: `[fixture]` from `meta`, `[config.*]` from `config` (written by
+/// the `toml` crate, which writes floats with a decimal point, so they stay floats).
 pub fn fixture_toml(meta: &FixtureMeta, config: &Config) -> Result<String, String> {
-    let mut out = String::from(
-        "# odbot hardware-in-the-loop fixture, written by `odbot record`.\n\
-         # Keys: see the module doc of src/daemon/fixture.rs and README \"Hardware-in-the-loop fixtures\".\n\
-         [fixture]\n",
-    );
-    let m = serde_json::to_value(meta).map_err(|e| e.to_string())?;
-    for (k, v) in m.as_object().into_iter().flatten() {
-        out.push_str(&format!("{k} = {}\n", toml_value(v)?));
-    }
-    out.push('\n');
     // The fixture names the model it was recorded with, so a later change of the default
     // model does not change what its replay means.
     let mut config = config.clone();
     if config.perception.model.is_empty() {
         config.perception.model = crate::perception::model::DEFAULT_MODEL_NAME.to_string();
     }
-    let c = serde_json::to_value(&config).map_err(|e| e.to_string())?;
-    out.push_str(&toml_text(&c, Some("config"))?);
-    Ok(out)
+    let body = toml::to_string(&FixtureFile {
+        fixture: meta,
+        config: &config,
+    })
+    .map_err(|e| e.to_string())?;
+    Ok(format!(
+        "# odbot hardware-in-the-loop fixture, written by `odbot record`.\n\
+         # Keys: see the module doc of src/daemon/fixture.rs and README \"Hardware-in-the-loop fixtures\".\n\
+         {body}"
+    ))
 }
 
 /// Reads a `commands.jsonl` file (a fixture's, or the operator script of `odbot record`).
