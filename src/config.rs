@@ -743,6 +743,30 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("log.summary_period_s", 0.0, 86_400.0),
 ];
 
+/// Longest Unix socket path connect(2) takes on Linux (`sun_path` is 108 bytes with the NUL).
+pub const MAX_SOCKET_PATH_BYTES: usize = 107;
+
+/// Why `path` cannot name a broker socket (`mqtt.host` as a path), if it cannot: checked
+/// here with the rest of the configuration, and by the link before it connects.
+pub fn socket_path_problem(path: &std::path::Path) -> Option<String> {
+    let len = path.as_os_str().len();
+    if !path.is_absolute() {
+        Some(format!(
+            "socket {}: must be an absolute path",
+            path.display()
+        ))
+    } else if len > MAX_SOCKET_PATH_BYTES {
+        Some(format!(
+            "socket {}: {len} bytes, longer than the {MAX_SOCKET_PATH_BYTES} a Unix socket path may have",
+            path.display()
+        ))
+    } else if path.to_str().is_none() {
+        Some(format!("socket {}: not valid UTF-8", path.display()))
+    } else {
+        None
+    }
+}
+
 /// Lowest `camera.fps` other than 0: one frame every 10 s is far below any failsafe's
 /// patience already; below it the pacing period runs into `Instant` overflow.
 pub const MIN_CAMERA_FPS: f64 = 0.1;
@@ -1005,7 +1029,7 @@ impl Config {
             "must be >= motor.reconnect_min_ms".into(),
         );
         if let Some(socket) = self.mqtt.socket_path() {
-            let problem = crate::io::remote::mqtt::socket_path_problem(socket);
+            let problem = socket_path_problem(socket);
             check(problem.is_none(), "mqtt.host", problem.unwrap_or_default());
         }
         check(

@@ -58,3 +58,15 @@ impl<T, E: Into<anyhow::Error>> Classify<T> for Result<T, E> {
         self.map_err(|e| CliError::Runtime(e.into()))
     }
 }
+
+/// The arguments of `odbot synth` (the thesis' videos, [`synth`]) and `odbot synth random`
+/// ([`synth_random`]): one type for both, which the two modules share from here.
+#[derive(Clone, Copy, Debug)]
+pub struct SynthArgs<'a> {
+    pub kind: &'a str,
+    pub out: &'a std::path::Path,
+    pub truth: Option<&'a std::path::Path>,
+    pub seed: Option<u64>,
+    pub count: Option<usize>,
+    pub jobs: Option<usize>,
+}

@@ -12,16 +12,7 @@ use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
 
-/// The arguments of `odbot synth`.
-#[derive(Clone, Copy, Debug)]
-pub struct SynthArgs<'a> {
-    pub kind: &'a str,
-    pub out: &'a Path,
-    pub truth: Option<&'a Path>,
-    pub seed: Option<u64>,
-    pub count: Option<usize>,
-    pub jobs: Option<usize>,
-}
+pub use super::SynthArgs;
 
 /// An unknown video name or arguments that do not go with it are bad input (exit 2); an
 /// output that cannot be written is a failure at run time (exit 1).

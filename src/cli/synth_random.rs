@@ -7,8 +7,7 @@
 //! Each sequence is rendered by one thread from its own spec, so the files are the same bit
 //! for bit whatever J is.
 
-use super::synth::SynthArgs;
-use super::{Classify, CliError};
+use super::{Classify, CliError, SynthArgs};
 use crate::synth::random::{self, SequenceRenderer, SequenceSpec, TruthRow};
 use crate::video::frames_dir::FrameDirWriter;
 use anyhow::{anyhow, Context};

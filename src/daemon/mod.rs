@@ -24,7 +24,7 @@
 //! when a perception result or an operator command arrives, so a frame never waits for the
 //! next period. Shutdown (SIGTERM, SIGINT, mission complete, or a failed task) commands a
 //! stop first and waits (100 ms at most) until the motor task has written it, then cancels
-//! every task and awaits every thread and task (`shutdown::Tracked`, 2 s for all), so the
+//! every task and awaits every thread and task (`tasks::Tracked`, 2 s for all), so the
 //! MQTT link's `offline` and DISCONNECT are out before `run` returns; a panicked task stops
 //! the motors and makes the daemon exit non-zero so that systemd restarts it.
 //!

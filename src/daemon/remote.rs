@@ -5,8 +5,8 @@
 
 use super::clock::Clock;
 use super::orders::EstopLatch;
-use super::shutdown::Tracked;
 use super::tasks::Supervisor;
+use super::tasks::Tracked;
 use super::{DaemonError, RemoteInput};
 use crate::config::Config;
 use crate::control::{Command, Event, LocalFrame};

@@ -20,7 +20,6 @@
 //! [`super::condition`] halved its resolution and/or normalised its gain.
 
 use super::condition::{Conditioner, Conditioning};
-use super::sides::{SideDescriptors, SideExtractor};
 use crate::par::run_parts;
 use crate::vision::dcd::fast::DcdPath;
 use crate::vision::htd::{HtdError, HtdMode};
@@ -230,7 +229,7 @@ pub struct FeatureExtractor {
 }
 
 /// Most threads one frame's descriptors are split over: the centre's DCDs, the centre's
-/// texture and edges, and the side regions (the parts of [`FeatureExtractor::describe_with_sides`]).
+/// texture and edges, and the side regions (the parts of [`FeatureExtractor::describe_with`]).
 pub const MAX_FRAME_PARTS: usize = 3;
 
 impl FeatureExtractor {
@@ -270,34 +269,30 @@ impl FeatureExtractor {
     /// Describes a frame (the per-frame descriptor set: DCD centre and whole, HTD and EHD
     /// centre), after the settings' conditioning. Sizes in the result are the camera frame's.
     pub fn describe(&mut self, frame: &RgbImage) -> Result<FrameDescriptors, FeatureError> {
-        self.describe_with_sides(frame, None).0
+        self.describe_with(frame, None)
     }
 
-    /// [`FeatureExtractor::describe`], and with `sides` the side regions of the same
-    /// conditioned frame too, split over [`FeatureExtractor::threads`] threads: the centre's
-    /// two DCDs (one grouping of the frame's colours), the centre's HTD and EHD, and the
-    /// sides. With two threads the centre runs beside the sides (or, without sides, the DCDs
-    /// beside the texture); with three, each part has its own.
-    pub(crate) fn describe_with_sides(
+    /// [`FeatureExtractor::describe`], running `beside` on the same conditioned frame (the
+    /// side regions' descriptors) as one more part, split over [`FeatureExtractor::threads`]
+    /// threads: the centre's two DCDs (one grouping of the frame's colours), the centre's
+    /// HTD and EHD, and `beside`. With two threads the centre runs beside `beside` (or,
+    /// without it, the DCDs beside the texture); with three, each part has its own.
+    pub(crate) fn describe_with(
         &mut self,
         frame: &RgbImage,
-        sides: Option<&mut SideExtractor>,
-    ) -> (
-        Result<FrameDescriptors, FeatureError>,
-        Option<Result<SideDescriptors, FeatureError>>,
-    ) {
+        beside: Option<&mut (dyn FnMut(&RgbImage) + Send)>,
+    ) -> Result<FrameDescriptors, FeatureError> {
         let (w, h) = (frame.width(), frame.height());
         let threads = self.threads;
         let Extractors { dcd, htd, ehd } = &mut self.x;
         let img = self.conditioner.apply(frame);
         let centre_rect = Region::Center.rect(img.width(), img.height());
         let centre = img.crop(centre_rect);
-        let (mut dcds, mut texture, mut side) = (None, None, None);
+        let (mut dcds, mut texture) = (None, None);
         {
             let mut dcd_part = || dcds = Some(dcd.extract_frame(&img.view(), centre_rect));
             let mut texture_part = || texture = Some((htd.extract(&centre), ehd.extract(&centre)));
-            let side_slot = &mut side;
-            let side_part = sides.map(|s| move || *side_slot = Some(s.describe(img)));
+            let side_part = beside.map(|f| move || f(img));
             match (threads, side_part) {
                 (1, side_part) => {
                     dcd_part();
@@ -317,7 +312,7 @@ impl FeatureExtractor {
                 (_, Some(p)) => run_parts(dcd_part, vec![Box::new(texture_part), Box::new(p)]),
             }
         }
-        let centre = match (dcds, texture) {
+        match (dcds, texture) {
             (Some((whole_dcd, centre_dcd)), Some((Ok(centre_htd), centre_ehd))) => {
                 Ok(FrameDescriptors {
                     width: w,
@@ -331,8 +326,7 @@ impl FeatureExtractor {
             (_, Some((Err(e), _))) => Err(e.into()),
             // `run_parts` returns only after every part ran.
             _ => unreachable!("every part of the frame ran"),
-        };
-        (centre, side)
+        }
     }
 
     /// The reference frame's descriptors, if one is set.

@@ -208,16 +208,22 @@ impl Perception {
         let first = self.features.reference().is_none();
         // With more than one thread the sides are described beside the centre, now.
         let beside = self.features.threads() > 1;
-        let (described, sides) = match self.sides.as_mut() {
-            Some(s) if beside => self
-                .features
-                .describe_with_sides(img, Some(&mut s.extractor)),
-            _ => (self.features.describe(img), None),
-        };
-        if let Some(s) = &mut self.sides {
-            s.described = sides;
-        }
-        let described = described?;
+        let described = match self.sides.as_mut() {
+            Some(s) if beside => {
+                let (extractor, out) = (&mut s.extractor, &mut s.described);
+                self.features.describe_with(
+                    img,
+                    Some(&mut |conditioned: &RgbImage| {
+                        *out = Some(extractor.describe(conditioned));
+                    }),
+                )
+            }
+            Some(s) => {
+                s.described = None;
+                self.features.describe(img)
+            }
+            None => self.features.describe(img),
+        }?;
         let features = self.features.features_of(&described)?;
         if let Some(s) = &mut self.sides {
             s.last_whole = Some(described.whole_dcd.clone());

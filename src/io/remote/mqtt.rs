@@ -142,7 +142,7 @@ impl MqttSettings {
             None if self.host.is_empty() => problems.push("mqtt host is empty".to_string()),
             None => {}
             Some(path) => {
-                if let Some(problem) = socket_path_problem(path) {
+                if let Some(problem) = crate::config::socket_path_problem(path) {
                     problems.push(problem);
                 }
                 if self.tls_ca_file.is_some() {
@@ -192,29 +192,6 @@ impl MqttSettings {
         } else {
             Err(RemoteError::Settings(problems.join("\n")))
         }
-    }
-}
-
-/// Longest Unix socket path connect(2) takes on Linux (`sun_path` is 108 bytes with the NUL).
-pub const MAX_SOCKET_PATH_BYTES: usize = 107;
-
-/// Why `path` cannot name a broker socket, if it cannot.
-pub fn socket_path_problem(path: &std::path::Path) -> Option<String> {
-    let len = path.as_os_str().len();
-    if !path.is_absolute() {
-        Some(format!(
-            "socket {}: must be an absolute path",
-            path.display()
-        ))
-    } else if len > MAX_SOCKET_PATH_BYTES {
-        Some(format!(
-            "socket {}: {len} bytes, longer than the {MAX_SOCKET_PATH_BYTES} a Unix socket path may have",
-            path.display()
-        ))
-    } else if path.to_str().is_none() {
-        Some(format!("socket {}: not valid UTF-8", path.display()))
-    } else {
-        None
     }
 }
 
@@ -841,7 +818,7 @@ mod tests {
         for (path, names) in [
             ("run/odbot.sock", "absolute"),
             (
-                &format!("/{}", "s".repeat(MAX_SOCKET_PATH_BYTES)),
+                &format!("/{}", "s".repeat(crate::config::MAX_SOCKET_PATH_BYTES)),
                 "longer than the 107",
             ),
         ] {
