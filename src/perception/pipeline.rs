@@ -87,8 +87,9 @@ impl Perception {
 
     /// [`Perception::new`] with the DCD path chosen by the caller (config
     /// `perception.dcd_path`, `--dcd-path`); `None` = the path the model records. Running a
-    /// model on the other path than it was trained on is allowed, with a warning: the
-    /// presence differs by at most 0.02 per frame on the test videos (`docs/performance.md`).
+    /// model on the other path than it was trained on is allowed, with a warning: on the test
+    /// set of `tests/dcd_fast.rs` the default model keeps 99.7 % of its decisions, and its
+    /// presence moves by more than 0.02 on 3.3 % of the frames (`docs/performance.md`).
     pub fn with_dcd_path(
         model: &Model,
         zero: Option<InputMask>,
