@@ -17,8 +17,8 @@
 //!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments; above
 //!   [`MAX_POINTS`] bins (pure noise: twenty thousand) they are first merged into coarser bins
 //!   that keep the exact moments. A pass costs O(bins x clusters) and every buffer is reused;
-//! - a frame of few colours (at most [`FEW_BINS`] occupied bins and [`MAX_EXACT_COLOURS`]
-//!   distinct colours: a grey-scale camera, a flat scene) is clustered on its distinct
+//! - a frame of few colours (at most [`MAX_EXACT_COLOURS`] distinct colours: a grey-scale
+//!   camera, a flat scene) is clustered on its distinct
 //!   colours at their exact L*u*v*, which gives the exact extractor's DCD (on the Himax
 //!   grey-scale footage, every frame; a second pass over the pixels, hashed).
 //!
@@ -485,7 +485,9 @@ impl FastDcd {
             }
             *c = Cell::default();
         }
-        if self.whole.len() <= FEW_BINS {
+        // Every occupied bin holds a distinct colour at least: with more bins than that there
+        // are more colours, and the second pass would only find it out.
+        if self.whole.len() <= MAX_EXACT_COLOURS {
             self.exact_colours(view, r);
         }
     }
@@ -531,9 +533,6 @@ impl FastDcd {
     }
 }
 
-/// Occupied bins at or below which a frame's distinct colours are counted
-/// ([`FastDcd::exact_colours`]).
-const FEW_BINS: usize = 512;
 /// Most distinct colours clustered one by one: every grey level (a grey-scale camera), and no
 /// more points than the occupied bins of a colour frame, so the passes cost what they would.
 const MAX_EXACT_COLOURS: usize = 256;
