@@ -10,7 +10,7 @@ use std::io::Cursor;
 use odbot::config::{period_from_hz, period_from_secs, Config};
 use odbot::control::controller::Limits;
 use odbot::control::geo::{LatLon, LocalFrame};
-use odbot::io::gps::nmea::{self, Frame as NmeaFrame, MAX_SENTENCE_LEN};
+use odbot::nmea::{self, Frame as NmeaFrame, MAX_SENTENCE_LEN};
 use odbot::io::motor::protocol::{decode_reply, Framed, LineFramer};
 use odbot::io::remote::command::{decode, DecodeContext};
 use odbot::video::frames_dir::{frame_order, FrameDir};

@@ -17,7 +17,9 @@
 
 use crate::control::avoid::{AvoidParams, AvoidPolicy};
 use crate::control::controller::{ControlParams, FailsafeParams, Limits, MAX_MANUAL_TTL_MS};
+use crate::control::core::LinkLoss;
 use crate::control::navigate::{NavParams, Steering};
+use crate::control::position::NOT_MEASURED_QUALITIES;
 use crate::control::{LatLon, Mode};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -27,10 +29,6 @@ use toml::Value;
 pub const DEFAULT_CONFIG_TOML: &str = include_str!("../config/sim.toml");
 /// Name used for the embedded default in messages.
 pub const DEFAULT_CONFIG_NAME: &str = "<built-in config/sim.toml>";
-
-/// GGA qualities that are no measured position: 6 estimated (dead reckoning), 7 manual
-/// input, 8 simulator. The default of `gps.refuse_qualities`.
-pub const NOT_MEASURED_QUALITIES: [u8; 3] = [6, 7, 8];
 
 /// A configuration that cannot be used: every problem found, each with its key.
 #[derive(Debug, thiserror::Error)]
@@ -119,16 +117,6 @@ pub enum Pace {
 pub enum SteeringLaw {
     PurePursuit,
     Proportional,
-}
-
-/// What the robot does in auto mode when the MQTT link is lost.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LinkLoss {
-    /// Carry on with the autonomous mission.
-    Continue,
-    /// Switch to hold (zero speed) until an operator changes the mode.
-    Hold,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

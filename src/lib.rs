@@ -25,6 +25,7 @@ pub mod control;
 pub mod daemon;
 pub mod eval;
 pub mod io;
+pub mod nmea;
 pub mod par;
 pub mod perception;
 pub mod plot;

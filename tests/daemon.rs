@@ -4,10 +4,11 @@
 use odbot::config::Config;
 use odbot::control::trace::TraceRecord;
 use odbot::control::{Command, Event, EventKind, Mode};
-use odbot::daemon::motor::MockLog;
 use odbot::daemon::stats::Stats;
 use odbot::daemon::{self, DaemonError, Hooks, Outcome, RemoteInput};
 use odbot::io::camera::{CameraError, CapturedFrame, FrameSource};
+use odbot::io::counter;
+use odbot::io::motor::link::MockLog;
 use odbot::vision::RgbImage;
 use serialport::SerialPort;
 use std::io::Read;
@@ -468,22 +469,22 @@ fn the_motor_task_writes_oddrv_at_the_rate_over_a_pty_and_stops_on_shutdown() {
 #[test]
 fn a_stalled_control_loop_gets_stops_on_the_motor_line_within_200_ms() {
     use odbot::control::MotorCommand;
-    use odbot::daemon::clock::Clock;
-    use odbot::daemon::health::MotorHealth;
-    use odbot::daemon::motor::{self, MotorTiming, SerialMotor};
+    use odbot::io::clock::Clock;
+    use odbot::io::motor::health::MotorHealth;
+    use odbot::io::motor::link::{self as motor, MotorTiming, SerialMotor};
     let _cpu = cpu_bound();
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let slave_path = slave.name().expect("slave name");
     let rt = runtime();
     // The test plays the control loop: the sending end of the motor task's orders.
-    let (orders, _latch, rx) = odbot::daemon::orders::channel();
+    let (orders, _latch, rx) = odbot::io::motor::orders::channel();
     let cancel = CancellationToken::new();
     let stats = Arc::new(Stats::default());
     let (events_tx, mut events_rx) = broadcast::channel(64);
     let sink = Box::new(SerialMotor::new(
         std::path::Path::new(&slave_path),
         115_200,
-        stats.clone(),
+        stats.motor.clone(),
         Arc::new(MotorHealth::new(0)),
         cancel.clone(),
     ));
@@ -500,7 +501,7 @@ fn a_stalled_control_loop_gets_stops_on_the_motor_line_within_200_ms() {
             timing,
             Clock::start(),
             rx,
-            stats,
+            stats.motor.clone(),
             events_tx,
             handle,
             c,
@@ -594,7 +595,7 @@ fn a_broken_motor_link_reconnects_with_backoff_not_a_tight_loop() {
     let rt = runtime();
     let daemon = rt.spawn(daemon::run(cfg, hooks));
     std::thread::sleep(Duration::from_millis(500));
-    let writes_before = Stats::get(&stats.motor_writes);
+    let writes_before = counter::get(&stats.motor.writes);
     assert!(writes_before > 0, "wrote while the link was up");
     // Pull the cable: the pty master and slave go away.
     drop(master);
@@ -602,7 +603,7 @@ fn a_broken_motor_link_reconnects_with_backoff_not_a_tight_loop() {
     std::thread::sleep(Duration::from_secs(3));
     cancel.cancel();
     rt.block_on(daemon).expect("join").expect("ran");
-    let errors = Stats::get(&stats.motor_errors);
+    let errors = counter::get(&stats.motor.errors);
     let (_, events) = seen.drain();
     let faults = events
         .iter()
@@ -618,18 +619,18 @@ fn a_broken_motor_link_reconnects_with_backoff_not_a_tight_loop() {
 
 #[test]
 fn the_gps_task_reads_a_real_nmea_stream_over_a_pty_counting_the_garbage() {
-    use odbot::daemon::gps::run_serial;
-    use odbot::daemon::position::{FixPolicy, FixTracker, LineOutcome};
+    use odbot::control::position::{FixPolicy, FixTracker, LineOutcome};
+    use odbot::io::gps::source::run_serial;
     use std::io::Write;
     let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
     let path = slave.name().expect("slave");
     let (tx, mut rx) = mpsc::channel(256);
     let stats = Arc::new(Stats::default());
     let cancel = CancellationToken::new();
-    let clock = odbot::daemon::clock::Clock::start();
+    let clock = odbot::io::clock::Clock::start();
     let reader = {
-        let (stats, cancel) = (stats.clone(), cancel.clone());
-        std::thread::spawn(move || run_serial(path.into(), 9600, clock, tx, stats, cancel))
+        let (counters, cancel) = (stats.gps.clone(), cancel.clone());
+        std::thread::spawn(move || run_serial(path.into(), 9600, clock, tx, counters, cancel))
     };
     std::thread::sleep(Duration::from_millis(200));
     let good = [
@@ -678,7 +679,7 @@ fn the_gps_task_reads_a_real_nmea_stream_over_a_pty_counting_the_garbage() {
     }
     assert_eq!(fixes, 15, "3 good sentences x 5");
     assert_eq!(rejected, 10, "bad checksum and unsupported GSV x 5");
-    assert_eq!(Stats::get(&stats.gps_truncated), 5, "the cut RMC x 5");
+    assert_eq!(counter::get(&stats.gps.truncated), 5, "the cut RMC x 5");
     let ll = tracker.latest.expect("position");
     assert!(
         (ll.lat_deg - (39.0 + 53.4620 / 60.0)).abs() < 1e-7,

@@ -16,8 +16,8 @@ mod support;
 use odbot::config::Config;
 use odbot::control::trace::TraceRecord;
 use odbot::control::{Enu, Event, EventKind};
-use odbot::daemon::motor::{MockLog, RecordedCommand};
 use odbot::daemon::{self, DaemonError, Hooks, RemoteInput, Report};
+use odbot::io::motor::link::{MockLog, RecordedCommand};
 use serde_json::Value;
 use std::future::Future;
 use std::sync::Mutex;
@@ -220,7 +220,7 @@ async fn event_of(op: &mut Operator, kind: &str, within: Duration) -> Option<Val
 
 /// `{"lat":..,"lon":..}` of a point of the sim world's local frame.
 fn waypoint_json(p: Enu) -> String {
-    let world = odbot::daemon::sim::load_world(std::path::Path::new("")).expect("table6");
+    let world = odbot::io::sim::load_world(std::path::Path::new("")).expect("table6");
     let ll = world.frame.to_latlon(p);
     format!("{{\"lat\":{},\"lon\":{}}}", ll.lat_deg, ll.lon_deg)
 }
@@ -652,7 +652,7 @@ fn telemetry_and_route_carry_real_values() {
     serial(async {
         let port = start_broker().await;
         let (mut op, d) = connected("telem", port, &[]).await;
-        let world = odbot::daemon::sim::load_world(std::path::Path::new("")).expect("table6");
+        let world = odbot::io::sim::load_world(std::path::Path::new("")).expect("table6");
         let origin = world.frame.origin();
         let t = telemetry_where(&mut op, DRIVING, |v| {
             !v["lat"].is_null() && !v["presence"].is_null() && !v["latency_p50_ms"].is_null()

@@ -4,7 +4,7 @@
 //! bad checksums and cut sentences are counted and skipped.
 
 use super::{Classify, CliError};
-use crate::io::gps::nmea::{decode, Decoded, Frame, Framer, Stats};
+use crate::nmea::{decode, Decoded, Frame, Framer, Stats};
 use std::io::{Read, Write};
 use std::path::Path;
 
@@ -40,7 +40,7 @@ fn report(frames: &mut Vec<Frame>, stats: &mut Stats, json: bool, out: &mut impl
         let line = match f {
             Frame::Sentence(s) => s,
             Frame::Truncated => {
-                stats.count(Err(crate::io::gps::nmea::Reject::Truncated));
+                stats.count(Err(crate::nmea::Reject::Truncated));
                 continue;
             }
         };

@@ -25,14 +25,14 @@ use super::CliError;
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::trace::TraceRecord;
 use crate::control::LocalFrame;
-use crate::daemon::camera::CameraFrame;
 use crate::daemon::fixture::{self, CommandRow, FixtureMeta, RecordError, FIXTURE_FORMAT};
-use crate::daemon::gps::GpsLine;
 use crate::daemon::journal::{self, LineLog};
 use crate::daemon::recorder::{self, RecordedVideo, VideoRecorder};
 use crate::daemon::replay;
 use crate::daemon::{self, Hooks, RemoteInput};
+use crate::io::camera::capture::CameraFrame;
 use crate::io::camera::Delivered;
+use crate::io::gps::source::GpsLine;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -70,7 +70,7 @@ fn resolve_mission(cfg: &Config) -> Result<(LocalFrame, Vec<crate::config::Waypo
     if !uses_sim {
         return Ok((origin, cfg.mission.waypoints.clone()));
     }
-    let world = daemon::sim::load_world(&cfg.sim.scenario).map_err(bad)?;
+    let world = crate::io::sim::load_world(&cfg.sim.scenario).map_err(bad)?;
     let frame = if cfg.gps.backend == GpsBackend::Sim {
         world.frame
     } else {
@@ -409,14 +409,14 @@ pub fn run(args: RecordArgs) -> Result<(), CliError> {
             kept();
             CliError::Runtime(anyhow::anyhow!("recording frames: {e}"))
         })?;
-    let lost = daemon::stats::Stats::get(&stats.tap_records_dropped);
+    let lost = crate::io::counter::get(&stats.tap_records_dropped);
     if lost > 0 {
         tracing::warn!(
             lost,
             "NMEA lines, operator inputs or ticks the journal was too slow to take are missing from the fixture"
         );
     }
-    let dropped = daemon::stats::Stats::get(&stats.tap_dropped);
+    let dropped = crate::io::counter::get(&stats.camera.tap_dropped);
     if dropped > 0 {
         tracing::warn!(
             dropped,

@@ -8,9 +8,11 @@
 pub mod arming;
 pub mod avoid;
 pub mod controller;
+pub mod core;
 pub mod geo;
 pub mod mode;
 pub mod navigate;
+pub mod position;
 pub mod trace;
 
 pub use controller::{

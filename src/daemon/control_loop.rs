@@ -1,6 +1,6 @@
 //! The control loop (`odbot run`): one `select!` over the inputs (signals, the caller's
 //! cancel, task ends, operator inputs, perception results, NMEA lines, the periodic tick),
-//! each handed to the pure core through [`Core::on_input`]; when its [`Wake`](super::core::Wake)
+//! each handed to the pure core through [`Core::on_input`]; when its [`Wake`](crate::control::core::Wake)
 //! says so, or at the period, one tick, whose command goes to the motor thread and whose
 //! events, trace and telemetry go to their readers.
 //!
@@ -8,21 +8,22 @@
 //! latch file, logging, the test taps, the capture-to-command latency, systemd's readiness,
 //! watchdog and status.
 
-use super::clock::Clock;
-use super::core::{Core, Input, Taken, TickReport};
-use super::gps::GpsLine;
-use super::health::MotorHealth;
 use super::latch::LatchRecorder;
-use super::orders::{LatchFollower, Orders};
-use super::position::LineOutcome;
 use super::signals::Signals;
 use super::stats::Stats;
 use super::tasks::WorkerExit;
 use super::{ready, systemd, DaemonError, Outcome, RemoteInput};
 use crate::config::{Config, MotorBackend};
 use crate::control::arming;
+use crate::control::core::{Core, Input, Taken, TickReport};
+use crate::control::position::LineOutcome;
 use crate::control::trace::TraceRecord;
 use crate::control::{Command, Event, Mode, Perceived};
+use crate::io::clock::Clock;
+use crate::io::counter;
+use crate::io::gps::source::GpsLine;
+use crate::io::motor::health::MotorHealth;
+use crate::io::motor::orders::{LatchFollower, Orders};
 use crate::io::remote::telemetry::Telemetry;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -75,7 +76,7 @@ pub(super) struct Taps {
 fn offer<T>(tap: &Option<mpsc::Sender<T>>, value: T, stats: &Stats) {
     if let Some(tap) = tap {
         if let Err(mpsc::error::TrySendError::Full(_)) = tap.try_send(value) {
-            Stats::bump(&stats.tap_records_dropped);
+            counter::bump(&stats.tap_records_dropped);
         }
     }
 }
@@ -231,7 +232,7 @@ impl ControlLoop<'_> {
         }
         if let Some(tx) = &self.trace_log {
             if tx.try_send(report.trace.to_line()).is_err() {
-                Stats::bump(&stats.trace_dropped);
+                counter::bump(&stats.trace_dropped);
             }
         }
         if self.taps.trace.is_some() {
@@ -273,8 +274,8 @@ fn woke(tick_now: bool) -> Woke {
 /// The motor link as the motor task reports it (ACKs exist only on the serial line).
 fn motor_link(cfg: &Config, stats: &Stats) -> arming::MotorLink {
     arming::MotorLink {
-        open: Stats::flag(&stats.motor_link_up),
-        acked: cfg.motor.backend != MotorBackend::Serial || Stats::flag(&stats.motor_acked),
+        open: counter::flag(&stats.motor.link_up),
+        acked: cfg.motor.backend != MotorBackend::Serial || counter::flag(&stats.motor.acked),
     }
 }
 
@@ -338,7 +339,7 @@ fn status_line(core: &Core, stats: &Stats, last: &TraceRecord) -> String {
         core.mode(),
         last.presence.map_or("-".into(), |p| format!("{p:.2}")),
         last.speed_mps,
-        Stats::get(&stats.frames_captured),
+        counter::get(&stats.camera.captured),
     )
 }
 
@@ -346,9 +347,9 @@ fn log_summary(core: &Core, stats: &Stats, last: &TraceRecord) {
     let l = stats.latency();
     tracing::info!(
         mode = %core.mode(),
-        frames = Stats::get(&stats.frames_captured),
-        processed = Stats::get(&stats.frames_processed),
-        bad_frames = Stats::get(&stats.frames_bad),
+        frames = counter::get(&stats.camera.captured),
+        processed = counter::get(&stats.frames_processed),
+        bad_frames = counter::get(&stats.camera.bad),
         presence = last.presence,
         avoiding = last.avoiding,
         speed_mps = last.speed_mps,
@@ -374,11 +375,11 @@ mod tests {
         for i in 0..5u32 {
             offer(&tap, i, &stats);
         }
-        assert_eq!(Stats::get(&stats.tap_records_dropped), 3);
+        assert_eq!(counter::get(&stats.tap_records_dropped), 3);
         assert_eq!((rx.try_recv().ok(), rx.try_recv().ok()), (Some(0), Some(1)));
         drop(rx);
         offer(&tap, 9, &stats);
         offer(&None::<mpsc::Sender<u32>>, 9, &stats);
-        assert_eq!(Stats::get(&stats.tap_records_dropped), 3);
+        assert_eq!(counter::get(&stats.tap_records_dropped), 3);
     }
 }

@@ -324,7 +324,7 @@ fn read_gps(
     let text = read_lines_file(&path, interrupted, cut)?;
     let mut rows: Vec<GpsRow> = Vec::new();
     for (n, l) in lines(&text) {
-        let (stamp, body) = super::gps::split_stamp(l);
+        let (stamp, body) = crate::io::gps::source::split_stamp(l);
         let t_ms = stamp.ok_or_else(|| {
             ReplayError::at(
                 &path,

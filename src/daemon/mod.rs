@@ -31,31 +31,23 @@
 //! The modules follow that flow: [`run`] is `wiring` (which backends the config names, built
 //! and started, the operator's inputs in `remote`, threads and tasks under `tasks`), then
 //! `control_loop` (the select over the inputs, each handed to the pure [`core`] through
-//! `Core::on_input`, and the tick's outputs), then [`shutdown`]. The per-device shells are
-//! [`camera`], [`perceive`], [`gps`], [`motor`] and [`sim`]; [`replay`] drives the same core
-//! from a fixture.
+//! `Core::on_input`, and the tick's outputs), then [`shutdown`]. The device backends it
+//! starts live in [`crate::io`] (camera capture, GPS sources, the motor link, the simulator),
+//! the pure core in [`crate::control::core`]; [`perceive`] is the perception thread;
+//! [`replay`] drives the same core from a fixture.
 
-pub mod camera;
-pub mod clock;
 mod control_loop;
-pub mod core;
 pub mod fixture;
-pub mod gps;
-pub mod health;
 pub mod journal;
 pub mod latch;
 pub mod latency;
-pub mod motor;
-pub mod orders;
 pub mod perceive;
-pub mod position;
 pub mod ready;
 pub mod recorder;
 mod remote;
 pub mod replay;
 pub mod shutdown;
 mod signals;
-pub mod sim;
 pub mod stats;
 pub mod systemd;
 mod tasks;
@@ -63,12 +55,12 @@ mod wiring;
 
 pub use wiring::{core_settings, load_perception};
 
-use self::gps::GpsLine;
-use self::motor::MockLog;
 use self::stats::Stats;
 use crate::config::Config;
 use crate::control::Event;
 use crate::io::camera::FrameSource;
+use crate::io::gps::source::GpsLine;
+use crate::io::motor::link::MockLog;
 use std::sync::Arc;
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_util::sync::CancellationToken;
@@ -99,12 +91,12 @@ pub enum DaemonError {
 pub struct Report {
     pub outcome: Outcome,
     /// The simulated vehicle's run, when the simulator was in use.
-    pub sim: Option<sim::SimOutcome>,
+    pub sim: Option<crate::io::sim::SimOutcome>,
     pub latency: Option<latency::LatencySummary>,
 }
 
 /// An operator's input to the control loop (from MQTT, or a test).
-pub use crate::io::remote::mqtt::RemoteInput;
+pub use crate::control::core::RemoteInput;
 
 /// Extension points for tests and library users: each replaces what the config names.
 #[derive(Default)]
@@ -131,7 +123,8 @@ pub struct Hooks {
     pub stats: Option<Arc<Stats>>,
     /// Receives every camera frame as captured (the recorder). Bounded by the caller; a
     /// full tap drops the frame for the tap only and counts it in `Stats::tap_dropped`.
-    pub frame_tap: Option<std::sync::mpsc::SyncSender<Arc<camera::CameraFrame>>>,
+    pub frame_tap:
+        Option<std::sync::mpsc::SyncSender<Arc<crate::io::camera::capture::CameraFrame>>>,
     /// Receives every NMEA line as the control loop takes it (the recorder). Bounded, as
     /// `trace` says.
     pub gps_tap: Option<mpsc::Sender<GpsLine>>,

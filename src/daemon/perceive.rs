@@ -5,10 +5,11 @@
 //! control loop is stalled, the result is dropped and counted (the watchdog deals with a
 //! stalled loop).
 
-use super::camera::LatestFrame;
 use super::stats::Stats;
 use crate::control::avoid::PresenceReading;
 use crate::control::Perceived;
+use crate::io::camera::capture::LatestFrame;
+use crate::io::counter;
 use crate::perception::features::FeatureError;
 use crate::perception::pipeline::Perception;
 use crate::vision::RgbImage;
@@ -71,7 +72,7 @@ pub fn run(
         };
         match reading(&mut perception, &frame.image, frame.seq) {
             Ok(presence) => {
-                Stats::bump(&stats.frames_processed);
+                counter::bump(&stats.frames_processed);
                 let latency_ms = frame.captured_at.elapsed().as_secs_f64() * 1e3;
                 let p = Perceived {
                     presence,
@@ -86,11 +87,11 @@ pub fn run(
                     "perceived"
                 );
                 if results.try_send((p, frame.captured_at)).is_err() {
-                    Stats::bump(&stats.results_dropped);
+                    counter::bump(&stats.results_dropped);
                 }
             }
             Err(e) => {
-                Stats::bump(&stats.perception_errors);
+                counter::bump(&stats.perception_errors);
                 tracing::warn!(frame = frame.seq, error = %e, "perception failed on a frame");
             }
         }

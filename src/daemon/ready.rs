@@ -14,6 +14,7 @@
 
 use super::stats::Stats;
 use super::systemd::Notifier;
+use crate::io::counter;
 use std::time::{Duration, Instant};
 
 /// How long the start may take before the daemon warns which devices are missing.
@@ -22,13 +23,13 @@ pub const SLOW_START: Duration = Duration::from_secs(5);
 /// The devices not open yet, by name (empty: ready).
 pub fn pending_devices(stats: &Stats) -> Vec<&'static str> {
     let mut pending = Vec::new();
-    if Stats::get(&stats.frames_captured) + Stats::get(&stats.frames_bad) == 0 {
+    if counter::get(&stats.camera.captured) + counter::get(&stats.camera.bad) == 0 {
         pending.push("camera");
     }
-    if !Stats::flag(&stats.motor_link_up) {
+    if !counter::flag(&stats.motor.link_up) {
         pending.push("motor");
     }
-    if !Stats::flag(&stats.gps_open) {
+    if !counter::flag(&stats.gps.open) {
         pending.push("gps");
     }
     pending
@@ -92,10 +93,10 @@ mod tests {
     fn ready_needs_a_camera_frame_the_motor_link_and_the_gps_source() {
         let stats = Stats::default();
         assert_eq!(pending_devices(&stats), vec!["camera", "motor", "gps"]);
-        stats.frames_bad.fetch_add(1, Ordering::Relaxed);
-        Stats::set_flag(&stats.gps_open, true);
+        stats.camera.bad.fetch_add(1, Ordering::Relaxed);
+        counter::set_flag(&stats.gps.open, true);
         assert_eq!(pending_devices(&stats), vec!["motor"]);
-        Stats::set_flag(&stats.motor_link_up, true);
+        counter::set_flag(&stats.motor.link_up, true);
         assert!(pending_devices(&stats).is_empty());
         let mut gate = ReadyGate::default();
         gate.poll(&stats, &Notifier::disabled());

@@ -3,13 +3,13 @@
 //! reads. An e-stop from either engages the motor side's latch directly, before the loop
 //! takes it (the link through its e-stop callback, the hook through `direct_estop`).
 
-use super::clock::Clock;
-use super::orders::EstopLatch;
 use super::tasks::Supervisor;
 use super::tasks::Tracked;
 use super::{DaemonError, RemoteInput};
 use crate::config::Config;
 use crate::control::{Command, Event, LocalFrame};
+use crate::io::clock::Clock;
+use crate::io::motor::orders::EstopLatch;
 use crate::io::remote::telemetry::Telemetry;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

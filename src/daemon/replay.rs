@@ -5,7 +5,7 @@
 //! [`Core`] and the same [`Perception`] stage `odbot run` uses, and the traces are compared. The CLI (`cli::replay`, `cli::record`) owns arguments and output.
 //!
 //! Equivalence with the live loop (`daemon::run`). Both hand every input to the same
-//! [`Core::on_input`], whose [`Wake`](super::core::Wake) says whether to tick now, so replay
+//! [`Core::on_input`], whose [`Wake`](crate::control::core::Wake) says whether to tick now, so replay
 //! is a merge of the fixture's timestamped inputs with the tick schedule. The live control
 //! loop ticks the core (1) at `control.rate_hz` from its start and (2) at once after each
 //! perception result and each operator input; NMEA lines update the fix without a tick.
@@ -31,12 +31,12 @@
 //! deg, heading 0.01 deg), so that a last-digit flip from another CPU's floating point does
 //! not fail a fixture while any real change of decision does.
 
-use super::core::{Core, Input, Taken};
 use super::fixture::{CommandRow, Fixture, FrameRow, ReplayError};
-use super::position::LineOutcome;
 use super::recorder::VideoRecorder;
 use super::{core_settings, load_perception, DaemonError, RemoteInput};
 use crate::config::Config;
+use crate::control::core::{Core, Input, Taken};
+use crate::control::position::LineOutcome;
 use crate::control::trace::TraceRecord;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
 use crate::io::camera::Delivered;

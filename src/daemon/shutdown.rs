@@ -3,13 +3,13 @@
 //! deadline once the daemon has been cancelled, so nothing (the MQTT link's `offline`
 //! status, the decision log's last lines) is cut off by the runtime's drop.
 
-use super::clock::Clock;
 use super::control_loop::ControlLoop;
-use super::sim::SimWorld;
 use super::stats::Stats;
 use super::tasks::Supervisor;
 use super::{DaemonError, Outcome, Report};
 use crate::control::MotorCommand;
+use crate::io::clock::Clock;
+use crate::io::sim::SimWorld;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
@@ -52,10 +52,10 @@ impl Teardown {
         // wakes on the changed command), or after a short wait when the link is down; it
         // sends a stop again as its last sentence either way.
         let stop_deadline = Instant::now() + MOTOR_STOP_WAIT;
-        while !stats.motor_stopped() && Instant::now() < stop_deadline {
+        while !stats.motor.stopped() && Instant::now() < stop_deadline {
             tokio::time::sleep(Duration::from_millis(1)).await;
         }
-        if !stats.motor_stopped() {
+        if !stats.motor.stopped() {
             tracing::warn!(
                 wait_ms = MOTOR_STOP_WAIT.as_millis() as u64,
                 "the motor task has not written the stop yet; cancelling (it sends a final stop)"

@@ -5,27 +5,29 @@
 //! and hands the control loop its ends of every channel. Queues and their depths are the ones
 //! the module doc of [`daemon`](super) lists.
 
-use super::camera::{self, LatestFrame};
-use super::clock::Clock;
 use super::control_loop::{ControlLoop, Taps};
-use super::core::{Core, CoreSettings};
-use super::gps::{self, GpsLine};
-use super::health::MotorHealth;
-use super::motor::{self, MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor};
-use super::orders::{self, LatchFollower};
-use super::position::FixPolicy;
 use super::remote::{self, RemoteWiring};
 use super::shutdown::Teardown;
 use super::signals::Signals;
-use super::sim::{self, SimCamera, SimWorld};
 use super::stats::Stats;
 use super::tasks::Supervisor;
 use super::{latch, perceive, systemd, DaemonError, Hooks};
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::arming;
+use crate::control::core::{Core, CoreSettings};
+use crate::control::position::FixPolicy;
 use crate::control::{Enu, Event, LocalFrame, Mode, Perceived};
+use crate::io::camera::capture::{self as camera, LatestFrame};
 use crate::io::camera::FrameSource;
+use crate::io::clock::Clock;
+use crate::io::gps::source::{self as gps, GpsLine};
+use crate::io::motor::health::MotorHealth;
+use crate::io::motor::link::{
+    self as motor, MockLog, MockMotor, MotorSink, MotorTiming, SerialMotor, SimMotor,
+};
+use crate::io::motor::orders::{self, LatchFollower};
 use crate::io::remote::telemetry::Telemetry;
+use crate::io::sim::{self, SimCamera, SimWorld};
 use crate::perception::pipeline::Perception;
 use std::io::Write;
 use std::path::Path;
@@ -64,10 +66,10 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
     let (frame_tx, frame_rx) = watch::channel::<LatestFrame>(None);
     let (result_tx, results) = mpsc::channel::<(Perceived, Instant)>(8);
     {
-        let (source, stats, cancel) = (resolved.camera, stats.clone(), cancel.clone());
+        let (source, counters, cancel) = (resolved.camera, stats.camera.clone(), cancel.clone());
         let tap = hooks.frame_tap.take();
         sup.worker("camera", move || {
-            let _ = camera::run(source, clock, frame_tx, tap, stats, cancel);
+            let _ = camera::run(source, clock, frame_tx, tap, counters, cancel);
         })?;
     }
     {
@@ -102,14 +104,16 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
             reconnect_max_ms: cfg.motor.reconnect_max_ms,
             command_max_age_ms: cfg.motor.command_max_age_ms,
         };
-        let (stats, events, cancel, handle) = (
-            stats.clone(),
+        let (counters, events, cancel, handle) = (
+            stats.motor.clone(),
             events.clone(),
             cancel.clone(),
             handle.clone(),
         );
         sup.worker("motor", move || {
-            motor::run(sink, timing, clock, motor_rx, stats, events, handle, cancel)
+            motor::run(
+                sink, timing, clock, motor_rx, counters, events, handle, cancel,
+            )
         })?;
     }
 
@@ -227,22 +231,23 @@ fn start_gps(
     let (gps_tx, gps_rx) = mpsc::channel::<GpsLine>(64);
     match cfg.gps.backend {
         GpsBackend::Serial => {
-            let (path, baud, stats, cancel) = (
+            let (path, baud, counters, cancel) = (
                 cfg.gps.path.clone(),
                 cfg.gps.baud,
-                stats.clone(),
+                stats.gps.clone(),
                 cancel.clone(),
             );
             sup.worker("gps", move || {
-                gps::run_serial(path, baud, clock, gps_tx, stats, cancel)
+                gps::run_serial(path, baud, clock, gps_tx, counters, cancel)
             })?;
         }
         GpsBackend::File => {
-            let (path, stats, cancel) = (cfg.gps.path.clone(), stats.clone(), cancel.clone());
+            let (path, counters, cancel) =
+                (cfg.gps.path.clone(), stats.gps.clone(), cancel.clone());
             std::fs::metadata(&path)
                 .map_err(|e| DaemonError::Setup(format!("gps.path: {}: {e}", path.display())))?;
             sup.worker("gps", move || {
-                if let Err(e) = gps::run_file(&path, clock, gps_tx, stats, cancel) {
+                if let Err(e) = gps::run_file(&path, clock, gps_tx, counters, cancel) {
                     tracing::error!(path = %path.display(), error = %e, "GPS log unreadable");
                 }
             })?;
@@ -253,7 +258,7 @@ fn start_gps(
             })?;
             sup.task(
                 "gps",
-                gps::run_sim(sim, clock, gps_tx, stats.clone(), cancel.clone()),
+                gps::run_sim(sim, clock, gps_tx, stats.gps.clone(), cancel.clone()),
             );
         }
     }
@@ -411,7 +416,7 @@ pub fn core_settings(cfg: &Config, frame: LocalFrame, waypoints: Vec<Enu>) -> Co
         arming: arming::ArmingPolicy {
             // A robot that holds when the link goes must not drive off without one.
             require_remote_link: cfg.mqtt.enabled
-                && cfg.mqtt.on_link_loss != crate::config::LinkLoss::Continue,
+                && cfg.mqtt.on_link_loss != crate::control::core::LinkLoss::Continue,
             require_motor_ack: cfg.motor.arm_requires_ack
                 && cfg.motor.backend == MotorBackend::Serial,
         },
@@ -451,7 +456,7 @@ fn motor_sink(
         MotorBackend::Serial => Box::new(SerialMotor::new(
             &cfg.motor.path,
             cfg.motor.baud,
-            stats.clone(),
+            stats.motor.clone(),
             health.clone(),
             cancel.clone(),
         )),

@@ -1,7 +1,8 @@
-//! Camera backends: the V4L2 device, a recorded video file, and (in `daemon::sim`) the
+//! Camera backends: the V4L2 device, a recorded video file, and (in `io::sim`) the
 //! simulator's renderer. Each is a [`FrameSource`] that the daemon's camera thread pulls
 //! from; the thread stamps, paces and publishes the frames.
 
+pub mod capture;
 pub mod file;
 pub mod v4l2;
 

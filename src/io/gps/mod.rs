@@ -1,4 +1,5 @@
-//! GPS receivers: NMEA 0183 framing and decoding (sans-IO); the serial, log-file and
-//! simulator backends plug in beside it.
+//! GPS receivers: the serial port, a recorded NMEA log and the simulator as sources of NMEA
+//! lines ([`source`]); the sentences themselves are decoded by [`crate::nmea`], which the
+//! fix tracker in `control` shares.
 
-pub mod nmea;
+pub mod source;

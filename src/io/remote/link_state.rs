@@ -18,6 +18,7 @@ use super::command::{decode, DecodeContext};
 use super::telemetry::{
     event_json, LinkState, RouteMessage, RouteRecorder, Status, Telemetry, TelemetryMessage,
 };
+use crate::control::core::RemoteInput;
 use crate::control::{Command, Event, EventKind};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -27,18 +28,6 @@ mod urgent;
 
 use pacing::{Backoff, Throttle};
 use urgent::{hold_urgent, URGENT_MAX};
-
-/// What the link hands to the daemon.
-#[derive(Clone, Debug, PartialEq)]
-pub enum RemoteInput {
-    /// A decoded, range-checked operator command.
-    Command(Command),
-    /// Connected (after each successful connect). The link starts down: no `LinkDown` is sent
-    /// before the first `LinkUp`.
-    LinkUp,
-    /// The connection was lost (the daemon applies the link-loss policy).
-    LinkDown,
-}
 
 /// The `command_rejected` reason for a retained command.
 pub const RETAINED_REFUSED: &str = "retained publish refused: commands must be live operator \

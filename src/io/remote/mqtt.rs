@@ -27,8 +27,9 @@
 
 use super::command::DecodeContext;
 use super::link_state::{Action, LinkConfig, LinkMachine, Log, Now, Qos};
-pub use super::link_state::{RemoteInput, OFFLINE_EVENTS, RETAINED_REFUSED};
+pub use super::link_state::{OFFLINE_EVENTS, RETAINED_REFUSED};
 use super::telemetry::{LinkState, Status, Telemetry};
+pub use crate::control::core::RemoteInput;
 use crate::control::Event;
 use rumqttc::{
     AsyncClient, ClientError, ConnectionError, EventLoop, LastWill, MqttOptions, Outgoing, Packet,

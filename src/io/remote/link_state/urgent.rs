@@ -1,7 +1,7 @@
 //! The holder of the inputs the link never drops (an e-stop, link changes) while the daemon's
 //! channel is full: bounded, and collapsing repeats so the daemon still learns the net state.
 
-use super::RemoteInput;
+use crate::control::core::RemoteInput;
 use crate::control::Command;
 use std::collections::VecDeque;
 

@@ -25,22 +25,47 @@
 //! replies feed [`MotorHealth`] (one reader thread per connection), which the control loop
 //! turns into a hold.
 
-use super::clock::Clock;
 use super::health::MotorHealth;
 use super::orders::OrderInbox;
-use super::sim::SimWorld;
-use super::stats::Stats;
 use crate::control::{Event, EventKind, MotorCommand};
+use crate::io::clock::Clock;
+use crate::io::counter;
 use crate::io::motor::protocol::{decode_reply, encode_drive, Framed, LineFramer, Reply};
+use crate::io::sim::SimWorld;
 use serde::Serialize;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::runtime::Handle;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
+
+/// What the motor task and its reply reader count and flag.
+#[derive(Debug, Default)]
+pub struct MotorCounters {
+    pub writes: AtomicU64,
+    pub errors: AtomicU64,
+    pub acks: AtomicU64,
+    /// Reply-reader threads running now (one per open serial connection at most).
+    pub reply_readers: AtomicU64,
+    /// Whether the last command written to the motor controller was a stop (set after each
+    /// write; shutdown waits for it).
+    pub stopped: AtomicBool,
+    /// The motor port is open: set when an open succeeds, cleared when a write fails
+    /// (arming and READY=1 wait for it).
+    pub link_up: AtomicBool,
+    /// An `$ODACK` arrived since the motor port last opened.
+    pub acked: AtomicBool,
+}
+
+impl MotorCounters {
+    /// Whether the last command written was a stop.
+    pub fn stopped(&self) -> bool {
+        counter::flag(&self.stopped)
+    }
+}
 
 /// Why a motor backend could not take a command.
 #[derive(Debug, thiserror::Error)]
@@ -74,7 +99,7 @@ pub struct SerialMotor {
     /// The reply reader of the current connection: one per connection, stopped (and joined)
     /// before the next one starts.
     reader: Option<ReplyReader>,
-    stats: Arc<Stats>,
+    counters: Arc<MotorCounters>,
     health: Arc<MotorHealth>,
     cancel: CancellationToken,
 }
@@ -92,7 +117,7 @@ impl SerialMotor {
     pub fn new(
         path: &Path,
         baud: u32,
-        stats: Arc<Stats>,
+        counters: Arc<MotorCounters>,
         health: Arc<MotorHealth>,
         cancel: CancellationToken,
     ) -> Self {
@@ -101,7 +126,7 @@ impl SerialMotor {
             baud,
             port: None,
             reader: None,
-            stats,
+            counters,
             health,
             cancel,
         }
@@ -135,18 +160,18 @@ impl Drop for SerialMotor {
 }
 
 /// Counts a running reader in `Stats::motor_reply_readers` for as long as it lives.
-struct ReaderCount(Arc<Stats>);
+struct ReaderCount(Arc<MotorCounters>);
 
 impl ReaderCount {
-    fn new(stats: Arc<Stats>) -> Self {
-        stats.motor_reply_readers.fetch_add(1, Ordering::AcqRel);
-        Self(stats)
+    fn new(counters: Arc<MotorCounters>) -> Self {
+        counters.reply_readers.fetch_add(1, Ordering::AcqRel);
+        Self(counters)
     }
 }
 
 impl Drop for ReaderCount {
     fn drop(&mut self) {
-        self.0.motor_reply_readers.fetch_sub(1, Ordering::AcqRel);
+        self.0.reply_readers.fetch_sub(1, Ordering::AcqRel);
     }
 }
 
@@ -154,12 +179,12 @@ impl Drop for ReaderCount {
 /// battery, until its connection is replaced or closed (`stop`) or the daemon ends.
 fn read_replies(
     mut port: Box<dyn serialport::SerialPort>,
-    stats: Arc<Stats>,
+    counters: Arc<MotorCounters>,
     health: Arc<MotorHealth>,
     stop: Arc<AtomicBool>,
     cancel: CancellationToken,
 ) {
-    let _count = ReaderCount::new(stats.clone());
+    let _count = ReaderCount::new(counters.clone());
     let mut framer = LineFramer::new(128);
     let mut lines = Vec::new();
     let mut buf = [0u8; 256];
@@ -175,8 +200,8 @@ fn read_replies(
             let Framed::Line(line) = l else { continue };
             match decode_reply(line.trim()) {
                 Ok(Reply::Ack { seq }) => {
-                    Stats::bump(&stats.motor_acks);
-                    Stats::set_flag(&stats.motor_acked, true);
+                    counter::bump(&counters.acks);
+                    counter::set_flag(&counters.acked, true);
                     if !health.acked(seq) {
                         tracing::debug!(
                             seq,
@@ -253,16 +278,19 @@ impl MotorSink for SerialMotor {
                 reason: e.to_string(),
             })?;
         // ACKs count for arming only from this port's replies on.
-        Stats::set_flag(&self.stats.motor_acked, false);
+        counter::set_flag(&self.counters.acked, false);
         match port.try_clone() {
             Ok(reader) => {
-                let (stats, health, cancel) =
-                    (self.stats.clone(), self.health.clone(), self.cancel.clone());
+                let (counters, health, cancel) = (
+                    self.counters.clone(),
+                    self.health.clone(),
+                    self.cancel.clone(),
+                );
                 let stop = Arc::new(AtomicBool::new(false));
                 let flag = stop.clone();
                 match std::thread::Builder::new()
                     .name("motor-replies".into())
-                    .spawn(move || read_replies(reader, stats, health, flag, cancel))
+                    .spawn(move || read_replies(reader, counters, health, flag, cancel))
                 {
                     Ok(thread) => self.reader = Some(ReplyReader { stop, thread }),
                     Err(e) => tracing::warn!(error = %e, "motor controller replies not read"),
@@ -432,7 +460,7 @@ impl Link {
         timing: MotorTiming,
         clock: &Clock,
         command: MotorCommand,
-        stats: &Stats,
+        counters: &MotorCounters,
         events: &broadcast::Sender<Event>,
     ) -> bool {
         if !self.up {
@@ -443,11 +471,11 @@ impl Link {
                 Ok(()) => {
                     tracing::info!(motor = %sink.describe(), "motor link (re)connected");
                     self.up = true;
-                    Stats::set_flag(&stats.motor_link_up, true);
+                    counter::set_flag(&counters.link_up, true);
                     self.backoff = Duration::from_millis(timing.reconnect_min_ms);
                 }
                 Err(e) => {
-                    Stats::bump(&stats.motor_errors);
+                    counter::bump(&counters.errors);
                     tracing::warn!(error = %e, retry_ms = self.backoff.as_millis() as u64, "motor link: reconnect failed");
                     fault(events, clock, format!("motor link: {e}"));
                     self.retry_at = Instant::now() + self.backoff;
@@ -460,18 +488,18 @@ impl Link {
         match sink.send(clock.now_ms(), command, self.seq) {
             Ok(()) => {
                 self.seq = self.seq.wrapping_add(1);
-                Stats::bump(&stats.motor_writes);
-                stats
-                    .motor_stopped
+                counter::bump(&counters.writes);
+                counters
+                    .stopped
                     .store(command == MotorCommand::STOP, Ordering::Release);
                 true
             }
             Err(e) => {
-                Stats::bump(&stats.motor_errors);
+                counter::bump(&counters.errors);
                 tracing::error!(error = %e, retry_ms = self.backoff.as_millis() as u64, "motor link failed; reconnecting");
                 fault(events, clock, format!("motor link: {e}"));
                 self.up = false;
-                Stats::set_flag(&stats.motor_link_up, false);
+                counter::set_flag(&counters.link_up, false);
                 self.retry_at = Instant::now() + self.backoff;
                 false
             }
@@ -488,7 +516,7 @@ pub fn run(
     timing: MotorTiming,
     clock: Clock,
     mut inbox: OrderInbox,
-    stats: Arc<Stats>,
+    counters: Arc<MotorCounters>,
     events: broadcast::Sender<Event>,
     handle: Handle,
     cancel: CancellationToken,
@@ -570,7 +598,7 @@ pub fn run(
         };
         let due = Instant::now() >= next;
         if due || last_sent != Some(command) {
-            if link.send(sink.as_mut(), timing, &clock, command, &stats, &events) {
+            if link.send(sink.as_mut(), timing, &clock, command, &counters, &events) {
                 last_sent = Some(command);
             }
             // On schedule: keep the grid so a late wake-up does not lower the average rate;
@@ -591,7 +619,7 @@ pub fn run(
             timing,
             &clock,
             MotorCommand::STOP,
-            &stats,
+            &counters,
             &events,
         ) {
             tracing::info!("motor stopped");
@@ -607,8 +635,8 @@ mod tests {
     use super::*;
     use serialport::SerialPort;
 
-    fn readers(stats: &Stats) -> u64 {
-        stats.motor_reply_readers.load(Ordering::Acquire)
+    fn readers(counters: &MotorCounters) -> u64 {
+        counters.reply_readers.load(Ordering::Acquire)
     }
 
     /// Polls `f` until true, at most 2 s.
@@ -627,12 +655,12 @@ mod tests {
     fn a_reconnected_serial_link_has_one_reply_reader_and_counts_each_reply_once() {
         let (mut master, slave) = serialport::TTYPort::pair().expect("pty pair");
         let path = slave.name().expect("slave name");
-        let stats = Arc::new(Stats::default());
+        let counters = Arc::new(MotorCounters::default());
         let health = Arc::new(MotorHealth::new(0));
         let mut motor = SerialMotor::new(
             Path::new(&path),
             115_200,
-            stats.clone(),
+            counters.clone(),
             health,
             CancellationToken::new(),
         );
@@ -641,9 +669,13 @@ mod tests {
         for _ in 0..3 {
             motor.open().expect("open");
         }
-        assert!(eventually(|| readers(&stats) == 1), "{}", readers(&stats));
+        assert!(
+            eventually(|| readers(&counters) == 1),
+            "{}",
+            readers(&counters)
+        );
         std::thread::sleep(Duration::from_millis(200));
-        assert_eq!(readers(&stats), 1, "one reader per connection");
+        assert_eq!(readers(&counters), 1, "one reader per connection");
         let body = "ODACK,7";
         let ack = format!(
             "${body}*{:02X}\r\n",
@@ -652,11 +684,11 @@ mod tests {
         for _ in 0..10 {
             master.write_all(ack.as_bytes()).expect("write");
         }
-        assert!(eventually(|| Stats::get(&stats.motor_acks) == 10));
+        assert!(eventually(|| counter::get(&counters.acks) == 10));
         std::thread::sleep(Duration::from_millis(100));
-        assert_eq!(Stats::get(&stats.motor_acks), 10, "each reply read once");
+        assert_eq!(counter::get(&counters.acks), 10, "each reply read once");
         drop(motor);
-        assert_eq!(readers(&stats), 0, "the reader ends with its connection");
+        assert_eq!(readers(&counters), 0, "the reader ends with its connection");
     }
 
     #[test]

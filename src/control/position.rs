@@ -15,8 +15,8 @@
 //! heading until it first moves, and the controller holds it (fix failsafe): mount a GNSS
 //! compass, or drive it a metre in manual mode.
 
-use crate::control::{Enu, LatLon, LocalFrame, Located};
-use crate::io::gps::nmea::{decode, Decoded, Position, Reject};
+use super::{Enu, LatLon, LocalFrame, Located};
+use crate::nmea::{decode, Decoded, Position, Reject};
 
 /// How long an HDT heading outranks the course over ground.
 const HEADING_HOLD_MS: u64 = 2000;
@@ -31,9 +31,9 @@ pub struct FixPolicy {
     pub course_min_speed_mps: f64,
 }
 
-/// GGA qualities that are no measured position (the default of `gps.refuse_qualities`,
-/// which the configuration owns).
-pub use crate::config::NOT_MEASURED_QUALITIES;
+/// GGA qualities that are no measured position: 6 estimated (dead reckoning), 7 manual
+/// input, 8 simulator. The default of `gps.refuse_qualities`.
+pub const NOT_MEASURED_QUALITIES: [u8; 3] = [6, 7, 8];
 
 /// Why the latest fix was refused (for logs and events).
 #[derive(Clone, Debug, PartialEq)]

@@ -4,16 +4,29 @@
 //! when the control loop is too busy to take a line it is dropped and counted (a newer fix
 //! follows within a second).
 
-use super::clock::Clock;
-use super::sim::SimWorld;
-use super::stats::Stats;
-use crate::io::gps::nmea::{Frame, Framer};
+use crate::io::clock::Clock;
+use crate::io::counter;
+use crate::io::sim::SimWorld;
+use crate::nmea::{Frame, Framer};
 use std::io::{BufRead, Read};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
+
+/// What a GPS source counts.
+#[derive(Debug, Default)]
+pub struct GpsCounters {
+    pub lines: AtomicU64,
+    /// Sentences cut off (a receiver restart, a full line buffer).
+    pub truncated: AtomicU64,
+    /// NMEA lines the control loop was too busy to take.
+    pub dropped: AtomicU64,
+    /// The source is open (serial port or log file; the simulator at once).
+    pub open: AtomicBool,
+}
 
 /// One NMEA line as received.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -27,20 +40,20 @@ fn forward(
     frames: &mut Vec<Frame>,
     clock: &Clock,
     tx: &mpsc::Sender<GpsLine>,
-    stats: &Stats,
+    counters: &GpsCounters,
 ) -> bool {
     let t_ms = clock.now_ms();
     for f in frames.drain(..) {
         match f {
             Frame::Sentence(line) => {
-                Stats::bump(&stats.gps_lines);
+                counter::bump(&counters.lines);
                 match tx.try_send(GpsLine { t_ms, line }) {
                     Ok(()) => {}
-                    Err(mpsc::error::TrySendError::Full(_)) => Stats::bump(&stats.gps_dropped),
+                    Err(mpsc::error::TrySendError::Full(_)) => counter::bump(&counters.dropped),
                     Err(mpsc::error::TrySendError::Closed(_)) => return false,
                 }
             }
-            Frame::Truncated => Stats::bump(&stats.gps_truncated),
+            Frame::Truncated => counter::bump(&counters.truncated),
         }
     }
     true
@@ -53,7 +66,7 @@ pub fn run_serial(
     baud: u32,
     clock: Clock,
     tx: mpsc::Sender<GpsLine>,
-    stats: Arc<Stats>,
+    counters: Arc<GpsCounters>,
     cancel: CancellationToken,
 ) {
     let mut backoff = Duration::from_millis(500);
@@ -66,7 +79,7 @@ pub fn run_serial(
         let mut port = match port {
             Ok(p) => {
                 tracing::info!(path = %path.display(), baud, "GPS receiver opened");
-                Stats::set_flag(&stats.gps_open, true);
+                counter::set_flag(&counters.open, true);
                 backoff = Duration::from_millis(500);
                 p
             }
@@ -86,7 +99,7 @@ pub fn run_serial(
                 }
                 Ok(n) => {
                     framer.push(&buf[..n], &mut frames);
-                    if !forward(&mut frames, &clock, &tx, &stats) {
+                    if !forward(&mut frames, &clock, &tx, &counters) {
                         return;
                     }
                 }
@@ -94,7 +107,7 @@ pub fn run_serial(
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) => {
                     tracing::warn!(path = %path.display(), error = %e, "GPS: read failed; reopening");
-                    Stats::set_flag(&stats.gps_open, false);
+                    counter::set_flag(&counters.open, false);
                     sleep_cancellable(backoff, &cancel);
                     break;
                 }
@@ -183,10 +196,10 @@ pub fn run_file(
     path: &Path,
     clock: Clock,
     tx: mpsc::Sender<GpsLine>,
-    stats: Arc<Stats>,
+    counters: Arc<GpsCounters>,
     cancel: CancellationToken,
 ) -> std::io::Result<()> {
-    play_file(path, clock, tx, stats, cancel, MAX_LOG_GAP)
+    play_file(path, clock, tx, counters, cancel, MAX_LOG_GAP)
 }
 
 /// [`run_file`] with the longest wait as a parameter (the tests use a short one).
@@ -194,12 +207,12 @@ fn play_file(
     path: &Path,
     clock: Clock,
     tx: mpsc::Sender<GpsLine>,
-    stats: Arc<Stats>,
+    counters: Arc<GpsCounters>,
     cancel: CancellationToken,
     max_gap: Duration,
 ) -> std::io::Result<()> {
     let file = std::fs::File::open(path)?;
-    Stats::set_flag(&stats.gps_open, true);
+    counter::set_flag(&counters.open, true);
     let mut reader = std::io::BufReader::new(file);
     let start = Instant::now();
     let mut first_stamp: Option<u64> = None;
@@ -220,7 +233,7 @@ fn play_file(
             None => break,
             Some(false) => {
                 tracing::warn!(path = %path.display(), line = line_no, max_bytes = MAX_LOG_LINE_BYTES, "GPS log: overlong line skipped");
-                Stats::bump(&stats.gps_truncated);
+                counter::bump(&counters.truncated);
                 continue;
             }
             Some(true) => {}
@@ -261,12 +274,12 @@ fn play_file(
         if stamp.is_some() && !body.ends_with('\n') {
             framer.push(b"\n", &mut frames);
         }
-        if !forward(&mut frames, &clock, &tx, &stats) {
+        if !forward(&mut frames, &clock, &tx, &counters) {
             return Ok(());
         }
     }
     framer.finish(&mut frames);
-    forward(&mut frames, &clock, &tx, &stats);
+    forward(&mut frames, &clock, &tx, &counters);
     tracing::warn!(path = %path.display(), "GPS log ended; no more fixes");
     Ok(())
 }
@@ -276,10 +289,10 @@ pub async fn run_sim(
     sim: Arc<SimWorld>,
     clock: Clock,
     tx: mpsc::Sender<GpsLine>,
-    stats: Arc<Stats>,
+    counters: Arc<GpsCounters>,
     cancel: CancellationToken,
 ) {
-    Stats::set_flag(&stats.gps_open, true);
+    counter::set_flag(&counters.open, true);
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
@@ -289,10 +302,10 @@ pub async fn run_sim(
         }
         let t_ms = clock.now_ms();
         for line in sim.gps_lines(t_ms) {
-            Stats::bump(&stats.gps_lines);
+            counter::bump(&counters.lines);
             let line = line.trim_end().to_string();
             if tx.try_send(GpsLine { t_ms, line }).is_err() {
-                Stats::bump(&stats.gps_dropped);
+                counter::bump(&counters.dropped);
             }
         }
     }
@@ -318,12 +331,14 @@ mod tests {
         let path = std::env::temp_dir().join(format!("odbot-gps-{}-{name}", std::process::id()));
         std::fs::write(&path, log).unwrap();
         let (tx, mut rx) = mpsc::channel(1024);
-        let stats = Arc::new(Stats::default());
+        let counters = Arc::new(GpsCounters::default());
         let cancel = CancellationToken::new();
         let t0 = Instant::now();
         let worker = {
-            let (path, stats, cancel) = (path.clone(), stats.clone(), cancel.clone());
-            std::thread::spawn(move || play_file(&path, Clock::start(), tx, stats, cancel, max_gap))
+            let (path, counters, cancel) = (path.clone(), counters.clone(), cancel.clone());
+            std::thread::spawn(move || {
+                play_file(&path, Clock::start(), tx, counters, cancel, max_gap)
+            })
         };
         while !worker.is_finished() && t0.elapsed() < limit {
             std::thread::sleep(Duration::from_millis(10));
@@ -336,8 +351,8 @@ mod tests {
             lines.push(l.line);
         }
         std::fs::remove_file(&path).unwrap();
-        let truncated = stats
-            .gps_truncated
+        let truncated = counters
+            .truncated
             .load(std::sync::atomic::Ordering::Relaxed);
         (lines, truncated, elapsed)
     }

@@ -4,10 +4,11 @@
 //! robot always acts on the latest view. Bad frames are counted and logged, never fatal; a
 //! failed source ends the thread and the stale-frame failsafe stops the robot.
 
-use super::clock::Clock;
-use super::stats::Stats;
 use crate::io::camera::{CameraError, FrameSource, RawFrame};
+use crate::io::clock::Clock;
+use crate::io::counter;
 use crate::vision::RgbImage;
+use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
@@ -25,6 +26,16 @@ pub struct CameraFrame {
     pub raw: Option<RawFrame>,
 }
 
+/// What the camera thread counts.
+#[derive(Debug, Default)]
+pub struct CameraCounters {
+    pub captured: AtomicU64,
+    /// Frames the source delivered unusable (corrupt, truncated, wrong size).
+    pub bad: AtomicU64,
+    /// Frames the recorder's tap was too slow to take.
+    pub tap_dropped: AtomicU64,
+}
+
 /// The latest frame (none before the first).
 pub type LatestFrame = Option<Arc<CameraFrame>>;
 
@@ -34,7 +45,7 @@ pub fn run(
     clock: Clock,
     tx: watch::Sender<LatestFrame>,
     tap: Option<std::sync::mpsc::SyncSender<Arc<CameraFrame>>>,
-    stats: Arc<Stats>,
+    counters: Arc<CameraCounters>,
     cancel: CancellationToken,
 ) -> Result<(), CameraError> {
     let name = source.describe();
@@ -70,11 +81,11 @@ pub fn run(
                     raw: frame.raw,
                 };
                 seq += 1;
-                Stats::bump(&stats.frames_captured);
+                counter::bump(&counters.captured);
                 let f = Arc::new(f);
                 if let Some(tap) = &tap {
                     if tap.try_send(f.clone()).is_err() {
-                        Stats::bump(&stats.tap_dropped);
+                        counter::bump(&counters.tap_dropped);
                     }
                 }
                 tx.send_replace(Some(f));
@@ -84,7 +95,7 @@ pub fn run(
                 return Ok(());
             }
             Err(e @ CameraError::BadFrame { .. }) => {
-                Stats::bump(&stats.frames_bad);
+                counter::bump(&counters.bad);
                 bad_in_a_row += 1;
                 // Log the first of a run of bad frames and then every 100th, not each one.
                 if bad_in_a_row == 1 || bad_in_a_row.is_multiple_of(100) {

@@ -23,17 +23,62 @@
 //! again whenever the set of failed checks changes). An operator's `hold`, `manual` or
 //! e-stop ends the wait: the operator has taken over.
 
-use super::health::MotorFault;
+use super::arming::{self, ArmingPolicy, MotorLink};
+use super::mode::{transition, ModeRequest};
 use super::position::{FixPolicy, FixTracker, LineOutcome};
-use crate::config::LinkLoss;
-use crate::control::arming::{self, ArmingPolicy, MotorLink};
-use crate::control::mode::{transition, ModeRequest};
-use crate::control::trace::{round, TraceRecord};
-use crate::control::{
+use super::trace::{round, TraceRecord};
+use super::{
     Command, ControlParams, Controller, Enu, Event, EventKind, LocalFrame, Mode, Perceived,
     TickInput, TickOutput,
 };
-use crate::io::remote::mqtt::RemoteInput;
+use serde::{Deserialize, Serialize};
+
+/// What the link hands to the daemon.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RemoteInput {
+    /// A decoded, range-checked operator command.
+    Command(Command),
+    /// Connected (after each successful connect). The link starts down: no `LinkDown` is sent
+    /// before the first `LinkUp`.
+    LinkUp,
+    /// The connection was lost (the daemon applies the link-loss policy).
+    LinkDown,
+}
+
+/// What the robot does in auto mode when the MQTT link is lost.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LinkLoss {
+    /// Carry on with the autonomous mission.
+    Continue,
+    /// Switch to hold (zero speed) until an operator changes the mode.
+    Hold,
+}
+
+/// A fault of the motor controller that holds the robot.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MotorFault {
+    /// The controller reports fault bits in `$ODSTA` (its meaning is the controller's; any
+    /// bit set is a fault).
+    Reported { fault_bits: u32 },
+    /// ACKs are required and none came for this long after a written sentence.
+    NoAck { limit_ms: u64 },
+}
+
+impl std::fmt::Display for MotorFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Reported { fault_bits } => write!(
+                f,
+                "the motor controller reports fault bits {fault_bits:#x} ($ODSTA)"
+            ),
+            Self::NoAck { limit_ms } => write!(
+                f,
+                "no $ODACK from the motor controller within {limit_ms} ms (motor.ack_timeout_ms)"
+            ),
+        }
+    }
+}
 
 /// What the core is built from.
 #[derive(Clone, Debug)]
@@ -471,8 +516,8 @@ impl Core {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::avoid::PresenceReading;
     use crate::control::{LatLon, MotorCommand};
+    use crate::control::avoid::PresenceReading;
     use crate::sim::gps::SimGps;
 
     fn settings(mode: Mode, link_loss: LinkLoss) -> CoreSettings {
@@ -484,7 +529,7 @@ mod tests {
             fix: FixPolicy {
                 max_hdop: 5.0,
                 min_fix_quality: 1,
-                refuse_qualities: super::super::position::NOT_MEASURED_QUALITIES.to_vec(),
+                refuse_qualities: crate::control::position::NOT_MEASURED_QUALITIES.to_vec(),
                 course_min_speed_mps: 0.3,
             },
             link_loss,

@@ -3,33 +3,9 @@
 //! reader and the motor thread write it; the control loop reads it at every tick and the core
 //! holds the robot while a fault stands (`Core::on_motor_fault`).
 
+use crate::control::core::MotorFault;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
-
-/// A fault of the motor controller that holds the robot.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MotorFault {
-    /// The controller reports fault bits in `$ODSTA` (its meaning is the controller's; any
-    /// bit set is a fault).
-    Reported { fault_bits: u32 },
-    /// ACKs are required and none came for this long after a written sentence.
-    NoAck { limit_ms: u64 },
-}
-
-impl std::fmt::Display for MotorFault {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Reported { fault_bits } => write!(
-                f,
-                "the motor controller reports fault bits {fault_bits:#x} ($ODSTA)"
-            ),
-            Self::NoAck { limit_ms } => write!(
-                f,
-                "no $ODACK from the motor controller within {limit_ms} ms (motor.ack_timeout_ms)"
-            ),
-        }
-    }
-}
 
 /// ACKs for any of the latest this many sentences count (older ones, or sequence numbers
 /// never written, are ignored): at 20 Hz about three seconds.

@@ -7,9 +7,9 @@
 //! in steps of at most `MAX_STEP_MS`, checking for collisions on the way. The camera
 //! renders the view from the vehicle's pose outside the lock (the renderer is read-only).
 
-use super::clock::Clock;
 use crate::control::{Enu, MotorCommand};
 use crate::io::camera::{CameraError, CapturedFrame, FrameSource};
+use crate::io::clock::Clock;
 use crate::rng::Rng;
 use crate::sim::closed_loop::frame_effects;
 use crate::sim::gps::SimGps;
