@@ -440,7 +440,7 @@ impl Default for Config {
                 release_threshold: 0.35,
                 hold_after_m: 1.0,
                 // The side-aware policy: the thesis' fixed side fails most random scenarios
-                // (README, "The side-aware policy").
+                // (docs/simulation.md, "The side-aware policy").
                 policy: AvoidPolicy::FreerSide,
                 ..AvoidParams::default()
             },

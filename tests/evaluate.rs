@@ -106,7 +106,7 @@ fn presence_scores_the_labels_of_a_frame_directory() {
         stdout.contains("accuracy ") && stdout.contains("best F1 "),
         "{stdout}"
     );
-    // The model's recorded performance on this sequence (README): it separates the frames.
+    // The model's recorded performance on this sequence (docs/evaluate.md): it separates the frames.
     assert!(auc > 0.95, "AUC {auc}");
     // --truth naming the file scores the same.
     let labels_path = dir.join("labels.txt");

@@ -10,8 +10,8 @@
 //! as the obstacle (and EHD sees the horizon edge move between its sub-images); a 10 deg roll
 //! tilts the horizon, which moves HTD energy between orientation channels. These exceedances
 //! are listed in [`KNOWN_EXCEEDANCES`] with the measured ratio's ceiling, so they are stated,
-//! reported in the README and still guarded against getting worse. DCD's brightness
-//! sensitivity is printed (README, "Descriptor robustness"), not asserted.
+//! reported in docs/descriptors.md and still guarded against getting worse. DCD's brightness
+//! sensitivity is printed (docs/descriptors.md, "Descriptor robustness"), not asserted.
 
 use odbot::sim::render::{
     obstacle_texture, Backdrop, Camera, ObstacleLook, Pose, Renderer, SensorEffects,
@@ -36,7 +36,7 @@ fn centre(img: &RgbImage) -> Centre {
     }
 }
 
-/// The centre-region distances, named as in the README table.
+/// The centre-region distances, named as in the docs/descriptors.md table.
 fn distances(a: &Centre, b: &Centre) -> [(&'static str, f64); 5] {
     let plain = dcd::DcdMatch {
         variance: false,
@@ -164,7 +164,7 @@ fn cases() -> Vec<Case> {
 }
 
 /// (case, distance, ceiling of distance / obstacle distance): where the thesis' property does
-/// not hold on this scene (see the module doc); measured ratios are in the README.
+/// not hold on this scene (see the module doc); measured ratios are in docs/descriptors.md.
 const KNOWN_EXCEEDANCES: &[(&str, &str, f64)] = &[
     ("rotation", "htd", 0.75),
     ("translation y", "dcd", 1.4),

@@ -47,7 +47,7 @@ fn table6_both_controllers_reach_the_target_without_collision() {
         assert!((7.5..12.0).contains(&len), "{name}: path {len}");
     }
     // The vision run starts avoiding no further from the ideal turning point than the
-    // thesis' 0.30 m (README states the measured figure).
+    // thesis' 0.30 m (docs/simulation.md states the measured figure).
     let d = v["turning_point_discrepancy_m"].as_f64().unwrap();
     assert!(d <= 0.30, "turning point discrepancy {d}");
     let svg = std::fs::read_to_string(&plot).unwrap();

@@ -6,7 +6,7 @@
 //! ([`crate::sim::approach`]). `odbot synth` and the training command call [`generate`].
 //! [`random`] is the randomised training-data engine (`odbot synth random`).
 //!
-//! Where the thesis is vague, this module decides (documented for users in the README):
+//! Where the thesis is vague, this module decides (documented for users in docs/training.md):
 //! - Frames are 320x240, horizon at row 120 (sky above, ground below), obstacle a square of
 //!   side w centred on the image centre (160, 120), w = 8, 9, ..., 160: 153 frames.
 //! - "Inflated edges for region changeovers": every boundary between two colour regions is
