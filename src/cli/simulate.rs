@@ -99,7 +99,7 @@ fn describe_options(a: &AvoidParams) -> String {
 
 /// Avoidance policy for the run: the thesis' as the scenario says, with hysteresis and a
 /// straight stretch after each episode, or the side-aware `freer_side` policy
-/// ([`AvoidPolicy::FreerSide`], which also computes the left and right presences).
+/// ([`crate::control::avoid::AvoidPolicy::FreerSide`], which also computes the left and right presences).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Policy {
     Scenario,

@@ -516,8 +516,8 @@ impl Core {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{LatLon, MotorCommand};
     use crate::control::avoid::PresenceReading;
+    use crate::control::{LatLon, MotorCommand};
     use crate::sim::gps::SimGps;
 
     fn settings(mode: Mode, link_loss: LinkLoss) -> CoreSettings {

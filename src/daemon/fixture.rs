@@ -547,7 +547,7 @@ pub struct FixtureText<'a> {
     pub inputs: &'a [(u64, RemoteInput)],
     pub frame: &'a LocalFrame,
     pub meta: &'a FixtureMeta,
-    /// As [`fixture_config`] makes it.
+    /// As the fixture's `fixture.toml` gives it.
     pub config: &'a Config,
 }
 

@@ -229,7 +229,7 @@ pub struct FeatureExtractor {
 }
 
 /// Most threads one frame's descriptors are split over: the centre's DCDs, the centre's
-/// texture and edges, and the side regions (the parts of [`FeatureExtractor::describe_with`]).
+/// texture and edges, and the side regions (the parts of `FeatureExtractor::describe_with`).
 pub const MAX_FRAME_PARTS: usize = 3;
 
 impl FeatureExtractor {

@@ -109,7 +109,7 @@ pub(crate) fn faces() -> Result<&'static Faces, &'static str> {
         .map_err(String::as_str)
 }
 
-/// The metrics text is laid out with: the embedded face's, else [`FALLBACK`].
+/// The metrics text is laid out with: the embedded face's, else `FALLBACK`.
 pub fn metrics() -> Metrics {
     faces().map_or(FALLBACK, |f| f.metrics)
 }

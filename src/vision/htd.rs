@@ -175,7 +175,7 @@ pub enum HtdError {
 /// A quantised HTD as the XM exchanges it.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct HomogeneousTexture {
-    /// [0] dc, [1] std, [2 + 6n + m] energy, [32 + 6n + m] deviation of radial channel n
+    /// `[0]` dc, `[1]` std, `[2 + 6n + m]` energy, `[32 + 6n + m]` deviation of radial channel n
     /// (0 = lowest frequency) and angular channel m, 8 bits each.
     pub values: [u8; HTD_LEN],
     /// Full layer (deviations present). The extractor always produces full-layer descriptors;

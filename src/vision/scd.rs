@@ -24,7 +24,7 @@
 //! the tests): the bin of a pixel is computed without the double-precision hue: in every XM
 //! branch the hue fraction is `(mid - min) / (max - min)`, and the hue and saturation bins are
 //! floors of integer quotients, evaluated branch-free in f32 so that the per-row loop
-//! vectorises (see [`bin_of`]; an exhaustive test over all 2^24 colours proves equality with
+//! vectorises (see `bin_of`; an exhaustive test over all 2^24 colours proves equality with
 //! `color::hsv_xm`). Bins are counted into four interleaved histograms; the 4-bit compression
 //! of the 2048 possible 11-bit values is a table computed once.
 

@@ -8,16 +8,16 @@
 //! - every pixel falls into one of 32^3 bins (the top 5 bits of R, G and B, the very
 //!   resolution at which the descriptor stores its colours); a bin stands for its pixels with
 //!   the L*u*v* of their mean colour, linearised around the bin's centre, and with the spread
-//!   of colours uniform over the bin (see [`luv_table`]);
+//!   of colours uniform over the bin (see `luv_table`);
 //! - one pass over the frame fills two count arrays (inside and outside the centre), so the
 //!   whole frame and its centre come from one histogram; the bins in use are listed as their
 //!   first pixel arrives, then gathered in bin order (and their counts zeroed for the next
 //!   frame) without a sweep over all 32 768 cells;
 //! - the Lloyd passes run over the occupied bins (a few hundred to a few thousand on camera
 //!   frames instead of 76 800 pixels) with f32 distances and f64 weighted moments; above
-//!   [`MAX_POINTS`] bins (pure noise: twenty thousand) they are first merged into coarser bins
+//!   `MAX_POINTS` bins (pure noise: twenty thousand) they are first merged into coarser bins
 //!   that keep the exact moments. A pass costs O(bins x clusters) and every buffer is reused;
-//! - a frame of few colours (at most [`MAX_EXACT_COLOURS`] distinct colours: a grey-scale
+//! - a frame of few colours (at most `MAX_EXACT_COLOURS` distinct colours: a grey-scale
 //!   camera, a flat scene) is clustered on its distinct
 //!   colours at their exact L*u*v*, which gives the exact extractor's DCD (on the Himax
 //!   grey-scale footage, every frame; a second pass over the pixels, hashed).
