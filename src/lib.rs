@@ -29,6 +29,7 @@ pub mod par;
 pub mod perception;
 pub mod plot;
 pub mod recipe;
+pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod synth;

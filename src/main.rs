@@ -245,6 +245,18 @@ enum Command {
         #[arg(long, default_value_t = odbot::eval::metrics::DEFAULT_THRESHOLD)]
         threshold: f64,
     },
+    /// Runs the thesis' experiments and writes a report (Markdown and HTML with figures).
+    Report {
+        /// Directory to write report.md, index.html and the figures into.
+        #[arg(long, default_value = "report")]
+        out: PathBuf,
+        /// A small run (2 restarts per hidden size) for tests.
+        #[arg(long)]
+        quick: bool,
+        /// Master seed of the training runs.
+        #[arg(long, default_value_t = odbot::report::DEFAULT_SEED)]
+        seed: u64,
+    },
     /// Trains and selects the presence network (thesis chapter 8) and writes the model file.
     Train {
         /// Model file to write.
@@ -465,6 +477,9 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             jobs,
             threshold,
         }),
+        Command::Report { out, quick, seed } => {
+            odbot::cli::report::run(&odbot::cli::report::ReportArgs { out, quick, seed })
+        }
         Command::Train {
             out,
             seed,

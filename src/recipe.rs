@@ -19,11 +19,13 @@
 use crate::perception::condition::Conditioning;
 use crate::perception::dataset;
 use crate::perception::features::FeatureSettings;
-use crate::perception::model::{RefreshPolicy, StreamSettings};
+use crate::perception::model::{DescriptorSettings, RefreshPolicy, StreamSettings};
 use crate::perception::train::Dataset;
 use crate::synth::random::{self, SequenceRenderer};
 use crate::synth::{self, SynthKind};
+use crate::vision::dcd::fast::DcdPath;
 use anyhow::Context;
+use std::collections::BTreeMap;
 
 /// Seed of the robust recipe's training sequences.
 pub const ROBUST_TRAIN_SEED: u64 = 1501;
@@ -32,6 +34,14 @@ pub const ROBUST_VALIDATION_SEED: u64 = 1502;
 /// Seed of the randomised test set the robust model is reported on; never trained or
 /// selected on.
 pub const ROBUST_TEST_SEED: u64 = 1503;
+
+/// The master seed of the shipped thesis model (`odbot train` and `odbot report` default).
+pub const THESIS_SEED: u64 = 2006;
+
+/// The thesis recipe's training set, as model files name it.
+pub const THESIS_TRAIN_NAME: &str = "synthetic video C";
+/// The thesis recipe's validation set, as model files name it.
+pub const THESIS_VALIDATION_NAME: &str = "rendered approach sequences r1, r2, r3";
 
 /// Which recipe.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -137,6 +147,36 @@ pub struct RecipeData {
     pub validation_name: String,
 }
 
+/// The descriptor settings a model trained by `recipe` on `data` records (`odbot train` and
+/// the report write the same, so the report's thesis run can be compared with
+/// `config/model.json` byte for byte).
+pub fn descriptor_settings(
+    settings: FeatureSettings,
+    train_name: &str,
+    validation_name: &str,
+    recipe: RecipeName,
+) -> DescriptorSettings {
+    let mut extra = BTreeMap::new();
+    // The thesis model's file predates recipes and stays byte-identical without the key.
+    if recipe != RecipeName::Thesis {
+        extra.insert("recipe".to_string(), recipe.name().to_string());
+    }
+    extra.insert("training_set".to_string(), train_name.to_string());
+    extra.insert("validation_set".to_string(), validation_name.to_string());
+    // Only a non-default path is written, so models trained on the exact path (the shipped
+    // config/model.json among them) stay byte for byte what they were.
+    if settings.dcd_path != DcdPath::Exact {
+        extra.insert("dcd_path".to_string(), settings.dcd_path.name().to_string());
+    }
+    DescriptorSettings {
+        feature_set: settings.feature_set_name(),
+        htd_mode: settings.htd_mode_name().to_string(),
+        dcd_variant: settings.dcd_variant_name().to_string(),
+        zeroed_groups: Vec::new(),
+        extra,
+    }
+}
+
 /// Progress of describing a set: (sequences done, total, name of the one just done).
 pub type DescribeProgress<'a> = &'a (dyn Fn(usize, usize, &str) + Sync);
 
@@ -159,9 +199,9 @@ pub fn data(
                 .collect::<anyhow::Result<Vec<_>>>()?;
             Ok(RecipeData {
                 train,
-                train_name: "synthetic video C".into(),
+                train_name: THESIS_TRAIN_NAME.into(),
                 validation: dataset::concat(&parts),
-                validation_name: "rendered approach sequences r1, r2, r3".into(),
+                validation_name: THESIS_VALIDATION_NAME.into(),
             })
         }
         DataPlan::Random {

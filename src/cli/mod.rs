@@ -7,6 +7,7 @@ pub mod gps;
 pub mod presence;
 pub mod record;
 pub mod replay;
+pub mod report;
 pub mod run;
 pub mod simulate;
 pub mod synth;

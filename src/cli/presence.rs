@@ -132,43 +132,8 @@ pub fn read_truth(path: &Path) -> anyhow::Result<Vec<(u64, f64)>> {
     Ok(out)
 }
 
-/// Least-squares line through (i, y_i): (slope per frame, intercept).
-pub fn linear_fit(ys: &[f64]) -> (f64, f64) {
-    let n = ys.len() as f64;
-    if ys.len() < 2 {
-        return (0.0, ys.first().copied().unwrap_or(0.0));
-    }
-    let mx = (n - 1.0) / 2.0;
-    let my = ys.iter().sum::<f64>() / n;
-    let (mut sxy, mut sxx) = (0.0, 0.0);
-    for (i, y) in ys.iter().enumerate() {
-        sxy += (i as f64 - mx) * (y - my);
-        sxx += (i as f64 - mx).powi(2);
-    }
-    let slope = sxy / sxx;
-    (slope, my - slope * mx)
-}
-
-/// Pearson correlation of two equally long series (0 if either is constant).
-pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len().min(b.len());
-    if n < 2 {
-        return 0.0;
-    }
-    let ma = a[..n].iter().sum::<f64>() / n as f64;
-    let mb = b[..n].iter().sum::<f64>() / n as f64;
-    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
-    for i in 0..n {
-        sab += (a[i] - ma) * (b[i] - mb);
-        saa += (a[i] - ma).powi(2);
-        sbb += (b[i] - mb).powi(2);
-    }
-    if saa <= 0.0 || sbb <= 0.0 {
-        0.0
-    } else {
-        sab / (saa * sbb).sqrt()
-    }
-}
+// The trend measures live with the other scores (the report reads them too).
+pub use crate::eval::metrics::{correlation, linear_fit};
 
 pub struct PresenceArgs<'a> {
     pub input: &'a Path,

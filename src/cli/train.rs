@@ -10,43 +10,15 @@
 
 use crate::perception::features::FeatureSettings;
 use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
-use crate::perception::model::{DescriptorSettings, MAX_SMOOTHING_FRAMES};
+use crate::perception::model::MAX_SMOOTHING_FRAMES;
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
 use crate::plot::{Dash, Figure, Panel, Series};
-use crate::recipe::{self, DataPlan, Recipe, RecipeData, RecipeName};
-use crate::vision::dcd::fast::DcdPath;
+use crate::recipe::{self, DataPlan, Recipe, RecipeName};
 use anyhow::Context;
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 /// The seed of the shipped model.
-pub const DEFAULT_SEED: u64 = 2006;
-
-fn descriptor_settings(
-    settings: FeatureSettings,
-    data: &RecipeData,
-    recipe: RecipeName,
-) -> DescriptorSettings {
-    let mut extra = BTreeMap::new();
-    // The thesis model's file predates recipes and stays byte-identical without the key.
-    if recipe != RecipeName::Thesis {
-        extra.insert("recipe".to_string(), recipe.name().to_string());
-    }
-    extra.insert("training_set".to_string(), data.train_name.clone());
-    extra.insert("validation_set".to_string(), data.validation_name.clone());
-    // Only a non-default path is written, so models trained on the exact path (the shipped
-    // config/model.json among them) stay byte for byte what they were.
-    if settings.dcd_path != DcdPath::Exact {
-        extra.insert("dcd_path".to_string(), settings.dcd_path.name().to_string());
-    }
-    DescriptorSettings {
-        feature_set: settings.feature_set_name(),
-        htd_mode: settings.htd_mode_name().to_string(),
-        dcd_variant: settings.dcd_variant_name().to_string(),
-        zeroed_groups: Vec::new(),
-        extra,
-    }
-}
+pub const DEFAULT_SEED: u64 = crate::recipe::THESIS_SEED;
 
 /// What `odbot train` was asked for.
 #[derive(Clone, Debug)]
@@ -81,9 +53,10 @@ pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
         .with_context(|| format!("unknown recipe {:?}: use thesis or robust", a.recipe))?;
     let mut r = Recipe::new(name);
     if let Some(f) = a.features {
-        r.settings.conditioning = FeatureSettings::conditioning_of(f).with_context(|| {
-            format!("--features {f:?}: use senlet2006-table5, optionally with +half and/or +gain (in that order)")
-        })?;
+        (r.settings.conditioning, r.settings.colour) = FeatureSettings::parse_feature_set(f)
+            .with_context(|| {
+                format!("--features {f:?}: use senlet2006-table5, optionally with +half, +gain and/or +scd (in that order)")
+            })?;
     }
     match a.refresh_reference {
         Some("off") => r.stream.reference_refresh = None,
@@ -176,7 +149,10 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         r.hidden_sizes.len(),
         r.restarts
     );
-    let mut config = TrainConfig::thesis(seed, descriptor_settings(settings, &data, r.name));
+    let mut config = TrainConfig::thesis(
+        seed,
+        recipe::descriptor_settings(settings, &data.train_name, &data.validation_name, r.name),
+    );
     config.zeroed_groups = zero.to_vec();
     config.stream = r.stream;
     config.hidden_sizes = r.hidden_sizes.clone();

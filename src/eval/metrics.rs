@@ -1,5 +1,5 @@
 //! Scores of a presence series against truth: binary (ROC AUC, ROC curve, F1, accuracy,
-//! precision and recall at a threshold, best F1) and continuous (MSE, trigger analysis).
+//! precision and recall at a threshold, best F1) and continuous (MSE, trigger analysis, linear fit and correlation).
 //!
 //! Pure functions on slices; no I/O. A score that is undefined for the data (AUC without a
 //! positive or without a negative frame, precision with nothing predicted positive, ...) is
@@ -217,6 +217,44 @@ pub fn mse(presence: &[f64], truth: &[f64]) -> Option<f64> {
             .sum::<f64>()
             / n as f64
     })
+}
+
+/// Least-squares line through (i, y_i): (slope per frame, intercept).
+pub fn linear_fit(ys: &[f64]) -> (f64, f64) {
+    let n = ys.len() as f64;
+    if ys.len() < 2 {
+        return (0.0, ys.first().copied().unwrap_or(0.0));
+    }
+    let mx = (n - 1.0) / 2.0;
+    let my = ys.iter().sum::<f64>() / n;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (i, y) in ys.iter().enumerate() {
+        sxy += (i as f64 - mx) * (y - my);
+        sxx += (i as f64 - mx).powi(2);
+    }
+    let slope = sxy / sxx;
+    (slope, my - slope * mx)
+}
+
+/// Pearson correlation of two equally long series (0 if either is constant).
+pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    if n < 2 {
+        return 0.0;
+    }
+    let ma = a[..n].iter().sum::<f64>() / n as f64;
+    let mb = b[..n].iter().sum::<f64>() / n as f64;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for i in 0..n {
+        sab += (a[i] - ma) * (b[i] - mb);
+        saa += (a[i] - ma).powi(2);
+        sbb += (b[i] - mb).powi(2);
+    }
+    if saa <= 0.0 || sbb <= 0.0 {
+        0.0
+    } else {
+        sab / (saa * sbb).sqrt()
+    }
 }
 
 /// The first frame whose value is above `threshold`.

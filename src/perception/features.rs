@@ -17,12 +17,19 @@
 //!
 //! Feature sets, by the name model files carry: `senlet2006-table5` is Table 5 on the raw frame
 //! (the thesis); a `+half` and/or `+gain` suffix means the same five values on the frame after
-//! [`super::condition`] halved its resolution and/or normalised its gain.
+//! [`super::condition`] halved its resolution and/or normalised its gain. A further `+scd`
+//! suffix replaces the colour group (features 0 and 1) by the Scalable Colour Descriptor: the
+//! L1 distance of the 256-coefficient SCDs, centre vs reference centre and centre vs whole
+//! frame (the thesis' future work item 1 and section 5.4.1.6, "SCD in the place of DCD"). It
+//! is a choice of training (`odbot train --features senlet2006-table5+scd`, the report's SCD
+//! variant); without it no SCD is computed, so every existing model's features are the
+//! same values as before.
 
 use super::condition::{Conditioner, Conditioning};
 use crate::par::run_parts;
 use crate::vision::dcd::fast::DcdPath;
 use crate::vision::htd::{HtdError, HtdMode};
+use crate::vision::scd::{self, NumCoeffs, ScalableColor, ScdExtractor};
 use crate::vision::{dcd, ehd, htd, Region, RgbImage};
 use thiserror::Error;
 
@@ -42,6 +49,18 @@ pub struct FeatureSettings {
     pub conditioning: Conditioning,
     /// Which DCD extractor: the exact (conformance) one or the fast histogram clustering.
     pub dcd_path: DcdPath,
+    /// Which descriptor the colour group (features 0 and 1) is computed from.
+    pub colour: ColourDescriptor,
+}
+
+/// The colour descriptor behind features 0 and 1.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ColourDescriptor {
+    /// The thesis' choice: Dominant Colour (Table 5).
+    #[default]
+    Dcd,
+    /// Scalable Colour, 256 coefficients, XM L1 matching (feature-set suffix `+scd`).
+    Scd,
 }
 
 /// Name of the thesis' feature vector definition (Table 5 on the raw frame), stored in model
@@ -51,6 +70,11 @@ pub const FEATURE_SET: &str = "senlet2006-table5";
 const HALF_SUFFIX: &str = "+half";
 /// Feature-set suffix: the frame's gain is normalised before it is described.
 const GAIN_SUFFIX: &str = "+gain";
+/// Feature-set suffix: the colour group is SCD instead of DCD.
+const SCD_SUFFIX: &str = "+scd";
+/// Coefficients of the SCDs the `+scd` colour features compare: all of them, the XM's most
+/// detailed form (fewer would only truncate the same histogram's Haar transform).
+const SCD_COEFFS: NumCoeffs = NumCoeffs::C256;
 
 impl FeatureSettings {
     /// The feature set's name as model files store it: [`FEATURE_SET`] plus one suffix per
@@ -63,12 +87,15 @@ impl FeatureSettings {
         if self.conditioning.normalize_gain {
             name.push_str(GAIN_SUFFIX);
         }
+        if self.colour == ColourDescriptor::Scd {
+            name.push_str(SCD_SUFFIX);
+        }
         name
     }
 
-    /// The conditioning a feature-set name asks for; `None` for a name this build does not
-    /// compute.
-    pub fn conditioning_of(feature_set: &str) -> Option<Conditioning> {
+    /// The conditioning and colour descriptor a feature-set name asks for (suffixes in the
+    /// order `+half`, `+gain`, `+scd`); `None` for a name this build does not compute.
+    pub fn parse_feature_set(feature_set: &str) -> Option<(Conditioning, ColourDescriptor)> {
         let mut rest = feature_set.strip_prefix(FEATURE_SET)?;
         let mut c = Conditioning::NONE;
         if let Some(r) = rest.strip_prefix(HALF_SUFFIX) {
@@ -79,7 +106,18 @@ impl FeatureSettings {
             c.normalize_gain = true;
             rest = r;
         }
-        rest.is_empty().then_some(c)
+        let mut colour = ColourDescriptor::Dcd;
+        if let Some(r) = rest.strip_prefix(SCD_SUFFIX) {
+            colour = ColourDescriptor::Scd;
+            rest = r;
+        }
+        rest.is_empty().then_some((c, colour))
+    }
+
+    /// The conditioning a feature-set name asks for; `None` for a name this build does not
+    /// compute.
+    pub fn conditioning_of(feature_set: &str) -> Option<Conditioning> {
+        Self::parse_feature_set(feature_set).map(|(c, _)| c)
     }
 
     /// The HTD mode as model files name it.
@@ -116,6 +154,7 @@ impl FeatureSettings {
             dcd_variance,
             conditioning: Conditioning::NONE,
             dcd_path: DcdPath::Exact,
+            colour: ColourDescriptor::Dcd,
         })
     }
 }
@@ -127,6 +166,7 @@ impl Default for FeatureSettings {
             dcd_variance: false,
             conditioning: Conditioning::NONE,
             dcd_path: DcdPath::Exact,
+            colour: ColourDescriptor::Dcd,
         }
     }
 }
@@ -154,6 +194,8 @@ pub struct FrameDescriptors {
     pub whole_dcd: dcd::DominantColor,
     pub centre_htd: htd::HomogeneousTexture,
     pub centre_ehd: ehd::EdgeHistogram,
+    /// The centre's and the whole frame's SCDs, only for the `+scd` colour features.
+    pub scd: Option<(ScalableColor, ScalableColor)>,
 }
 
 /// The feature vector of one frame.
@@ -195,6 +237,8 @@ pub(crate) struct Extractors {
     pub(crate) dcd: dcd::fast::PathDcd,
     pub(crate) htd: htd::HtdExtractor,
     pub(crate) ehd: ehd::EhdExtractor,
+    /// Only for the `+scd` colour features.
+    pub(crate) scd: Option<ScdExtractor>,
 }
 
 impl Extractors {
@@ -213,6 +257,7 @@ impl Extractors {
             ),
             htd: htd::HtdExtractor::new(settings.htd_mode),
             ehd: ehd::EhdExtractor::new(),
+            scd: (settings.colour == ColourDescriptor::Scd).then(ScdExtractor::new),
         }
     }
 }
@@ -284,13 +329,20 @@ impl FeatureExtractor {
     ) -> Result<FrameDescriptors, FeatureError> {
         let (w, h) = (frame.width(), frame.height());
         let threads = self.threads;
-        let Extractors { dcd, htd, ehd } = &mut self.x;
+        let Extractors { dcd, htd, ehd, scd } = &mut self.x;
         let img = self.conditioner.apply(frame);
         let centre_rect = Region::Center.rect(img.width(), img.height());
         let centre = img.crop(centre_rect);
         let (mut dcds, mut texture) = (None, None);
+        // The SCDs run with the DCDs (the colour part); without `+scd` there is nothing to do.
+        let mut scds = None;
         {
-            let mut dcd_part = || dcds = Some(dcd.extract_frame(&img.view(), centre_rect));
+            let mut dcd_part = || {
+                dcds = Some(dcd.extract_frame(&img.view(), centre_rect));
+                if let Some(x) = scd.as_mut() {
+                    scds = Some((x.extract(&centre), x.extract(&img.view())));
+                }
+            };
             let mut texture_part = || texture = Some((htd.extract(&centre), ehd.extract(&centre)));
             let side_part = beside.map(|f| move || f(img));
             match (threads, side_part) {
@@ -321,6 +373,7 @@ impl FeatureExtractor {
                     centre_dcd,
                     whole_dcd,
                     centre_ehd,
+                    scd: scds,
                 })
             }
             (_, Some((Err(e), _))) => Err(e.into()),
@@ -356,7 +409,7 @@ impl FeatureExtractor {
                 ref_h: reference.height,
             });
         }
-        Ok(region_features(
+        let mut f = region_features(
             RegionView {
                 dcd: &d.centre_dcd,
                 htd: &d.centre_htd,
@@ -369,7 +422,15 @@ impl FeatureExtractor {
             },
             &d.whole_dcd,
             &self.settings,
-        ))
+        );
+        if self.settings.colour == ColourDescriptor::Scd {
+            // Both frames were described with the same settings, so both carry SCDs.
+            if let (Some((centre, whole)), Some((ref_centre, _))) = (&d.scd, &reference.scd) {
+                f[0] = scd::distance(centre, ref_centre, SCD_COEFFS);
+                f[1] = scd::distance(centre, whole, SCD_COEFFS);
+            }
+        }
+        Ok(f)
     }
 
     /// Describes a frame and returns its features.
@@ -416,14 +477,67 @@ mod tests {
             );
         }
         assert_eq!(FeatureSettings::default().feature_set_name(), FEATURE_SET);
+        let scd = FeatureSettings {
+            colour: ColourDescriptor::Scd,
+            conditioning: Conditioning {
+                half_resolution: true,
+                normalize_gain: false,
+            },
+            ..FeatureSettings::default()
+        };
+        assert_eq!(scd.feature_set_name(), "senlet2006-table5+half+scd");
+        assert_eq!(
+            FeatureSettings::parse_feature_set(&scd.feature_set_name()),
+            Some((scd.conditioning, ColourDescriptor::Scd))
+        );
         for bad in [
             "table5",
             "senlet2006-table5+gain+half",
             "senlet2006-table5+half+half",
             "senlet2006-table5+blur",
+            "senlet2006-table5+scd+half",
         ] {
             assert_eq!(FeatureSettings::conditioning_of(bad), None, "{bad}");
         }
+    }
+
+    #[test]
+    fn scd_colour_features_replace_only_the_colour_group() {
+        let frame = |side: usize| {
+            RgbImage::from_fn(320, 240, |x, y| {
+                if (160 - side / 2..160 + side / 2).contains(&x)
+                    && (120 - side / 2..120 + side / 2).contains(&y)
+                {
+                    [40, 170, 60]
+                } else if y < 120 {
+                    [150, 190, 235]
+                } else {
+                    [130, 95, 60]
+                }
+            })
+        };
+        let run = |colour| {
+            let mut fx = FeatureExtractor::new(FeatureSettings {
+                colour,
+                ..FeatureSettings::default()
+            });
+            let first = fx.features(&frame(8)).expect("reference");
+            (first, fx.features(&frame(100)).expect("frame"))
+        };
+        let (dcd_ref, dcd) = run(ColourDescriptor::Dcd);
+        let (scd_ref, scd) = run(ColourDescriptor::Scd);
+        assert_eq!(
+            scd_ref[0], 0.0,
+            "the reference is at distance 0 from itself"
+        );
+        assert_eq!(dcd_ref[0], 0.0);
+        assert!(scd[0] > 0.0, "a grown obstacle moves the centre's SCD");
+        assert_ne!(scd[0], dcd[0]);
+        assert_eq!(
+            scd[2..],
+            dcd[2..],
+            "texture and edge features are untouched"
+        );
     }
 
     #[test]

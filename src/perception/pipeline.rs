@@ -7,7 +7,9 @@
 //! `frames` consecutive frames whose presence stayed below `below`, the current frame becomes
 //! the reference, so slow changes of lighting and scenery do not accumulate into presence.
 
-use super::features::{FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET};
+use super::features::{
+    ColourDescriptor, FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET,
+};
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::{Model, MAX_SMOOTHING_FRAMES};
 use super::sides::{SideDescriptors, SideExtractor, SidePresence};
@@ -20,7 +22,7 @@ pub use super::model::RefreshPolicy;
 
 #[derive(Debug, Error)]
 pub enum PerceptionError {
-    #[error("model was trained on feature set {0:?}; this build computes {FEATURE_SET:?}, optionally with the suffixes +half and +gain (in that order)")]
+    #[error("model was trained on feature set {0:?}; this build computes {FEATURE_SET:?}, optionally with the suffixes +half, +gain and +scd (in that order)")]
     FeatureSet(String),
     #[error("model names descriptor settings this build does not know: HTD mode {htd:?}, DCD variant {dcd:?}")]
     Settings { htd: String, dcd: String },
@@ -106,11 +108,12 @@ impl Perception {
                 trained.name()
             );
         }
-        let conditioning = FeatureSettings::conditioning_of(&d.feature_set)
+        let (conditioning, colour) = FeatureSettings::parse_feature_set(&d.feature_set)
             .ok_or_else(|| PerceptionError::FeatureSet(d.feature_set.clone()))?;
         let settings = FeatureSettings {
             dcd_path: path,
             conditioning,
+            colour,
             ..FeatureSettings::from_names(&d.htd_mode, &d.dcd_variant).ok_or_else(|| {
                 PerceptionError::Settings {
                     htd: d.htd_mode.clone(),
@@ -138,6 +141,13 @@ impl Perception {
     /// next frame that becomes the reference (enable before the first frame); when a
     /// reference already exists, from the first frame whose sides are processed.
     pub fn enable_sides(&mut self) {
+        if self.features.settings().colour == ColourDescriptor::Scd {
+            // The side regions carry DCD colour features only; an SCD model reads them on
+            // another scale than it was trained on (no side presence was measured with one).
+            tracing::warn!(
+                "the side presences of a +scd model use DCD colour features the network was not trained on"
+            );
+        }
         if self.sides.is_none() {
             self.sides = Some(SideState {
                 extractor: SideExtractor::new(self.features.settings()),

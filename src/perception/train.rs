@@ -776,19 +776,25 @@ fn evaluate(net: &PresenceNet, data: &Dataset) -> (Vec<f64>, f64) {
     (outputs, mse)
 }
 
-/// Trains every (hidden size, restart) network of `config` on `train`, scores each on
-/// `train` and `validation`, and returns the selected one as a [`Model`] with the [`Report`]
-/// of all candidates. `progress` is called after each network (and a `tracing` debug event
-/// is emitted). Both data sets must be in frame order (slope similarity compares
-/// consecutive samples), have at least 2 samples, finite features and targets in [0, 1].
-///
-/// Deterministic: the same data and config give bit-identical weights on every run.
-pub fn train_and_select(
+/// Every network [`train_candidates`] trained, in training order (hidden size, then restart),
+/// with its scores and its weights (`None` for a diverged network). The selection flags of
+/// the candidates are not set yet ([`select`] sets them).
+#[derive(Debug, Clone)]
+pub struct Trained {
+    pub candidates: Vec<Candidate>,
+    pub nets: Vec<Option<PresenceNet>>,
+}
+
+/// Trains every (hidden size, restart) network of `config` on `train` and scores each on
+/// `train` and `validation`, without selecting: [`train_and_select`] and the report's
+/// best-per-hidden-size study (thesis 8.1.6) both start from this. `progress` is called after
+/// each network. Same data checks and determinism as [`train_and_select`].
+pub fn train_candidates(
     train: &Dataset,
     validation: &Dataset,
     config: &TrainConfig,
     mut progress: impl FnMut(&Progress),
-) -> Result<(Model, Report), TrainError> {
+) -> Result<Trained, TrainError> {
     config.check()?;
     train.check("training", 2)?;
     validation.check("validation", 2)?;
@@ -870,6 +876,38 @@ pub fn train_and_select(
         nets.push(n);
     }
 
+    Ok(Trained { candidates, nets })
+}
+
+/// Trains every (hidden size, restart) network of `config` on `train`, scores each on
+/// `train` and `validation`, and returns the selected one as a [`Model`] with the [`Report`]
+/// of all candidates. `progress` is called after each network (and a `tracing` debug event
+/// is emitted). Both data sets must be in frame order (slope similarity compares
+/// consecutive samples), have at least 2 samples, finite features and targets in [0, 1].
+///
+/// Deterministic: the same data and config give bit-identical weights on every run.
+pub fn train_and_select(
+    train: &Dataset,
+    validation: &Dataset,
+    config: &TrainConfig,
+    mut progress: impl FnMut(&Progress),
+) -> Result<(Model, Report), TrainError> {
+    let trained = train_candidates(train, validation, config, &mut progress)?;
+    model_from(trained, train, validation, config)
+}
+
+/// The selection of thesis 7.2.2 over what [`train_candidates`] trained with the same data
+/// and config: the selected network as a [`Model`] and the [`Report`] of all candidates.
+pub fn model_from(
+    trained: Trained,
+    train: &Dataset,
+    validation: &Dataset,
+    config: &TrainConfig,
+) -> Result<(Model, Report), TrainError> {
+    let Trained {
+        mut candidates,
+        mut nets,
+    } = trained;
     let selected = select(&mut candidates, &config.selection).ok_or(TrainError::NothingSelected)?;
     let net = nets[selected].take().ok_or(TrainError::NothingSelected)?;
     let chosen = &candidates[selected];

@@ -9,6 +9,10 @@ use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+/// The thesis' Table 6 scenario as shipped (`config/scenarios/table6.toml`), built in so the
+/// commands that run it work from any directory.
+pub const TABLE6_TOML: &str = include_str!("../../config/scenarios/table6.toml");
+
 #[derive(Debug, Error)]
 pub enum ScenarioError {
     #[error("{path}: cannot read: {reason}")]
