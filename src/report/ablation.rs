@@ -338,3 +338,45 @@ pub fn write_scd(doc: &mut Doc, dir: &Path, s: &ScdStudy) -> Result<(), ReportEr
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_combination_of_the_three_groups_comes_once_full_network_first() {
+        let combos = combinations();
+        assert_eq!(combos.len(), 8);
+        assert!(combos[0].is_empty(), "the full network leads the table");
+        assert_eq!(combos[7].len(), 3, "all zeroed closes it");
+        for (i, a) in combos.iter().enumerate() {
+            for b in &combos[i + 1..] {
+                let same = a.len() == b.len() && a.iter().all(|g| b.contains(g));
+                assert!(!same, "{a:?} twice");
+            }
+        }
+    }
+
+    #[test]
+    fn combinations_are_named_by_the_groups_they_keep_as_the_thesis_does() {
+        use DescriptorGroup::*;
+        assert_eq!(kept_label(&[]), "color + texture + edge");
+        assert_eq!(kept_label(&[Texture]), "color + edge");
+        assert_eq!(kept_label(&[Color, Texture]), "edge");
+        assert_eq!(kept_label(&[Color, Texture, Edge]), "none (all zeroed)");
+        // Edge alone is the thesis' figures 85 (video N) and 100 (video V).
+        assert_eq!(thesis_reference(&[Color, Texture]).0, "figures 85, 100");
+    }
+
+    #[test]
+    fn zeroing_a_group_zeroes_exactly_its_inputs() {
+        for zeroed in combinations() {
+            let mask = InputMask::from_groups(&zeroed);
+            for g in GROUPS {
+                for &i in g.inputs() {
+                    assert_eq!(mask.zeroed[i], zeroed.contains(&g), "{zeroed:?} input {i}");
+                }
+            }
+        }
+    }
+}

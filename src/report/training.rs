@@ -374,3 +374,41 @@ pub fn response_panel(title: &str, out: &[f64], desired: &[f64]) -> Panel {
         .series(Series::line_y("network", out).width(2.0))
         .series(Series::line_y("desired", desired).dash(Dash::Dashed))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::perception::train::{SelectionRule, StopReason};
+
+    fn cand(h: usize, r: usize, train: f64, val: f64, slope: f64) -> Candidate {
+        Candidate {
+            hidden_neurons: h,
+            restart: r,
+            seed: 0,
+            epochs: 10,
+            stop: StopReason::GoalReached,
+            train_mse: train,
+            validation_mse: val,
+            slope_similarity: slope,
+            passed_train: false,
+            passed_validation: false,
+            selected: false,
+        }
+    }
+
+    #[test]
+    fn each_hidden_size_gets_its_own_best_by_the_selection_rule() {
+        let cands = vec![
+            cand(3, 0, 1e-4, 0.05, 0.9),
+            cand(3, 1, 1e-4, 0.01, 0.5),
+            cand(4, 0, 1e-4, 0.01, 0.6),
+            cand(4, 1, 1e-4, 0.011, 0.7),
+            // Diverged: never a best.
+            cand(5, 0, f64::NAN, f64::NAN, f64::NAN),
+        ];
+        let best = best_per_hidden_size(&cands, &SelectionRule::default());
+        // Size 3: restart 0's validation MSE is over 2x the best, so restart 1 wins on step 2
+        // although its slope similarity is lower. Size 4: both pass, the higher slope wins.
+        assert_eq!(best, vec![(3, 1), (4, 3)]);
+    }
+}
