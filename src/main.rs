@@ -279,7 +279,7 @@ enum Command {
         #[arg(long, default_value = "thesis")]
         recipe: String,
         /// Override the recipe's feature set: senlet2006-table5, optionally with +half
-        /// and/or +gain (frame conditioning, see README).
+        /// and/or +gain (frame conditioning, see README) and +scd (SCD colour features).
         #[arg(long)]
         features: Option<String>,
         /// Override the recipe's reference refresh (training features are computed with it,

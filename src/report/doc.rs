@@ -189,9 +189,14 @@ fn inline_code(s: &str) -> String {
     out
 }
 
-/// `x` with `decimals` digits after the point.
+/// `x` with `decimals` digits after the point; a value that rounds to zero is written without
+/// a sign (`-0.000` reads like a measurement below zero).
 pub fn num(x: f64, decimals: usize) -> String {
-    format!("{x:.decimals$}")
+    let s = format!("{x:.decimals$}");
+    match s.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => s,
+    }
 }
 
 /// `x` in scientific notation with 2 decimals (`1.23e-4`).
@@ -241,6 +246,8 @@ mod tests {
         assert_eq!(num(f64::NAN, 3), "NaN");
         assert_eq!(sci(f64::INFINITY), "inf");
         assert_eq!(num(0.12345, 3), "0.123");
+        assert_eq!(num(-0.00001, 3), "0.000");
+        assert_eq!(num(-0.5, 1), "-0.5");
         assert_eq!(opt(None, 2), "-");
     }
 }
