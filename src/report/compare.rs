@@ -38,19 +38,17 @@ pub struct Comparison {
     pub robust: (Vec<VideoPresence>, Trend),
 }
 
-/// Runs both models over the videos; `thesis_sets` are the thesis features already computed.
+/// Runs both models over the videos, each on the features of its own feature set.
 pub fn run(
     thesis: &Model,
     robust: &Model,
     thesis_sets: &VideoSets,
-    threads: usize,
-    done: &(dyn Fn(&str) + Sync),
-) -> Result<Comparison, ReportError> {
-    let robust_sets = VideoSets::compute(settings_of(robust)?, threads, done)?;
-    Ok(Comparison {
+    robust_sets: &VideoSets,
+) -> Comparison {
+    Comparison {
         thesis: presence_on(&thesis.net, thesis_sets),
-        robust: presence_on(&robust.net, &robust_sets),
-    })
+        robust: presence_on(&robust.net, robust_sets),
+    }
 }
 
 /// Writes the comparison section.

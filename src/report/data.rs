@@ -10,6 +10,7 @@ use crate::perception::dataset;
 use crate::perception::features::FeatureSettings;
 use crate::perception::train::Dataset;
 use crate::synth::{self, SynthKind};
+use crate::vision::RgbImage;
 
 /// What a video is for in the thesis' experiments.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -87,22 +88,49 @@ pub struct VideoSets {
 }
 
 impl VideoSets {
-    /// Computes them on `threads` threads; `done(video label)` after each.
+    /// Computes the sets of every feature set in `settings` on `threads` threads, one video
+    /// per thread, every `stride`-th frame of each video (1: all, as `odbot train` does; the
+    /// report's `--quick` takes every third); `done(video label)` after each. Each video's
+    /// frames are made (drawn or rendered) once and described under every feature set:
+    /// rendering r1-r3 costs more than describing them. Without a reference refresh a frame's
+    /// features depend only on it and the first frame, so a stride changes which frames
+    /// there are, not their values.
     pub fn compute(
-        settings: FeatureSettings,
+        settings: &[FeatureSettings],
+        stride: usize,
         threads: usize,
         done: &(dyn Fn(&str) + Sync),
-    ) -> Result<Self, ReportError> {
+    ) -> Result<Vec<Self>, ReportError> {
+        let stride = stride.max(1);
         let parts = crate::par::map_indexed(
             VIDEOS.len(),
             threads,
-            |i| synth::dataset(VIDEOS[i].kind, settings, None),
+            |i| {
+                let frames: Vec<(RgbImage, f64)> = synth::generate(VIDEOS[i].kind)
+                    .step_by(stride)
+                    .map(|f| (f.image, f.presence))
+                    .collect();
+                settings
+                    .iter()
+                    .map(|s| dataset::from_frames(frames.iter().cloned(), *s))
+                    .collect::<Result<Vec<Dataset>, _>>()
+            },
             |_, i, _| done(VIDEOS[i].label),
         )?;
-        let mut sets = Vec::with_capacity(VIDEOS.len());
+        let mut out: Vec<Self> = settings
+            .iter()
+            .map(|&settings| Self {
+                settings,
+                sets: Vec::with_capacity(VIDEOS.len()),
+            })
+            .collect();
         for (v, part) in VIDEOS.iter().zip(parts) {
             match part {
-                Some(Ok(d)) => sets.push(d),
+                Some(Ok(per_settings)) => {
+                    for (o, d) in out.iter_mut().zip(per_settings) {
+                        o.sets.push(d);
+                    }
+                }
                 Some(Err(source)) => {
                     return Err(ReportError::Features {
                         what: format!("video {}", v.label),
@@ -112,7 +140,7 @@ impl VideoSets {
                 None => return Err(ReportError::Missing(format!("video {}", v.label))),
             }
         }
-        Ok(Self { settings, sets })
+        Ok(out)
     }
 
     /// The training set (video C).

@@ -39,8 +39,9 @@ pub type Progress<'a> = &'a (dyn Fn(&str) + Sync);
 #[derive(Clone, Debug)]
 pub struct ReportOptions {
     pub out_dir: PathBuf,
-    /// A test-sized run: 2 restarts per hidden size of at most 1500 epochs instead of 16 of
-    /// 5000, for both trained variants; everything else as in the full run.
+    /// A test-sized run: every third frame of each video, and 2 restarts per hidden size of at
+    /// most 1500 epochs instead of 16 of 5000 for both trained variants; Table 6 as in the
+    /// full run.
     pub quick: bool,
     /// Master seed of the training runs (the shipped model's is 2006).
     pub seed: u64,
@@ -116,15 +117,29 @@ pub fn run(opts: &ReportOptions, progress: Progress) -> Result<Summary, ReportEr
 
     stage(
         1,
-        "features of the videos C, r1-r3, D, E (DCD and SCD colour)",
+        "features of the videos C, r1-r3, D, E (DCD, SCD colour, the robust model's)",
     );
+    let thesis_model = builtin("thesis")?;
+    let robust_model = builtin("robust")?;
     let described = |v: &str| progress(&format!("  described video {v}"));
-    let dcd_sets = data::VideoSets::compute(FeatureSettings::default(), threads, &described)?;
     let scd_settings = FeatureSettings {
         colour: ColourDescriptor::Scd,
         ..FeatureSettings::default()
     };
-    let scd_sets = data::VideoSets::compute(scd_settings, threads, &described)?;
+    // Quick: every third frame of each video (a third of the rendering and descriptor work,
+    // most of a quick run's time).
+    let stride = if opts.quick { 3 } else { 1 };
+    let settings = [
+        FeatureSettings::default(),
+        scd_settings,
+        compare::settings_of(&robust_model)?,
+    ];
+    let mut sets = data::VideoSets::compute(&settings, stride, threads, &described)?.into_iter();
+    let (Some(dcd_sets), Some(scd_sets), Some(robust_sets)) =
+        (sets.next(), sets.next(), sets.next())
+    else {
+        return Err(ReportError::Missing("the videos' features".into()));
+    };
 
     stage(2, "training the thesis recipe's networks (chapter 8)");
     let config = training::config(dcd_sets.settings, opts.seed, opts.quick, threads);
@@ -134,12 +149,13 @@ pub fn run(opts: &ReportOptions, progress: Progress) -> Result<Summary, ReportEr
     let scd_config = training::config(scd_settings, opts.seed, opts.quick, threads);
     let scd_study = training::train(&scd_sets, &scd_config, "SCD", progress)?;
 
-    stage(4, "presence, ablation and the robust model on the videos");
+    stage(
+        4,
+        "presence, ablation and both built-in models on the videos",
+    );
     let net = &study.model.net;
     let combos = ablation::run(net, &dcd_sets);
-    let thesis_model = builtin("thesis")?;
-    let robust_model = builtin("robust")?;
-    let comparison = compare::run(&thesis_model, &robust_model, &dcd_sets, threads, &described)?;
+    let comparison = compare::run(&thesis_model, &robust_model, &dcd_sets, &robust_sets);
 
     stage(5, "Table 6 in the simulator (sections 9.4-9.5)");
     let t6 = table6::run(&thesis_model, &robust_model, threads, dir, progress)?;
