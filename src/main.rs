@@ -250,7 +250,7 @@ enum Command {
         /// Directory to write report.md, index.html and the figures into.
         #[arg(long, default_value = "report")]
         out: PathBuf,
-        /// A small run (2 restarts per hidden size) for tests.
+        /// A small run for tests: every third frame, 2 restarts per hidden size.
         #[arg(long)]
         quick: bool,
         /// Master seed of the training runs.

@@ -1,7 +1,7 @@
 //! `odbot report --quick`: the page a researcher opens. It must have every section of issue
 //! 20, link only figures that exist and open (SVG documents, PNG images), and carry no
 //! number that is not finite; an output directory that cannot be made is a failure at run
-//! time (exit 1). Runs the real binary once; a quick run takes about 15 s in the test profile.
+//! time (exit 1). Runs the real binary once; a quick run takes about 10 s in the test profile.
 
 use std::path::Path;
 use std::process::Command;
