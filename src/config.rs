@@ -334,6 +334,14 @@ pub struct MqttConfig {
     /// An e-stop release is accepted only on `cmd/estop/release` (a `release` on
     /// `cmd/estop` is refused), so the broker ACL can give releasing to its own role.
     pub release_on_own_topic: bool,
+    /// Publish JPEG thumbnails of the frames perception saw on `camera` (docs/station.md).
+    pub camera_enabled: bool,
+    /// Thumbnails per second (at most one per frame perceived).
+    pub camera_hz: f64,
+    pub camera_width: u64,
+    pub camera_height: u64,
+    /// JPEG quality, 1-100.
+    pub camera_quality: u64,
 }
 
 impl MqttConfig {
@@ -486,6 +494,12 @@ impl Default for Config {
                 heartbeat_timeout_ms: crate::control::controller::DEFAULT_HEARTBEAT_TIMEOUT_MS,
                 // Releasing is the supervisor's (config/mosquitto/acl), not every driver's.
                 release_on_own_topic: true,
+                // A robot's link may be a radio: the operator turns the thumbnails on.
+                camera_enabled: false,
+                camera_hz: 2.0,
+                camera_width: 160,
+                camera_height: 120,
+                camera_quality: 60,
             },
             sim: SimConfig {
                 scenario: PathBuf::new(),
@@ -740,6 +754,10 @@ pub const RANGES: &[(&str, f64, f64)] = &[
     ("mqtt.manual_ttl_ms", 1.0, MAX_MANUAL_TTL_MS as f64),
     // An operator's station that has been silent for more than 10 s is not driving.
     ("mqtt.heartbeat_timeout_ms", 100.0, 10_000.0),
+    ("mqtt.camera_hz", 0.1, 30.0),
+    ("mqtt.camera_width", 16.0, 1280.0),
+    ("mqtt.camera_height", 16.0, 960.0),
+    ("mqtt.camera_quality", 1.0, 100.0),
     ("log.summary_period_s", 0.0, 86_400.0),
 ];
 

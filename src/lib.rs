@@ -31,6 +31,8 @@ pub mod plot;
 pub mod recipe;
 pub mod rng;
 pub mod sim;
+#[cfg(feature = "station")]
+pub mod station;
 pub mod synth;
 pub mod video;
 pub mod vision;

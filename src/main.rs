@@ -33,6 +33,10 @@ enum Command {
     },
     /// Prints the built-in default configuration (config/sim.toml) with its comments.
     PrintDefaultConfig,
+    /// The operator's station: a web page on this machine showing the robot's camera, map,
+    /// presence and events, with e-stop, modes, manual driving and waypoint upload.
+    #[cfg(feature = "station")]
+    Station(odbot::cli::station::StationArgs),
     /// Records a hardware-in-the-loop fixture from the live daemon (see README).
     Record {
         /// Fixture directory to write.
@@ -323,6 +327,8 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
     match command {
         Command::Run { config, set } => odbot::cli::run::run(config.as_deref(), &set),
         Command::PrintDefaultConfig => odbot::cli::run::print_default_config(),
+        #[cfg(feature = "station")]
+        Command::Station(args) => odbot::cli::station::run(args),
         Command::Record {
             out,
             config,
@@ -522,9 +528,20 @@ fn restore_default_sigpipe() {
     }
 }
 
+/// The commands that serve until a signal: `run`, `record` and `station`.
+fn long_running(command: &Command) -> bool {
+    #[cfg(feature = "station")]
+    if matches!(command, Command::Station(_)) {
+        return true;
+    }
+    matches!(command, Command::Run { .. } | Command::Record { .. })
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if !matches!(cli.command, Command::Run { .. } | Command::Record { .. }) {
+    // Not for the long-running commands: a server writing to a socket its peer closed must
+    // get EPIPE, not be killed (the station's pages close their connections at any time).
+    if !long_running(&cli.command) {
         restore_default_sigpipe();
     }
     // `run` sets up logging from its configuration; every other command logs at info.

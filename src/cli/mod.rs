@@ -9,6 +9,8 @@ pub mod record;
 pub mod replay;
 pub mod run;
 pub mod simulate;
+#[cfg(feature = "station")]
+pub mod station;
 pub mod synth;
 pub mod synth_random;
 pub mod train;

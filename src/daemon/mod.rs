@@ -59,6 +59,7 @@ pub mod sim;
 pub mod stats;
 pub mod systemd;
 mod tasks;
+pub mod thumbnails;
 mod wiring;
 
 pub use wiring::{core_settings, load_perception};

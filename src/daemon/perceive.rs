@@ -3,10 +3,12 @@
 //! the async reactor) and sends the result, tagged with the frame's sequence number and
 //! capture time, to the control loop. The result channel is bounded; when it is full the
 //! control loop is stalled, the result is dropped and counted (the watchdog deals with a
-//! stalled loop).
+//! stalled loop). With the camera topic on, it also offers the frame and its presence to the
+//! thumbnail thread (`thumbnails`), at most once per period and never waiting.
 
 use super::camera::LatestFrame;
 use super::stats::Stats;
+use super::thumbnails::ThumbnailTap;
 use crate::control::avoid::PresenceReading;
 use crate::control::Perceived;
 use crate::perception::features::FeatureError;
@@ -43,11 +45,13 @@ pub fn reading(
 }
 
 /// Runs until cancelled or the camera is gone.
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     mut perception: Perception,
     sides: bool,
     mut frames: watch::Receiver<LatestFrame>,
     results: mpsc::Sender<(Perceived, Instant)>,
+    mut thumbnails: Option<ThumbnailTap>,
     stats: Arc<Stats>,
     handle: Handle,
     cancel: CancellationToken,
@@ -85,8 +89,14 @@ pub fn run(
                     latency_ms,
                     "perceived"
                 );
+                let centre = p.presence.centre;
                 if results.try_send((p, frame.captured_at)).is_err() {
                     Stats::bump(&stats.results_dropped);
+                }
+                // After the result is on its way: the offer is a clone of an `Arc` and a
+                // `try_send`, the encoding happens on the thumbnail thread.
+                if let Some(tap) = thumbnails.as_mut() {
+                    tap.offer(&frame, centre);
                 }
             }
             Err(e) => {

@@ -25,6 +25,8 @@ pub(super) struct RemoteWiring<'a> {
     pub telemetry: watch::Receiver<Option<Telemetry>>,
     pub cancel: &'a CancellationToken,
     pub clock: Clock,
+    /// The camera topic's thumbnails (with `mqtt.camera_enabled`).
+    pub camera: Option<crate::io::remote::mqtt::CameraFeed>,
 }
 
 /// Starts the operator's inputs: the hook's forwarder with the direct e-stop, then (when
@@ -63,6 +65,7 @@ pub(super) fn start(
         events: w.events.subscribe(),
         clock: w.clock,
         cancel: w.cancel.clone(),
+        camera: w.camera,
     };
     sup.task("mqtt", link.run(w.telemetry, w.estop.clone()));
     Ok(Some(rx))
@@ -107,15 +110,19 @@ struct MqttLink {
     events: broadcast::Receiver<Event>,
     clock: Clock,
     cancel: CancellationToken,
+    camera: Option<crate::io::remote::mqtt::CameraFeed>,
 }
 
 impl MqttLink {
     async fn run(self, telemetry: watch::Receiver<Option<Telemetry>>, estop: EstopLatch) {
         use crate::io::remote::mqtt::{run, RemoteLink};
         let clock = self.clock;
-        let link = RemoteLink::new(self.inputs, telemetry, self.events)
+        let mut link = RemoteLink::new(self.inputs, telemetry, self.events)
             .with_clock(Arc::new(move || clock.now_ms()))
             .with_estop(Arc::new(move || estop.engage()));
+        if let Some(camera) = self.camera {
+            link = link.with_camera(camera);
+        }
         if let Err(e) = run(self.settings, self.ctx, link, self.cancel).await {
             tracing::error!(error = %e, "MQTT link stopped");
         }

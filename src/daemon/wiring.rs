@@ -20,11 +20,14 @@ use super::signals::Signals;
 use super::sim::{self, SimCamera, SimWorld};
 use super::stats::Stats;
 use super::tasks::Supervisor;
+use super::thumbnails::{self, ThumbnailSettings, ThumbnailTap};
 use super::{latch, perceive, systemd, DaemonError, Hooks};
 use crate::config::{CameraBackend, Config, GpsBackend, MotorBackend};
 use crate::control::arming;
 use crate::control::{Enu, Event, LocalFrame, Mode, Perceived};
 use crate::io::camera::FrameSource;
+use crate::io::remote::camera::CameraCounters;
+use crate::io::remote::mqtt::CameraFeed;
 use crate::io::remote::telemetry::Telemetry;
 use crate::perception::pipeline::Perception;
 use std::io::Write;
@@ -60,8 +63,9 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
     // not the default action (which ends the process with no stop and no `offline`).
     let signals = Signals::new()?;
 
-    // Camera -> perception.
+    // Camera -> perception (-> thumbnails for the camera topic).
     let (frame_tx, frame_rx) = watch::channel::<LatestFrame>(None);
+    let (thumbnail_tap, camera_feed) = start_thumbnails(cfg, &cancel, &mut sup)?;
     let (result_tx, results) = mpsc::channel::<(Perceived, Instant)>(8);
     {
         let (source, stats, cancel) = (resolved.camera, stats.clone(), cancel.clone());
@@ -80,7 +84,14 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
         let sides = cfg.avoidance.policy.needs_sides();
         sup.worker("perception", move || {
             perceive::run(
-                perception, sides, frame_rx, result_tx, stats, handle, cancel,
+                perception,
+                sides,
+                frame_rx,
+                result_tx,
+                thumbnail_tap,
+                stats,
+                handle,
+                cancel,
             )
         })?;
     }
@@ -124,6 +135,7 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
             telemetry: telemetry_rx,
             cancel: &cancel,
             clock,
+            camera: camera_feed,
         },
         hooks.remote.take(),
         &mut sup,
@@ -189,6 +201,41 @@ pub(super) fn start(cfg: &Config, mut hooks: Hooks) -> Result<Wired<'_>, DaemonE
             sim: resolved.sim,
         },
     })
+}
+
+/// With MQTT and `mqtt.camera_enabled`: the thumbnail thread, perception's tap to it and the
+/// MQTT link's feed from it.
+fn start_thumbnails(
+    cfg: &Config,
+    cancel: &CancellationToken,
+    sup: &mut Supervisor,
+) -> Result<(Option<ThumbnailTap>, Option<CameraFeed>), DaemonError> {
+    let m = &cfg.mqtt;
+    if !(m.enabled && m.camera_enabled) {
+        return Ok((None, None));
+    }
+    let setup = |p: crate::config::Problem| DaemonError::Setup(p.to_string());
+    let settings = ThumbnailSettings {
+        // The config's ranges keep these far inside u32 and u8.
+        width_px: m.camera_width.min(4096) as u32,
+        height_px: m.camera_height.min(4096) as u32,
+        quality: m.camera_quality.clamp(1, 100) as u8,
+        period: crate::config::period_from_hz("mqtt.camera_hz", m.camera_hz).map_err(setup)?,
+    };
+    let counters = Arc::new(CameraCounters::default());
+    let (tap, frames) = thumbnails::channel(settings, counters.clone());
+    let (tx, rx) = watch::channel(None);
+    let (c2, cancel) = (counters.clone(), cancel.clone());
+    sup.worker("thumbnails", move || {
+        thumbnails::run(settings, frames, tx, c2, cancel)
+    })?;
+    Ok((
+        Some(tap),
+        Some(CameraFeed {
+            thumbnails: rx,
+            counters,
+        }),
+    ))
 }
 
 fn log_start(cfg: &Config, resolved: &Resolved) {

@@ -649,10 +649,17 @@ impl Broker {
     /// Starts a broker with the given limits. The socket is bound and listening when this
     /// returns (port 0: no race for a free port); connections are served on a thread of
     /// the broker's own.
-    pub fn start_with(mut limits: Limits) -> std::io::Result<Broker> {
+    pub fn start_with(limits: Limits) -> std::io::Result<Broker> {
+        Broker::start_on(0, limits)
+    }
+
+    /// Starts a broker on 127.0.0.1:`port` (0: a port the OS picks). A test that stops a
+    /// broker (drops it) and starts another on the same port has a broker restart, with the
+    /// retained messages gone, as after a mosquitto restart without persistence.
+    pub fn start_on(port: u16, mut limits: Limits) -> std::io::Result<Broker> {
         limits.inflight = limits.inflight.clamp(1, 65_535);
         limits.max_packet_size = limits.max_packet_size.min(MAX_REMAINING_LENGTH);
-        let listener = std::net::TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?;
+        let listener = std::net::TcpListener::bind((Ipv4Addr::LOCALHOST, port))?;
         listener.set_nonblocking(true)?;
         let port = listener.local_addr()?.port();
         let runtime = tokio::runtime::Builder::new_current_thread()

@@ -8,6 +8,7 @@
 #![allow(dead_code)]
 
 pub mod broker;
+pub mod webdriver;
 
 use rumqttc::{AsyncClient, MqttOptions, Packet, QoS};
 use serde_json::Value;

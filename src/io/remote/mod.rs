@@ -1,8 +1,10 @@
 //! Remote operation over MQTT: command decoding (sans-IO, `command`), the published payloads
 //! and the bounded route (`telemetry`), the link's state machine (sans-IO, `link_state`), and
 //! the async broker link (`mqtt`) the daemon spawns with its ends of the channels
-//! (`RemoteLink`), a thin shell that performs what `link_state` decides.
+//! (`RemoteLink`), a thin shell that performs what `link_state` decides; the camera topic's
+//! thumbnails and their header (`camera`).
 
+pub mod camera;
 pub mod command;
 pub mod link_state;
 pub mod mqtt;

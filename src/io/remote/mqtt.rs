@@ -18,13 +18,15 @@
 //! subscription to `cmd/#` (clean session: nothing queued at the broker while the robot was
 //! away is ever delivered late); `telemetry` at `telemetry_hz` and `route` every
 //! `route_period_s`, only while connected (dropped, never queued, while offline); `events` as
-//! they come. A command the broker delivers with the retain flag (stored by an earlier session,
+//! they come; `camera` (QoS 0, not retained) with each new thumbnail while connected and the
+//! previous one has left (see `CameraFeed`). A command the broker delivers with the retain flag (stored by an earlier session,
 //! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command
 //! publishes `command_rejected` and logs a warning with topic and reason (both rate-limited
 //! during a flood: see `link_state`'s `Throttle`). Reconnects back off exponentially from
 //! `reconnect_min_ms` to `reconnect_max_ms`. On cancel it publishes `offline` and disconnects;
 //! if it is dropped instead, the socket closes and the broker publishes the will.
 
+use super::camera::{CameraCounters, Thumbnail};
 use super::command::DecodeContext;
 use super::link_state::{Action, LinkConfig, LinkMachine, Log, Now, Qos};
 pub use super::link_state::{RemoteInput, OFFLINE_EVENTS, RETAINED_REFUSED};
@@ -35,6 +37,7 @@ use rumqttc::{
     QoS,
 };
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use thiserror::Error;
@@ -247,7 +250,23 @@ pub struct RemoteLink {
     /// control loop: the daemon's direct path to the motors (an e-stop must not wait for a
     /// busy or stalled loop).
     pub estop: Option<EstopHook>,
+    /// The camera topic's thumbnails, when it is on.
+    pub camera: Option<CameraFeed>,
 }
+
+/// The thumbnails for `camera`. A `watch`: the link publishes each new one while connected,
+/// unless the previous thumbnail is still waiting to be written to the socket (the link is
+/// slower than the thumbnails: a radio, a congested broker); then, and while offline, the
+/// thumbnail is dropped and counted (`CameraCounters::dropped_link`), never queued, so the
+/// camera can never delay an event or a telemetry message by more than one thumbnail.
+pub struct CameraFeed {
+    pub thumbnails: watch::Receiver<Option<Arc<Thumbnail>>>,
+    pub counters: Arc<CameraCounters>,
+}
+
+/// How long a published thumbnail may seem unwritten before the link assumes it was lost
+/// with a broken connection (and stops waiting for it).
+const CAMERA_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// The direct e-stop path: engages the motor side's latch.
 pub type EstopHook = Arc<dyn Fn() + Send + Sync>;
@@ -265,7 +284,13 @@ impl RemoteLink {
             events,
             clock: wall_clock(),
             estop: None,
+            camera: None,
         }
+    }
+
+    pub fn with_camera(mut self, camera: CameraFeed) -> Self {
+        self.camera = Some(camera);
+        self
     }
 
     pub fn with_clock(mut self, clock: Clock) -> Self {
@@ -333,10 +358,12 @@ pub async fn run(
     // One delay per `NetEvent::Lost`, and the event loop waits for it before the next.
     let (reconnect_tx, reconnect_rx) = mpsc::channel(1);
     let stop = CancellationToken::new();
+    let written = Arc::new(AtomicU64::new(0));
     let task = AbortOnDrop(tokio::spawn(drive_eventloop(
         eventloop,
         net_tx,
         reconnect_rx,
+        written.clone(),
         stop.clone(),
     )));
     let RemoteLink {
@@ -345,6 +372,7 @@ pub async fn run(
         events,
         clock,
         estop,
+        camera,
     } = link;
     let config = LinkConfig {
         robot_id: settings.robot_id.clone(),
@@ -361,11 +389,29 @@ pub async fn run(
         client,
         reconnect: reconnect_tx,
         daemon_gone: false,
+        published: 0,
+        written,
+        camera_counters: camera.as_ref().map(|c| c.counters.clone()),
+        camera_pending: None,
     };
-    let result = shell.serve(&cancel, net_rx, &stop, telemetry, events).await;
+    let thumbnails = camera.map(|c| c.thumbnails);
+    let result = shell
+        .serve(&cancel, net_rx, &stop, telemetry, events, thumbnails)
+        .await;
     stop.cancel();
     drop(task);
     info!(counters = ?shell.machine.counters(), "mqtt link stopped");
+    if let Some(c) = &shell.camera_counters {
+        info!(
+            sent = CameraCounters::get(&c.sent),
+            sent_bytes = CameraCounters::get(&c.sent_bytes),
+            dropped_link = CameraCounters::get(&c.dropped_link),
+            dropped_busy = CameraCounters::get(&c.dropped_busy),
+            encode_mean_us = c.mean_encode_us(),
+            encode_max_us = CameraCounters::get(&c.encode_us_max),
+            "camera topic"
+        );
+    }
     result
 }
 
@@ -418,6 +464,7 @@ async fn drive_eventloop(
     mut eventloop: EventLoop,
     net: mpsc::Sender<NetEvent>,
     mut reconnect: mpsc::Receiver<Duration>,
+    written: Arc<AtomicU64>,
     stop: CancellationToken,
 ) {
     loop {
@@ -432,6 +479,12 @@ async fn drive_eventloop(
                 payload: p.payload.to_vec(),
                 retained: p.retain,
             },
+            // A publish taken off the request channel into the socket's write buffer: what
+            // tells the shell that a thumbnail has left.
+            Ok(rumqttc::Event::Outgoing(Outgoing::Publish(_))) => {
+                written.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
             Ok(rumqttc::Event::Outgoing(Outgoing::Disconnect)) => {
                 drain_until_broker_closes(&mut eventloop, &stop).await;
                 let _ = net.send(NetEvent::Closed).await;
@@ -505,6 +558,12 @@ struct Link {
     /// Reconnect delays to the event-loop task.
     reconnect: mpsc::Sender<Duration>,
     daemon_gone: bool,
+    /// Publishes queued on the client so far, and (from the event loop) taken off its queue.
+    published: u64,
+    written: Arc<AtomicU64>,
+    camera_counters: Option<Arc<CameraCounters>>,
+    /// The last thumbnail published: its place in `published` and when.
+    camera_pending: Option<(u64, Instant)>,
 }
 
 impl Link {
@@ -515,6 +574,7 @@ impl Link {
         stop: &CancellationToken,
         mut telemetry: watch::Receiver<Option<Telemetry>>,
         mut events: broadcast::Receiver<Event>,
+        mut thumbnails: Option<watch::Receiver<Option<Arc<Thumbnail>>>>,
     ) -> Result<(), RemoteError> {
         let settings_err = |p: crate::config::Problem| RemoteError::Settings(p.to_string());
         let telemetry_period =
@@ -572,6 +632,20 @@ impl Link {
                 _ = telemetry_tick.tick(), if self.machine.is_connected() => {
                     self.step(|m, _, out| m.on_telemetry_tick(telemetry.borrow().as_ref(), out));
                 }
+                changed = async {
+                    match thumbnails.as_mut() {
+                        Some(rx) => rx.changed().await,
+                        None => std::future::pending().await,
+                    }
+                } => match (changed, thumbnails.as_mut()) {
+                    (Ok(()), Some(rx)) => {
+                        let thumb = rx.borrow_and_update().clone();
+                        if let Some(thumb) = thumb {
+                            self.on_thumbnail(&thumb);
+                        }
+                    }
+                    _ => thumbnails = None,
+                },
                 _ = route_tick.tick() => self.step(|m, now, out| m.on_route_tick(now, out)),
                 _ = housekeeping.tick() => self.step(|m, now, out| m.tick(now, out)),
                 // Last in the biased order: a flood of incoming commands cannot starve the
@@ -596,6 +670,44 @@ impl Link {
             // tokio's clock, so a test with paused time controls the throttle too.
             instant: Instant::now().into_std(),
             clock_ms: (self.clock)(),
+        }
+    }
+
+    /// Publishes a thumbnail, or drops it (offline, or the previous one not yet written).
+    fn on_thumbnail(&mut self, thumb: &Thumbnail) {
+        let Some(counters) = self.camera_counters.clone() else {
+            return;
+        };
+        if !self.machine.is_connected() {
+            CameraCounters::bump(&counters.dropped_link, 1);
+            return;
+        }
+        if let Some((index, at)) = self.camera_pending {
+            let written = self.written.load(Ordering::Relaxed);
+            if written < index {
+                if at.elapsed() < CAMERA_WRITE_TIMEOUT {
+                    CameraCounters::bump(&counters.dropped_link, 1);
+                    return;
+                }
+                // Lost with a connection (or never counted): count from here on.
+                self.published = written;
+            }
+        }
+        let payload = thumb.to_payload();
+        let bytes = payload.len() as u64;
+        match self.client.try_publish(
+            self.settings.topic("camera"),
+            QoS::AtMostOnce,
+            false,
+            payload,
+        ) {
+            Ok(()) => {
+                self.published += 1;
+                self.camera_pending = Some((self.published, Instant::now()));
+                CameraCounters::bump(&counters.sent, 1);
+                CameraCounters::bump(&counters.sent_bytes, bytes);
+            }
+            Err(_) => CameraCounters::bump(&counters.dropped_link, 1),
         }
     }
 
@@ -644,7 +756,7 @@ impl Link {
                     } => {
                         let topic = self.settings.topic(topic_suffix);
                         match self.client.try_publish(topic, qos_of(qos), retain, payload) {
-                            Ok(()) => {}
+                            Ok(()) => self.published += 1,
                             Err(ClientError::TryRequest(_)) | Err(ClientError::Request(_)) => {
                                 self.machine
                                     .on_publish_dropped(topic_suffix, &mut follow_up);

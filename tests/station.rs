@@ -1,0 +1,376 @@
+//! `odbot station` end to end in a real browser: the test broker (`support::broker`) in this
+//! process, the simulated daemon (`odbot run`, the built-in Table 6 simulation with MQTT and
+//! the camera topic on) and `odbot station` as child processes, and Debian's headless
+//! Chromium driven through chromedriver (`support::webdriver`, plain WebDriver over HTTP).
+//!
+//! What it checks, as an operator would see it: the thumbnail updates, the robot moves on the
+//! map, the e-stop button stops the robot within 300 ms (the daemon's own telemetry says
+//! `estop` and speed 0), waypoints clicked on the map reach the robot, a second tab shows
+//! the same state, and a broker restart shows "offline" and then recovers.
+//!
+//! Without chromium and chromium-driver installed: in CI (`CI` set) the test fails saying
+//! what to install, so a CI machine that lost the packages cannot pass silently; on a
+//! developer's machine it prints a loud notice and passes, so a fresh checkout's
+//! `cargo test` stays green (docs/station.md, "The browser test").
+
+mod support;
+
+use serde_json::Value;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use support::broker::{Broker, Limits};
+use support::webdriver::{self, Driver, Session};
+use support::{free_port, OpMsg, Operator};
+
+const ROBOT: &str = "station-test";
+
+/// True when the browser test can run; otherwise fails in CI or says loudly why it is
+/// skipped.
+fn browser_or_skip() -> bool {
+    if webdriver::available() {
+        return true;
+    }
+    let msg = format!(
+        "{} or {} missing: install Debian's `chromium` and `chromium-driver` (apt-get install chromium chromium-driver)",
+        webdriver::CHROMIUM,
+        webdriver::CHROMEDRIVER
+    );
+    if std::env::var_os("CI").is_some() {
+        panic!("CI: the station's browser test cannot run: {msg}");
+    }
+    eprintln!("\n**********\n*** SKIPPED tests/station.rs: {msg}\n**********\n");
+    false
+}
+
+fn epoch_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("odbot-station-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+/// A child process killed on drop.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `odbot run`: the built-in simulation (Table 6), MQTT to the test broker, thumbnails on.
+fn spawn_daemon(port: u16, log: &std::path::Path) -> Proc {
+    let sets = [
+        format!("robot.id={ROBOT}"),
+        "mqtt.enabled=true".into(),
+        "mqtt.host=127.0.0.1".into(),
+        format!("mqtt.port={port}"),
+        "mqtt.telemetry_hz=20".into(),
+        "mqtt.route_period_s=1".into(),
+        "mqtt.reconnect_min_ms=100".into(),
+        "mqtt.reconnect_max_ms=400".into(),
+        "mqtt.camera_enabled=true".into(),
+        "mission.exit_on_complete=false".into(),
+        "log.summary_period_s=0".into(),
+        // Other builds on the machine may starve perception; this test is about the station.
+        "failsafe.perception_deadline_ms=1000".into(),
+        "failsafe.frame_timeout_ms=1000".into(),
+    ];
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_odbot"));
+    cmd.arg("run");
+    for s in &sets {
+        cmd.args(["--set", s]);
+    }
+    let log = std::fs::File::create(log).expect("daemon log");
+    Proc(
+        cmd.stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("start odbot run"),
+    )
+}
+
+fn spawn_station(broker: u16, listen: u16, log: &std::path::Path) -> Proc {
+    let log = std::fs::File::create(log).expect("station log");
+    Proc(
+        Command::new(env!("CARGO_BIN_EXE_odbot"))
+            .args([
+                "station",
+                "--broker",
+                &format!("127.0.0.1:{broker}"),
+                "--robot",
+                ROBOT,
+                "--listen",
+                &format!("127.0.0.1:{listen}"),
+            ])
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("start odbot station"),
+    )
+}
+
+/// The robot's telemetry as the operator's client received it, drained from `op`.
+fn telemetry(op: &mut Operator) -> Vec<Value> {
+    let mut out = Vec::new();
+    while let Ok(m) = op.rx.try_recv() {
+        if let OpMsg::Publish { topic, payload, .. } = m {
+            if topic.ends_with("/telemetry") {
+                if let Ok(v) = serde_json::from_slice(&payload) {
+                    out.push(v);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Everything up and the page open, for both tests.
+struct Rig {
+    broker: Option<Broker>,
+    broker_port: u16,
+    _daemon: Proc,
+    _station: Proc,
+    _driver: Driver,
+    page: Session,
+    url: String,
+    dir: PathBuf,
+}
+
+fn rig(name: &str, width: u32, height: u32) -> Rig {
+    let dir = scratch(name);
+    let broker = Broker::start_on(0, Limits::default()).expect("test broker");
+    let broker_port = broker.port();
+    let daemon = spawn_daemon(broker_port, &dir.join("daemon.log"));
+    let http = free_port();
+    let station = spawn_station(broker_port, http, &dir.join("station.log"));
+    let driver = Driver::start(free_port(), &dir.join("chromedriver.log"));
+    let page = driver.session(&dir.join("profile"), width, height);
+    let url = format!("http://127.0.0.1:{http}/");
+    // The station may still be binding its port: retry the first load.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        page.navigate(&url);
+        if page.eval("return document.getElementById('estop') !== null") == true {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the station's page did not load");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Rig {
+        broker: Some(broker),
+        broker_port,
+        _daemon: daemon,
+        _station: station,
+        _driver: driver,
+        page,
+        url,
+        dir,
+    }
+}
+
+const FRAME: &str = "const i = document.getElementById('cam'); \
+    return i.naturalWidth === 160 ? Number(i.dataset.frame) : -1;";
+const ROBOT_XY: &str = "const r = document.getElementById('robot'); \
+    return r.dataset.x === '' ? null : [Number(r.dataset.x), Number(r.dataset.y)];";
+const MODE: &str = "return document.getElementById('mode').textContent;";
+
+#[test]
+fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
+    if !browser_or_skip() {
+        return;
+    }
+    let started = Instant::now();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let mut r = rig("main", 1280, 900);
+    let page = &r.page;
+    let mut op = rt.block_on(async {
+        let mut op = Operator::connect(r.broker_port, "station-test-operator").await;
+        op.subscribe(&format!("odbot/{ROBOT}/telemetry")).await;
+        op
+    });
+
+    // The thumbnail updates: two different frames decoded at 160x120.
+    let first = page.wait_for(
+        "a thumbnail",
+        &format!("const f = (() => {{ {FRAME} }})(); return f > 0 ? f : null;"),
+        Duration::from_secs(15),
+    );
+    let first = first.as_i64().unwrap_or(0);
+    page.wait_for(
+        "a newer thumbnail",
+        &format!("const f = (() => {{ {FRAME} }})(); return f > {first};"),
+        Duration::from_secs(5),
+    );
+    let overlay = page.eval("return document.getElementById('camtext').textContent;");
+    assert!(
+        overlay
+            .as_str()
+            .is_some_and(|t| t.contains("presence") && t.contains("0.55")),
+        "presence and threshold over the thumbnail: {overlay}"
+    );
+
+    // The robot moves on the map (Table 6 drives east at about 1 m/s).
+    let xy = |v: Value| -> (f64, f64) {
+        (
+            v[0].as_f64().unwrap_or(f64::NAN),
+            v[1].as_f64().unwrap_or(f64::NAN),
+        )
+    };
+    let (x0, y0) = xy(page.wait_for("the robot on the map", ROBOT_XY, Duration::from_secs(5)));
+    page.wait_for(
+        "the robot moving 1 m on the map",
+        &format!("const p = (() => {{ {ROBOT_XY} }})(); return p && Math.hypot(p[0] - {x0}, p[1] - {y0}) > 1.0;"),
+        Duration::from_secs(5),
+    );
+    assert_eq!(page.eval(MODE), "auto");
+    let trace = page.eval("return Number(document.getElementById('trace').dataset.points);");
+    assert!(trace.as_u64().unwrap_or(0) > 5, "a presence trace: {trace}");
+
+    // E-stop: the click to the daemon's telemetry saying estop and speed 0, on its own clock
+    // (the same machine's), measured from before the click request.
+    telemetry(&mut op);
+    let clicked_ms = epoch_ms();
+    page.click("#estop");
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let stopped_ms = loop {
+        std::thread::sleep(Duration::from_millis(20));
+        let hit = telemetry(&mut op)
+            .into_iter()
+            .find(|t| t["mode"] == "estop" && t["speed_mps"].as_f64() == Some(0.0));
+        if let Some(t) = hit {
+            break t["t_ms"].as_u64().unwrap_or(u64::MAX);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no estop in the telemetry within 3 s of the click"
+        );
+    };
+    let latency_ms = stopped_ms.saturating_sub(clicked_ms);
+    eprintln!("e-stop click -> telemetry estop, speed 0: {latency_ms} ms");
+    assert!(latency_ms <= 300, "e-stop took {latency_ms} ms");
+    page.wait_for(
+        "the page showing estop",
+        "return document.getElementById('mode').textContent === 'estop';",
+        Duration::from_secs(2),
+    );
+
+    // Release (the robot then holds), and two waypoints clicked on the map and uploaded.
+    page.click("#release");
+    page.wait_for(
+        "hold after the release",
+        "return document.getElementById('mode').textContent === 'hold';",
+        Duration::from_secs(3),
+    );
+    page.click_at("#map", 60, -40);
+    page.click_at("#map", 120, -40);
+    assert_eq!(
+        page.eval("return Number(document.getElementById('npending').textContent);"),
+        2
+    );
+    page.click("#upload");
+    page.wait_for(
+        "the uploaded mission on the map",
+        "return document.querySelectorAll('#mission circle').length === 2;",
+        Duration::from_secs(3),
+    );
+    let status = page.eval("return document.getElementById('cmdstatus').textContent;");
+    assert_eq!(status, "waypoints: sent", "the station took the upload");
+    let rejected = page.eval(
+        "return [...document.querySelectorAll('#events li')].some(l => l.textContent.startsWith('command_rejected'));",
+    );
+    assert_eq!(rejected, false, "the robot took the waypoints");
+
+    // A second tab sees the same state at once: mode, mission, trace and thumbnail.
+    let first_tab = page.window_handles().into_iter().next().expect("a tab");
+    page.new_tab();
+    page.navigate(&r.url);
+    page.wait_for(
+        "the second tab showing the same state",
+        "return document.getElementById('mode').textContent === 'hold' \
+         && document.querySelectorAll('#mission circle').length === 2 \
+         && Number(document.getElementById('trace').dataset.points) > 5 \
+         && document.getElementById('cam').naturalWidth === 160;",
+        Duration::from_secs(3),
+    );
+
+    // The broker goes away: the page says offline (and why), then recovers when it is back.
+    let port = r.broker_port;
+    drop(r.broker.take());
+    let down = Instant::now();
+    page.wait_for(
+        "offline after the broker stopped",
+        "return document.body.dataset.online === 'false';",
+        Duration::from_secs(5),
+    );
+    let banner = page.eval("return document.getElementById('offline').textContent;");
+    assert!(
+        banner
+            .as_str()
+            .is_some_and(|b| b.contains("OFFLINE") && b.contains("broker")),
+        "{banner}"
+    );
+    let stale =
+        page.eval("return document.getElementById('telepanel').classList.contains('stale');");
+    assert_eq!(stale, true, "telemetry greyed while offline");
+    eprintln!(
+        "offline shown {} ms after the broker stopped",
+        down.elapsed().as_millis()
+    );
+    r.broker = Some(Broker::start_on(port, Limits::default()).expect("broker restarts"));
+    let up = Instant::now();
+    page.wait_for(
+        "online again after the broker restarted",
+        "return document.body.dataset.online === 'true' \
+         && !document.getElementById('telepanel').classList.contains('stale');",
+        Duration::from_secs(8),
+    );
+    eprintln!(
+        "online again {} ms after the broker restarted",
+        up.elapsed().as_millis()
+    );
+    // ... in the first tab too.
+    page.switch_to(&first_tab);
+    page.wait_for(
+        "the first tab online too",
+        "return document.body.dataset.online === 'true';",
+        Duration::from_secs(3),
+    );
+    eprintln!("tests/station.rs: {:.1} s", started.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+/// Writes `docs/images/station.png`: the page 6 s into the Table 6 run (the robot past the
+/// obstacle). `cargo test --test station -- --ignored screenshot`.
+#[test]
+#[ignore = "writes docs/images/station.png; run by hand"]
+fn screenshot_of_the_table6_run() {
+    if !browser_or_skip() {
+        return;
+    }
+    let r = rig("shot", 1280, 860);
+    r.page.wait_for(
+        "a thumbnail",
+        &format!("const f = (() => {{ {FRAME} }})(); return f > 0;"),
+        Duration::from_secs(15),
+    );
+    std::thread::sleep(Duration::from_millis(5500));
+    let png = r.page.screenshot();
+    let out = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/images/station.png");
+    std::fs::write(&out, png).expect("write the screenshot");
+    eprintln!("wrote {}", out.display());
+    let _ = std::fs::remove_dir_all(&r.dir);
+}
