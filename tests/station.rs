@@ -13,6 +13,8 @@
 //! developer's machine it prints a loud notice and passes, so a fresh checkout's
 //! `cargo test` stays green (docs/station.md, "The browser test").
 
+#![cfg(feature = "station")]
+
 mod support;
 
 use serde_json::Value;
@@ -180,8 +182,11 @@ fn rig(name: &str, width: u32, height: u32) -> Rig {
 
 const FRAME: &str = "const i = document.getElementById('cam'); \
     return i.naturalWidth === 160 ? Number(i.dataset.frame) : -1;";
-const ROBOT_XY: &str = "const r = document.getElementById('robot'); \
-    return r.dataset.x === '' ? null : [Number(r.dataset.x), Number(r.dataset.y)];";
+/// Where the robot is drawn on the map, in local metres east and north: the marker's own
+/// transform in the map's coordinates, so it is what the operator sees.
+const ROBOT_XY: &str = "const r = document.querySelector('svg#map g#robot'); \
+    const m = r && r.style.display !== 'none' ? r.getCTM() : null; \
+    return m && (m.e !== 0 || m.f !== 0) ? [m.e, -m.f] : null;";
 const MODE: &str = "return document.getElementById('mode').textContent;";
 
 #[test]
@@ -259,8 +264,18 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
             "no estop in the telemetry within 3 s of the click"
         );
     };
-    let latency_ms = stopped_ms.saturating_sub(clicked_ms);
-    eprintln!("e-stop click -> telemetry estop, speed 0: {latency_ms} ms");
+    // From the browser's click event (the page stamps it), and, as an upper bound, from
+    // before the WebDriver click request (which includes chromedriver's own work).
+    let event_ms = page
+        .eval("return Number(document.body.dataset.estopAt);")
+        .as_u64()
+        .unwrap_or(0);
+    assert!(event_ms >= clicked_ms, "the page stamped the click");
+    let latency_ms = stopped_ms.saturating_sub(event_ms);
+    eprintln!(
+        "e-stop: click event -> telemetry estop, speed 0: {latency_ms} ms ({} ms from the WebDriver request)",
+        stopped_ms.saturating_sub(clicked_ms)
+    );
     assert!(latency_ms <= 300, "e-stop took {latency_ms} ms");
     page.wait_for(
         "the page showing estop",
@@ -361,7 +376,7 @@ fn screenshot_of_the_table6_run() {
     if !browser_or_skip() {
         return;
     }
-    let r = rig("shot", 1280, 860);
+    let r = rig("shot", 1280, 1000);
     r.page.wait_for(
         "a thumbnail",
         &format!("const f = (() => {{ {FRAME} }})(); return f > 0;"),

@@ -222,7 +222,7 @@ async fn mqtt_link(
                     Ok(None) => {}
                     Err(e) => {
                         // A flood of garbage gets one line per 100, not one each.
-                        if warned_malformed % 100 == 0 {
+                        if warned_malformed.is_multiple_of(100) {
                             tracing::warn!(error = %e, dropped = warned_malformed + 1, "station: message dropped");
                         }
                         warned_malformed += 1;

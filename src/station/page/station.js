@@ -40,7 +40,7 @@ function apply(u) {
   switch (u.type) {
     case "snapshot":
       S.threshold = u.threshold;
-      $("robot").textContent = u.robot;
+      $("robotid").textContent = u.robot;
       S.link = u.link;
       S.online = u.online;
       S.telemetry = u.telemetry ? u.telemetry.data : null;
@@ -100,7 +100,9 @@ async function send(cmd, quiet) {
 }
 function status(text, err) { const s = $("cmdstatus"); s.textContent = text; s.className = err ? "err" : ""; }
 
-$("estop").onclick = () => send({ cmd: "estop" });
+// When this page last asked for an e-stop (ms since the epoch), for the record and the test.
+function estop() { document.body.dataset.estopAt = String(Date.now()); send({ cmd: "estop" }); }
+$("estop").onclick = estop;
 $("release").onclick = () => send({ cmd: "release" });
 for (const m of ["hold", "manual", "auto"]) $(m).onclick = () => send({ cmd: "mode", mode: m });
 $("upload").onclick = () => { send({ cmd: "waypoints", points: S.pending }); S.pending = []; render(); };
@@ -124,7 +126,7 @@ setInterval(() => { if (held.size && manual()) driveNow(); }, 100);
 setInterval(() => { if (manual() && S.link.connected) send({ cmd: "heartbeat" }, true); }, 250);
 
 document.addEventListener("keydown", (e) => {
-  if (e.key === " " || e.key === "Escape") { e.preventDefault(); send({ cmd: "estop" }); return; }
+  if (e.key === " " || e.key === "Escape") { e.preventDefault(); estop(); return; }
   if (DRIVE_KEYS[e.key]) { e.preventDefault(); press(e.key); }
 });
 document.addEventListener("keyup", (e) => { if (DRIVE_KEYS[e.key]) lift(e.key); });
