@@ -136,14 +136,15 @@ fn telemetry(op: &mut Operator) -> Vec<Value> {
     out
 }
 
-/// Everything up and the page open, for both tests.
+/// Everything up and the page open. Fields drop in order: the session first (chromedriver
+/// then quits its Chromium), chromedriver after it.
 struct Rig {
+    page: Session,
+    _driver: Driver,
+    _station: Proc,
+    _daemon: Proc,
     broker: Option<Broker>,
     broker_port: u16,
-    _daemon: Proc,
-    _station: Proc,
-    _driver: Driver,
-    page: Session,
     url: String,
     dir: PathBuf,
 }
@@ -368,8 +369,9 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
     let _ = std::fs::remove_dir_all(&r.dir);
 }
 
-/// Writes `docs/images/station.png`: the page 6 s into the Table 6 run (the robot past the
-/// obstacle). `cargo test --test station -- --ignored screenshot`.
+/// Writes `docs/images/station.png`: the page during the Table 6 run as the obstacle comes
+/// into view: the first thumbnail with a presence above 0.5 (the robot about to steer round
+/// it), once it has loaded. `cargo test --test station -- --ignored screenshot`.
 #[test]
 #[ignore = "writes docs/images/station.png; run by hand"]
 fn screenshot_of_the_table6_run() {
@@ -378,12 +380,12 @@ fn screenshot_of_the_table6_run() {
     }
     let r = rig("shot", 1280, 1000);
     r.page.wait_for(
-        "a thumbnail",
-        &format!("const f = (() => {{ {FRAME} }})(); return f > 0;"),
-        Duration::from_secs(15),
+        "the obstacle in the thumbnail",
+        "return Number(document.getElementById('cam').dataset.presence) > 0.5;",
+        Duration::from_secs(20),
     );
-    std::thread::sleep(Duration::from_millis(5500));
     let png = r.page.screenshot();
+    assert!(png.starts_with(b"\x89PNG"), "a PNG");
     let out = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/images/station.png");
     std::fs::write(&out, png).expect("write the screenshot");
     eprintln!("wrote {}", out.display());

@@ -82,7 +82,7 @@ function setCamera(c, age) {
   S.camera = c; S.camAt = now() - age;
   const img = $("cam");
   // The frame number in the URL defeats any cache; the server sends its latest.
-  img.onload = () => { img.dataset.frame = String(c.frame); };
+  img.onload = () => { img.dataset.frame = String(c.frame); img.dataset.presence = String(c.presence); };
   img.src = "/camera.jpg?f=" + c.frame;
 }
 
