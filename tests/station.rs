@@ -69,8 +69,16 @@ impl Drop for Proc {
     }
 }
 
-/// `odbot run`: the built-in simulation (Table 6), MQTT to the test broker, thumbnails on.
-fn spawn_daemon(port: u16, log: &std::path::Path) -> Proc {
+/// One test at a time: each measures timing, and the machine has two cores.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// `odbot run`: the built-in simulation (Table 6), MQTT to the test broker, thumbnails on,
+/// then the `extra` sets.
+fn spawn_daemon(port: u16, log: &std::path::Path, extra: &[&str]) -> Proc {
     let sets = [
         format!("robot.id={ROBOT}"),
         "mqtt.enabled=true".into(),
@@ -89,7 +97,7 @@ fn spawn_daemon(port: u16, log: &std::path::Path) -> Proc {
     ];
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_odbot"));
     cmd.arg("run");
-    for s in &sets {
+    for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
         cmd.args(["--set", s]);
     }
     let log = std::fs::File::create(log).expect("daemon log");
@@ -153,7 +161,7 @@ fn rig(name: &str, width: u32, height: u32) -> Rig {
     let dir = scratch(name);
     let broker = Broker::start_on(0, Limits::default()).expect("test broker");
     let broker_port = broker.port();
-    let daemon = spawn_daemon(broker_port, &dir.join("daemon.log"));
+    let daemon = spawn_daemon(broker_port, &dir.join("daemon.log"), &[]);
     let http = free_port();
     let station = spawn_station(broker_port, http, &dir.join("station.log"));
     let driver = Driver::start(free_port(), &dir.join("chromedriver.log"));
@@ -195,6 +203,7 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
     if !browser_or_skip() {
         return;
     }
+    let _one_at_a_time = serial();
     let started = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -378,6 +387,7 @@ fn screenshot_of_the_table6_run() {
     if !browser_or_skip() {
         return;
     }
+    let _one_at_a_time = serial();
     let r = rig("shot", 1280, 1000);
     r.page.wait_for(
         "the obstacle in the thumbnail",
@@ -390,4 +400,139 @@ fn screenshot_of_the_table6_run() {
     std::fs::write(&out, png).expect("write the screenshot");
     eprintln!("wrote {}", out.display());
     let _ = std::fs::remove_dir_all(&r.dir);
+}
+
+/// A TCP proxy to `127.0.0.1:upstream` that passes what its clients send at `bytes_per_s` (in
+/// 100-byte steps) and what comes back at full speed: a slow uplink, as a radio gives the
+/// robot. Runs until the test process ends.
+fn slow_uplink(upstream: u16, bytes_per_s: u64) -> u16 {
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("proxy bind");
+    let port = listener.local_addr().expect("proxy addr").port();
+    std::thread::spawn(move || {
+        for client in listener.incoming().flatten() {
+            let Ok(server) = std::net::TcpStream::connect(("127.0.0.1", upstream)) else {
+                continue;
+            };
+            let (Ok(mut c_read), Ok(mut s_write)) = (client.try_clone(), server.try_clone()) else {
+                continue;
+            };
+            let (mut s_read, mut c_write) = (server, client);
+            std::thread::spawn(move || {
+                let mut buf = [0u8; 100];
+                let step = Duration::from_secs_f64(100.0 / bytes_per_s as f64);
+                while let Ok(n) = c_read.read(&mut buf) {
+                    if n == 0 || s_write.write_all(&buf[..n]).is_err() {
+                        break;
+                    }
+                    std::thread::sleep(step);
+                }
+                let _ = s_write.shutdown(std::net::Shutdown::Both);
+            });
+            std::thread::spawn(move || {
+                let _ = std::io::copy(&mut s_read, &mut c_write);
+                let _ = c_write.shutdown(std::net::Shutdown::Both);
+            });
+        }
+    });
+    port
+}
+
+/// The camera topic on a link too slow for it: 3 kB/s up, where 2 thumbnails/s of about 2 kB
+/// and telemetry at 2 Hz need about 5 kB/s. The robot must drop thumbnails (never queue
+/// them), so the telemetry behind them stays fresh; and every thumbnail that arrives is a
+/// whole one (header, frame number, presence, a 160x120 JPEG). Needs no browser.
+#[test]
+fn on_a_slow_link_thumbnails_are_dropped_and_telemetry_stays_fresh() {
+    let _one_at_a_time = serial();
+    let dir = scratch("slow");
+    let broker = Broker::start_on(0, Limits::default()).expect("test broker");
+    let proxy = slow_uplink(broker.port(), 3000);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let mut op = rt.block_on(async {
+        let mut op = Operator::connect(broker.port(), "station-slow-operator").await;
+        op.subscribe(&format!("odbot/{ROBOT}/#")).await;
+        op
+    });
+    let log = dir.join("daemon.log");
+    // The route (hundreds of bytes a second here) every minute only: this is about the camera.
+    let daemon = spawn_daemon(
+        proxy,
+        &log,
+        &["mqtt.telemetry_hz=2", "mqtt.route_period_s=60"],
+    );
+    let (mut lags_ms, mut thumbs) = (Vec::new(), Vec::new());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+        while let Ok(m) = op.rx.try_recv() {
+            let OpMsg::Publish { topic, payload, .. } = m else {
+                continue;
+            };
+            if topic.ends_with("/telemetry") {
+                let t: Value = serde_json::from_slice(&payload).expect("telemetry JSON");
+                let sent = t["t_ms"].as_u64().expect("t_ms");
+                lags_ms.push(epoch_ms().saturating_sub(sent));
+            } else if topic.ends_with("/camera") {
+                thumbs.push(
+                    odbot::io::remote::camera::Thumbnail::from_payload(&payload)
+                        .expect("a whole thumbnail"),
+                );
+            }
+        }
+    }
+    // SIGTERM: the daemon logs the camera counters as its link stops.
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(daemon.0.id() as i32, libc::SIGTERM) };
+    std::thread::sleep(Duration::from_millis(1500));
+    drop(daemon);
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    let counters = text
+        .lines()
+        .find(|l| l.contains("camera topic"))
+        .unwrap_or_default()
+        .to_string();
+    let field = |name: &str| -> u64 {
+        counters
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix(&format!("{name}=")))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    eprintln!(
+        "slow uplink: {} thumbnails arrived in 10 s; telemetry lag max {:?} ms over the last 5 s; {counters}",
+        thumbs.len(),
+        lags_ms[lags_ms.len() / 2..].iter().max()
+    );
+    assert!(field("dropped_link") > 0, "thumbnails dropped: {counters}");
+    assert!(field("sent") > 0, "and some sent: {counters}");
+    assert!(!thumbs.is_empty(), "thumbnails still arrive");
+    assert!(
+        thumbs.windows(2).all(|w| w[0].frame < w[1].frame),
+        "in order"
+    );
+    for t in &thumbs {
+        assert_eq!((t.width, t.height), (160, 120));
+        assert!(t.presence.is_some_and(|p| (0.0..=1.0).contains(&p)));
+        let img = image::load_from_memory(&t.jpeg).expect("a JPEG");
+        assert_eq!(img.width(), 160);
+    }
+    // The link keeps up with telemetry: no backlog builds (queued thumbnails would add about
+    // 0.7 s of lag per second).
+    assert!(
+        lags_ms.len() >= 15,
+        "telemetry arrives: {} messages",
+        lags_ms.len()
+    );
+    let late = lags_ms[lags_ms.len() / 2..]
+        .iter()
+        .max()
+        .copied()
+        .unwrap_or(u64::MAX);
+    assert!(late < 1500, "telemetry {late} ms late in the second half");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,6 +1,6 @@
 //! `odbot station`: the operator's station, a small web server for the operator's laptop.
-//! It keeps one MQTT connection to the robot's broker (subscribed to `odbot/<robot>/+`:
-//! status, telemetry, route, events, camera), keeps the latest of everything in
+//! It keeps one MQTT connection to the robot's broker (subscribed to `odbot/<robot>/`
+//! status, telemetry, route, events and camera), keeps the latest of everything in
 //! [`state::StationState`], serves one page (HTML, CSS and JS built into the binary) and
 //! pushes every update to each open page as server-sent events; the page's buttons and keys
 //! come back as `POST /cmd` and go out as the robot's `cmd/...` messages. Design, protocol and
@@ -201,11 +201,23 @@ async fn mqtt_link(
             Ok(Event::Incoming(Packet::ConnAck(_))) => {
                 delay = RECONNECT_MIN;
                 tracing::info!("station: broker connected");
-                if let Err(e) = shared
-                    .client
-                    .try_subscribe(format!("{prefix}+"), QoS::AtLeastOnce)
-                {
-                    tracing::warn!(error = %e, "station: subscribe not queued");
+                // The camera at QoS 0: the broker may drop thumbnails for a slow station
+                // rather than queue them (the robot publishes them at QoS 1 for its own flow
+                // control only).
+                let topics = [
+                    ("status", QoS::AtLeastOnce),
+                    ("telemetry", QoS::AtMostOnce),
+                    ("route", QoS::AtLeastOnce),
+                    ("events", QoS::AtLeastOnce),
+                    ("camera", QoS::AtMostOnce),
+                ];
+                for (suffix, qos) in topics {
+                    if let Err(e) = shared
+                        .client
+                        .try_subscribe(format!("{prefix}{suffix}"), qos)
+                    {
+                        tracing::warn!(error = %e, topic = suffix, "station: subscribe not queued");
+                    }
                 }
                 let u = shared.state().set_link(true, None);
                 shared.push(u);

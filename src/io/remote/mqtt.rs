@@ -18,8 +18,8 @@
 //! subscription to `cmd/#` (clean session: nothing queued at the broker while the robot was
 //! away is ever delivered late); `telemetry` at `telemetry_hz` and `route` every
 //! `route_period_s`, only while connected (dropped, never queued, while offline); `events` as
-//! they come; `camera` (QoS 0, not retained) with each new thumbnail while connected and the
-//! previous one has left (see `CameraFeed`). A command the broker delivers with the retain flag (stored by an earlier session,
+//! they come; `camera` (QoS 1, not retained) with each new thumbnail while connected and the
+//! broker has acknowledged everything sent before (see `CameraFeed`). A command the broker delivers with the retain flag (stored by an earlier session,
 //! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command
 //! publishes `command_rejected` and logs a warning with topic and reason (both rate-limited
 //! during a flood: see `link_state`'s `Throttle`). Reconnects back off exponentially from
@@ -255,18 +255,57 @@ pub struct RemoteLink {
 }
 
 /// The thumbnails for `camera`. A `watch`: the link publishes each new one while connected,
-/// unless the previous thumbnail is still waiting to be written to the socket (the link is
-/// slower than the thumbnails: a radio, a congested broker); then, and while offline, the
-/// thumbnail is dropped and counted (`CameraCounters::dropped_link`), never queued, so the
-/// camera can never delay an event or a telemetry message by more than one thumbnail.
+/// at QoS 1, and only once the broker has acknowledged every QoS 1 message sent before it (the
+/// previous thumbnail, events, the route). While something is unacknowledged (the link is
+/// slower than the thumbnails: a radio, a congested broker), and while offline, a new
+/// thumbnail is dropped and counted (`CameraCounters::dropped_link`), never queued. Waiting
+/// for the broker's PUBACK rather than for the local socket matters: the kernel's send buffer
+/// takes megabytes at once, and thumbnails queued there would delay telemetry and events by
+/// seconds on a slow link; this way at most one thumbnail is ahead of them. And after an
+/// acknowledgement the link waits as long again as the thumbnail took to be acknowledged
+/// before it sends the next (a fast link: milliseconds, no effect at 2 Hz), so on a slow link
+/// the camera takes at most about half of it and telemetry keeps the rest.
 pub struct CameraFeed {
     pub thumbnails: watch::Receiver<Option<Arc<Thumbnail>>>,
     pub counters: Arc<CameraCounters>,
 }
 
-/// How long a published thumbnail may seem unwritten before the link assumes it was lost
-/// with a broken connection (and stops waiting for it).
-const CAMERA_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
+/// The broker's PUBACKs as the event loop counts them, and when the last came (ms since the
+/// link started).
+struct Acks {
+    count: AtomicU64,
+    last_ms: AtomicU64,
+    epoch: std::time::Instant,
+}
+
+impl Default for Acks {
+    fn default() -> Self {
+        Self {
+            count: AtomicU64::new(0),
+            last_ms: AtomicU64::new(0),
+            epoch: std::time::Instant::now(),
+        }
+    }
+}
+
+impl Acks {
+    fn record(&self) {
+        self.last_ms.store(self.now_ms(), Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.epoch.elapsed().as_millis() as u64
+    }
+}
+
+/// How long the link waits for the acknowledgements before it assumes they were lost with a
+/// broken connection (and stops waiting for them).
+const CAMERA_ACK_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// The direct e-stop path: engages the motor side's latch.
 pub type EstopHook = Arc<dyn Fn() + Send + Sync>;
@@ -358,12 +397,12 @@ pub async fn run(
     // One delay per `NetEvent::Lost`, and the event loop waits for it before the next.
     let (reconnect_tx, reconnect_rx) = mpsc::channel(1);
     let stop = CancellationToken::new();
-    let written = Arc::new(AtomicU64::new(0));
+    let acked = Arc::new(Acks::default());
     let task = AbortOnDrop(tokio::spawn(drive_eventloop(
         eventloop,
         net_tx,
         reconnect_rx,
-        written.clone(),
+        acked.clone(),
         stop.clone(),
     )));
     let RemoteLink {
@@ -389,10 +428,10 @@ pub async fn run(
         client,
         reconnect: reconnect_tx,
         daemon_gone: false,
-        published: 0,
-        written,
+        qos1_sent: 0,
+        acked,
         camera_counters: camera.as_ref().map(|c| c.counters.clone()),
-        camera_pending: None,
+        camera_sent_at: None,
     };
     let thumbnails = camera.map(|c| c.thumbnails);
     let result = shell
@@ -464,7 +503,7 @@ async fn drive_eventloop(
     mut eventloop: EventLoop,
     net: mpsc::Sender<NetEvent>,
     mut reconnect: mpsc::Receiver<Duration>,
-    written: Arc<AtomicU64>,
+    acked: Arc<Acks>,
     stop: CancellationToken,
 ) {
     loop {
@@ -479,10 +518,9 @@ async fn drive_eventloop(
                 payload: p.payload.to_vec(),
                 retained: p.retain,
             },
-            // A publish taken off the request channel into the socket's write buffer: what
-            // tells the shell that a thumbnail has left.
-            Ok(rumqttc::Event::Outgoing(Outgoing::Publish(_))) => {
-                written.fetch_add(1, Ordering::Relaxed);
+            // The broker has a QoS 1 publish: what lets the next thumbnail go.
+            Ok(rumqttc::Event::Incoming(Packet::PubAck(_))) => {
+                acked.record();
                 continue;
             }
             Ok(rumqttc::Event::Outgoing(Outgoing::Disconnect)) => {
@@ -558,12 +596,13 @@ struct Link {
     /// Reconnect delays to the event-loop task.
     reconnect: mpsc::Sender<Duration>,
     daemon_gone: bool,
-    /// Publishes queued on the client so far, and (from the event loop) taken off its queue.
-    published: u64,
-    written: Arc<AtomicU64>,
+    /// QoS 1 publishes queued on the client so far, and (from the event loop) PUBACKs
+    /// received: the difference is what the broker has not acknowledged yet.
+    qos1_sent: u64,
+    acked: Arc<Acks>,
     camera_counters: Option<Arc<CameraCounters>>,
-    /// The last thumbnail published: its place in `published` and when.
-    camera_pending: Option<(u64, Instant)>,
+    /// When the last thumbnail was published (`Acks`' clock).
+    camera_sent_at: Option<u64>,
 }
 
 impl Link {
@@ -673,7 +712,7 @@ impl Link {
         }
     }
 
-    /// Publishes a thumbnail, or drops it (offline, or the previous one not yet written).
+    /// Publishes a thumbnail, or drops it (offline, or something not yet acknowledged).
     fn on_thumbnail(&mut self, thumb: &Thumbnail) {
         let Some(counters) = self.camera_counters.clone() else {
             return;
@@ -682,28 +721,38 @@ impl Link {
             CameraCounters::bump(&counters.dropped_link, 1);
             return;
         }
-        if let Some((index, at)) = self.camera_pending {
-            let written = self.written.load(Ordering::Relaxed);
-            if written < index {
-                if at.elapsed() < CAMERA_WRITE_TIMEOUT {
-                    CameraCounters::bump(&counters.dropped_link, 1);
-                    return;
-                }
-                // Lost with a connection (or never counted): count from here on.
-                self.published = written;
+        let acked = self.acked.count();
+        let now_ms = self.acked.now_ms();
+        if self.qos1_sent > acked {
+            let waited_ms = self
+                .camera_sent_at
+                .map_or(u64::MAX, |t| now_ms.saturating_sub(t));
+            if waited_ms < CAMERA_ACK_TIMEOUT.as_millis() as u64 {
+                CameraCounters::bump(&counters.dropped_link, 1);
+                return;
+            }
+            // Lost with a connection (or never to come): count from here on.
+            self.qos1_sent = acked;
+        } else if let Some(sent_ms) = self.camera_sent_at {
+            // Everything acknowledged: rest as long as the last round took.
+            let acked_ms = self.acked.last_ms.load(Ordering::Relaxed);
+            let round_ms = acked_ms.saturating_sub(sent_ms);
+            if now_ms < acked_ms + round_ms {
+                CameraCounters::bump(&counters.dropped_link, 1);
+                return;
             }
         }
         let payload = thumb.to_payload();
         let bytes = payload.len() as u64;
         match self.client.try_publish(
             self.settings.topic("camera"),
-            QoS::AtMostOnce,
+            QoS::AtLeastOnce,
             false,
             payload,
         ) {
             Ok(()) => {
-                self.published += 1;
-                self.camera_pending = Some((self.published, Instant::now()));
+                self.qos1_sent += 1;
+                self.camera_sent_at = Some(now_ms);
                 CameraCounters::bump(&counters.sent, 1);
                 CameraCounters::bump(&counters.sent_bytes, bytes);
             }
@@ -723,7 +772,12 @@ impl Link {
 
     fn on_net(&mut self, ev: NetEvent) {
         match ev {
-            NetEvent::Connected => self.step(|m, _, out| m.on_connected(out)),
+            NetEvent::Connected => {
+                // A new session: what the old one left unacknowledged will not be (clean
+                // session), so the thumbnails do not wait for it.
+                self.qos1_sent = self.acked.count();
+                self.step(|m, _, out| m.on_connected(out))
+            }
             NetEvent::Lost(reason) => self.step(|m, _, out| m.on_disconnected(&reason, out)),
             NetEvent::Message {
                 topic,
@@ -756,7 +810,8 @@ impl Link {
                     } => {
                         let topic = self.settings.topic(topic_suffix);
                         match self.client.try_publish(topic, qos_of(qos), retain, payload) {
-                            Ok(()) => self.published += 1,
+                            Ok(()) if qos == Qos::AtLeastOnce => self.qos1_sent += 1,
+                            Ok(()) => {}
                             Err(ClientError::TryRequest(_)) | Err(ClientError::Request(_)) => {
                                 self.machine
                                     .on_publish_dropped(topic_suffix, &mut follow_up);
