@@ -293,6 +293,19 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
         Duration::from_secs(2),
     );
 
+    // A malformed command (as a broken or hostile page would send) is refused with the
+    // reason, and the station carries on.
+    let refused = page.eval(
+        "return fetch('/cmd', {method: 'POST', body: '{\"cmd\":\"selfdestruct\"}'}) \
+         .then(async r => r.status + ' ' + await r.text());",
+    );
+    assert!(
+        refused
+            .as_str()
+            .is_some_and(|r| r.starts_with("400 ") && r.contains("not a station command")),
+        "{refused}"
+    );
+
     // Release (the robot then holds), and two waypoints clicked on the map and uploaded.
     page.click("#release");
     page.wait_for(
