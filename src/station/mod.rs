@@ -89,6 +89,8 @@ struct Shared {
     /// Drive command numbers: milliseconds since the epoch at start, then +1 each, so a
     /// restarted station's commands are never older than its last (the robot refuses those).
     seq: std::sync::atomic::AtomicU64,
+    /// Ends the pages' event streams on shutdown (the server waits for every connection).
+    cancel: CancellationToken,
 }
 
 impl Shared {
@@ -143,6 +145,7 @@ pub async fn run(
         updates,
         client,
         seq: std::sync::atomic::AtomicU64::new(start_ms),
+        cancel: cancel.clone(),
     });
 
     let listener = tokio::net::TcpListener::bind(settings.listen)
@@ -275,7 +278,11 @@ async fn events(State(shared): State<Arc<Shared>>) -> impl IntoResponse {
                     (None, rx, shared),
                 ));
             }
-            let data = match rx.recv().await {
+            let next = tokio::select! {
+                _ = shared.cancel.cancelled() => return None,
+                next = rx.recv() => next,
+            };
+            let data = match next {
                 Ok(u) => u.to_string(),
                 Err(broadcast::error::RecvError::Lagged(_)) => {
                     shared.state().snapshot(Instant::now()).to_string()
