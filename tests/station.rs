@@ -5,8 +5,10 @@
 //!
 //! What it checks, as an operator would see it: the thumbnail updates, the robot moves on the
 //! map, the e-stop button stops the robot within 300 ms (the daemon's own telemetry says
-//! `estop` and speed 0), waypoints clicked on the map reach the robot, a second tab shows
-//! the same state, and a broker restart shows "offline" and then recovers.
+//! `estop` and speed 0), waypoints clicked on the map reach the robot, a held arrow key
+//! drives it in manual mode (with the page's heartbeat), a second tab shows the same state,
+//! and a broker restart shows "offline" and then recovers. A second test, without a browser,
+//! puts the camera topic on a slow link.
 //!
 //! Without chromium and chromium-driver installed: in CI (`CI` set) the test fails saying
 //! what to install, so a CI machine that lost the packages cannot pass silently; on a
@@ -331,6 +333,42 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
         "return [...document.querySelectorAll('#events li')].some(l => l.textContent.startsWith('command_rejected'));",
     );
     assert_eq!(rejected, false, "the robot took the waypoints");
+
+    // Manual driving: the up arrow held for 0.8 s drives the robot; released, it stops, and
+    // the page's heartbeat keeps it in manual mode (1.5 s without one holds it).
+    page.click("#manual");
+    page.wait_for(
+        "manual mode",
+        "return document.getElementById('mode').textContent === 'manual';",
+        Duration::from_secs(3),
+    );
+    telemetry(&mut op);
+    page.hold_key("\u{E013}", 800);
+    let driving = telemetry(&mut op);
+    assert!(
+        driving
+            .iter()
+            .any(|t| t["mode"] == "manual" && t["speed_mps"].as_f64().is_some_and(|v| v > 0.1)),
+        "the robot drove while the key was held"
+    );
+    std::thread::sleep(Duration::from_millis(2500));
+    let after = telemetry(&mut op);
+    let last = after.last().cloned().unwrap_or_default();
+    assert_eq!(
+        last["mode"], "manual",
+        "still manual 2.5 s later: the heartbeat"
+    );
+    assert_eq!(
+        last["speed_mps"].as_f64(),
+        Some(0.0),
+        "stopped after the key went up"
+    );
+    page.click("#hold");
+    page.wait_for(
+        "hold",
+        "return document.getElementById('mode').textContent === 'hold';",
+        Duration::from_secs(3),
+    );
 
     // A second tab sees the same state at once: mode, mission, trace and thumbnail.
     let first_tab = page.window_handles().into_iter().next().expect("a tab");

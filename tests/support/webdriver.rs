@@ -229,6 +229,20 @@ impl Session {
         self.call("POST", "/actions", Some(actions));
     }
 
+    /// Holds the key `key` (a WebDriver key code: `"\u{E013}"` is the up arrow) down for
+    /// `ms`, then releases it; returns when it is released.
+    pub fn hold_key(&self, key: &str, ms: u64) {
+        let actions = json!({"actions": [{
+            "type": "key", "id": "keyboard",
+            "actions": [
+                {"type": "keyDown", "value": key},
+                {"type": "pause", "duration": ms},
+                {"type": "keyUp", "value": key},
+            ],
+        }]});
+        self.call("POST", "/actions", Some(actions));
+    }
+
     /// Opens a new tab and switches to it.
     pub fn new_tab(&self) {
         let v = self.call("POST", "/window/new", Some(json!({"type": "tab"})));
