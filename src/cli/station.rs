@@ -13,7 +13,7 @@ pub struct StationArgs {
     /// The robot's MQTT broker.
     #[arg(long, default_value = "127.0.0.1:1883", value_name = "HOST:PORT")]
     pub broker: String,
-    /// The robot's id (`robot.id`; topics odbot/<ID>/...): `odbot2` in the robot template,
+    /// The robot's id (`robot.id`; topics `odbot/<ID>/...`): `odbot2` in the robot template,
     /// `sim` in the built-in simulation.
     #[arg(long, default_value = "odbot2", value_name = "ID")]
     pub robot: String,
