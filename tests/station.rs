@@ -37,13 +37,19 @@ fn browser_or_skip() -> bool {
     }
     let msg = format!(
         "{} or {} missing: install Debian's `chromium` and `chromium-driver` (apt-get install chromium chromium-driver)",
-        webdriver::CHROMIUM,
-        webdriver::CHROMEDRIVER
+        webdriver::chromium(),
+        webdriver::chromedriver()
     );
     if std::env::var_os("CI").is_some() {
         panic!("CI: the station's browser test cannot run: {msg}");
     }
-    eprintln!("\n**********\n*** SKIPPED tests/station.rs: {msg}\n**********\n");
+    // Straight to stderr, not `eprintln!`: the test harness captures that for a passing test,
+    // and this notice must be seen.
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "\n**********\n*** SKIPPED tests/station.rs: {msg}\n**********\n"
+    );
     false
 }
 

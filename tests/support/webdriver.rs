@@ -10,14 +10,21 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-pub const CHROMIUM: &str = "/usr/bin/chromium";
-pub const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
+/// Debian's Chromium, or the one `ODBOT_CHROMIUM` names.
+pub fn chromium() -> String {
+    std::env::var("ODBOT_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into())
+}
+
+/// Debian's chromedriver, or the one `ODBOT_CHROMEDRIVER` names.
+pub fn chromedriver() -> String {
+    std::env::var("ODBOT_CHROMEDRIVER").unwrap_or_else(|_| "/usr/bin/chromedriver".into())
+}
 /// The key WebDriver names element references with.
 const ELEMENT_KEY: &str = "element-6066-11e4-a52e-4f735466cecf";
 
 /// Whether Debian's chromium and chromium-driver are installed.
 pub fn available() -> bool {
-    Path::new(CHROMIUM).exists() && Path::new(CHROMEDRIVER).exists()
+    Path::new(&chromium()).exists() && Path::new(&chromedriver()).exists()
 }
 
 /// One HTTP request to `127.0.0.1:port`; the JSON body of the answer and its status.
@@ -109,7 +116,7 @@ pub struct Driver {
 impl Driver {
     pub fn start(port: u16, log: &Path) -> Driver {
         let log = std::fs::File::create(log).expect("chromedriver log");
-        let child = Command::new(CHROMEDRIVER)
+        let child = Command::new(chromedriver())
             .arg(format!("--port={port}"))
             .stdout(Stdio::null())
             .stderr(log)
@@ -149,7 +156,7 @@ impl Driver {
         ]);
         let caps = json!({"capabilities": {"alwaysMatch": {
             "browserName": "chrome",
-            "goog:chromeOptions": {"binary": CHROMIUM, "args": args},
+            "goog:chromeOptions": {"binary": chromium(), "args": args},
         }}});
         let (status, v) = request(self.port, "POST", "/session", Some(&caps)).expect("new session");
         assert_eq!(status, 200, "new session: {v}");
