@@ -33,6 +33,8 @@ pub mod recipe;
 pub mod report;
 pub mod rng;
 pub mod sim;
+#[cfg(feature = "station")]
+pub mod station;
 pub mod synth;
 pub mod video;
 pub mod vision;

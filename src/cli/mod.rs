@@ -10,6 +10,8 @@ pub mod replay;
 pub mod report;
 pub mod run;
 pub mod simulate;
+#[cfg(feature = "station")]
+pub mod station;
 pub mod synth;
 pub mod synth_random;
 pub mod train;

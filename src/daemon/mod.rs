@@ -51,6 +51,7 @@ mod signals;
 pub mod stats;
 pub mod systemd;
 mod tasks;
+pub mod thumbnails;
 mod wiring;
 
 pub use wiring::{core_settings, load_perception};

@@ -18,24 +18,28 @@
 //! subscription to `cmd/#` (clean session: nothing queued at the broker while the robot was
 //! away is ever delivered late); `telemetry` at `telemetry_hz` and `route` every
 //! `route_period_s`, only while connected (dropped, never queued, while offline); `events` as
-//! they come. A command the broker delivers with the retain flag (stored by an earlier session,
+//! they come; `camera` (QoS 1, not retained) with each new thumbnail while connected and the
+//! broker has acknowledged everything sent before (see `CameraFeed`). A command the broker delivers with the retain flag (stored by an earlier session,
 //! sent on subscribing) is refused with `command_rejected`, never obeyed. A rejected command
 //! publishes `command_rejected` and logs a warning with topic and reason (both rate-limited
 //! during a flood: see `link_state`'s `Throttle`). Reconnects back off exponentially from
 //! `reconnect_min_ms` to `reconnect_max_ms`. On cancel it publishes `offline` and disconnects;
 //! if it is dropped instead, the socket closes and the broker publishes the will.
 
+use super::camera::{Thumbnail, ThumbnailCounters};
 use super::command::DecodeContext;
 use super::link_state::{Action, LinkConfig, LinkMachine, Log, Now, Qos};
 pub use super::link_state::{OFFLINE_EVENTS, RETAINED_REFUSED};
 use super::telemetry::{LinkState, Status, Telemetry};
 pub use crate::control::core::RemoteInput;
 use crate::control::Event;
+use crate::io::counter;
 use rumqttc::{
     AsyncClient, ClientError, ConnectionError, EventLoop, LastWill, MqttOptions, Outgoing, Packet,
     QoS,
 };
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use thiserror::Error;
@@ -248,7 +252,62 @@ pub struct RemoteLink {
     /// control loop: the daemon's direct path to the motors (an e-stop must not wait for a
     /// busy or stalled loop).
     pub estop: Option<EstopHook>,
+    /// The camera topic's thumbnails, when it is on.
+    pub camera: Option<CameraFeed>,
 }
+
+/// The thumbnails for `camera`. A `watch`: the link publishes each new one while connected,
+/// at QoS 1, and only once the broker has acknowledged every QoS 1 message sent before it (the
+/// previous thumbnail, events, the route). While something is unacknowledged (the link is
+/// slower than the thumbnails: a radio, a congested broker), and while offline, a new
+/// thumbnail is dropped and counted (`ThumbnailCounters::dropped_link`), never queued. Waiting
+/// for the broker's PUBACK rather than for the local socket matters: the kernel's send buffer
+/// takes megabytes at once, and thumbnails queued there would delay telemetry and events by
+/// seconds on a slow link; this way at most one thumbnail is ahead of them. And after an
+/// acknowledgement the link waits as long again as the thumbnail took to be acknowledged
+/// before it sends the next (a fast link: milliseconds, no effect at 2 Hz), so on a slow link
+/// the camera takes at most about half of it and telemetry keeps the rest.
+pub struct CameraFeed {
+    pub thumbnails: watch::Receiver<Option<Arc<Thumbnail>>>,
+    pub counters: Arc<ThumbnailCounters>,
+}
+
+/// The broker's PUBACKs as the event loop counts them, and when the last came (ms since the
+/// link started).
+struct Acks {
+    count: AtomicU64,
+    last_ms: AtomicU64,
+    epoch: std::time::Instant,
+}
+
+impl Default for Acks {
+    fn default() -> Self {
+        Self {
+            count: AtomicU64::new(0),
+            last_ms: AtomicU64::new(0),
+            epoch: std::time::Instant::now(),
+        }
+    }
+}
+
+impl Acks {
+    fn record(&self) {
+        self.last_ms.store(self.now_ms(), Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn count(&self) -> u64 {
+        self.count.load(Ordering::Relaxed)
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.epoch.elapsed().as_millis() as u64
+    }
+}
+
+/// How long the link waits for the acknowledgements before it assumes they were lost with a
+/// broken connection (and stops waiting for them).
+const CAMERA_ACK_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// The direct e-stop path: engages the motor side's latch.
 pub type EstopHook = Arc<dyn Fn() + Send + Sync>;
@@ -266,7 +325,13 @@ impl RemoteLink {
             events,
             clock: wall_clock(),
             estop: None,
+            camera: None,
         }
+    }
+
+    pub fn with_camera(mut self, camera: CameraFeed) -> Self {
+        self.camera = Some(camera);
+        self
     }
 
     pub fn with_clock(mut self, clock: Clock) -> Self {
@@ -334,10 +399,12 @@ pub async fn run(
     // One delay per `NetEvent::Lost`, and the event loop waits for it before the next.
     let (reconnect_tx, reconnect_rx) = mpsc::channel(1);
     let stop = CancellationToken::new();
+    let acked = Arc::new(Acks::default());
     let task = AbortOnDrop(tokio::spawn(drive_eventloop(
         eventloop,
         net_tx,
         reconnect_rx,
+        acked.clone(),
         stop.clone(),
     )));
     let RemoteLink {
@@ -346,6 +413,7 @@ pub async fn run(
         events,
         clock,
         estop,
+        camera,
     } = link;
     let config = LinkConfig {
         robot_id: settings.robot_id.clone(),
@@ -362,11 +430,29 @@ pub async fn run(
         client,
         reconnect: reconnect_tx,
         daemon_gone: false,
+        qos1_sent: 0,
+        acked,
+        camera_counters: camera.as_ref().map(|c| c.counters.clone()),
+        camera_sent_at: None,
     };
-    let result = shell.serve(&cancel, net_rx, &stop, telemetry, events).await;
+    let thumbnails = camera.map(|c| c.thumbnails);
+    let result = shell
+        .serve(&cancel, net_rx, &stop, telemetry, events, thumbnails)
+        .await;
     stop.cancel();
     drop(task);
     info!(counters = ?shell.machine.counters(), "mqtt link stopped");
+    if let Some(c) = &shell.camera_counters {
+        info!(
+            sent = counter::get(&c.sent),
+            sent_bytes = counter::get(&c.sent_bytes),
+            dropped_link = counter::get(&c.dropped_link),
+            dropped_busy = counter::get(&c.dropped_busy),
+            encode_mean_us = c.mean_encode_us(),
+            encode_max_us = counter::get(&c.encode_us_max),
+            "camera topic"
+        );
+    }
     result
 }
 
@@ -419,6 +505,7 @@ async fn drive_eventloop(
     mut eventloop: EventLoop,
     net: mpsc::Sender<NetEvent>,
     mut reconnect: mpsc::Receiver<Duration>,
+    acked: Arc<Acks>,
     stop: CancellationToken,
 ) {
     loop {
@@ -433,6 +520,11 @@ async fn drive_eventloop(
                 payload: p.payload.to_vec(),
                 retained: p.retain,
             },
+            // The broker has a QoS 1 publish: what lets the next thumbnail go.
+            Ok(rumqttc::Event::Incoming(Packet::PubAck(_))) => {
+                acked.record();
+                continue;
+            }
             Ok(rumqttc::Event::Outgoing(Outgoing::Disconnect)) => {
                 drain_until_broker_closes(&mut eventloop, &stop).await;
                 let _ = net.send(NetEvent::Closed).await;
@@ -506,6 +598,13 @@ struct Link {
     /// Reconnect delays to the event-loop task.
     reconnect: mpsc::Sender<Duration>,
     daemon_gone: bool,
+    /// QoS 1 publishes queued on the client so far, and (from the event loop) PUBACKs
+    /// received: the difference is what the broker has not acknowledged yet.
+    qos1_sent: u64,
+    acked: Arc<Acks>,
+    camera_counters: Option<Arc<ThumbnailCounters>>,
+    /// When the last thumbnail was published (`Acks`' clock).
+    camera_sent_at: Option<u64>,
 }
 
 impl Link {
@@ -516,6 +615,7 @@ impl Link {
         stop: &CancellationToken,
         mut telemetry: watch::Receiver<Option<Telemetry>>,
         mut events: broadcast::Receiver<Event>,
+        mut thumbnails: Option<watch::Receiver<Option<Arc<Thumbnail>>>>,
     ) -> Result<(), RemoteError> {
         let settings_err = |p: crate::config::Problem| RemoteError::Settings(p.to_string());
         let telemetry_period =
@@ -573,6 +673,20 @@ impl Link {
                 _ = telemetry_tick.tick(), if self.machine.is_connected() => {
                     self.step(|m, _, out| m.on_telemetry_tick(telemetry.borrow().as_ref(), out));
                 }
+                changed = async {
+                    match thumbnails.as_mut() {
+                        Some(rx) => rx.changed().await,
+                        None => std::future::pending().await,
+                    }
+                } => match (changed, thumbnails.as_mut()) {
+                    (Ok(()), Some(rx)) => {
+                        let thumb = rx.borrow_and_update().clone();
+                        if let Some(thumb) = thumb {
+                            self.on_thumbnail(&thumb);
+                        }
+                    }
+                    _ => thumbnails = None,
+                },
                 _ = route_tick.tick() => self.step(|m, now, out| m.on_route_tick(now, out)),
                 _ = housekeeping.tick() => self.step(|m, now, out| m.tick(now, out)),
                 // Last in the biased order: a flood of incoming commands cannot starve the
@@ -600,6 +714,54 @@ impl Link {
         }
     }
 
+    /// Publishes a thumbnail, or drops it (offline, or something not yet acknowledged).
+    fn on_thumbnail(&mut self, thumb: &Thumbnail) {
+        let Some(counters) = self.camera_counters.clone() else {
+            return;
+        };
+        if !self.machine.is_connected() {
+            counter::bump(&counters.dropped_link);
+            return;
+        }
+        let acked = self.acked.count();
+        let now_ms = self.acked.now_ms();
+        if self.qos1_sent > acked {
+            let waited_ms = self
+                .camera_sent_at
+                .map_or(u64::MAX, |t| now_ms.saturating_sub(t));
+            if waited_ms < CAMERA_ACK_TIMEOUT.as_millis() as u64 {
+                counter::bump(&counters.dropped_link);
+                return;
+            }
+            // Lost with a connection (or never to come): count from here on.
+            self.qos1_sent = acked;
+        } else if let Some(sent_ms) = self.camera_sent_at {
+            // Everything acknowledged: rest as long as the last round took.
+            let acked_ms = self.acked.last_ms.load(Ordering::Relaxed);
+            let round_ms = acked_ms.saturating_sub(sent_ms);
+            if now_ms < acked_ms + round_ms {
+                counter::bump(&counters.dropped_link);
+                return;
+            }
+        }
+        let payload = thumb.to_payload();
+        let bytes = payload.len() as u64;
+        match self.client.try_publish(
+            self.settings.topic("camera"),
+            QoS::AtLeastOnce,
+            false,
+            payload,
+        ) {
+            Ok(()) => {
+                self.qos1_sent += 1;
+                self.camera_sent_at = Some(now_ms);
+                counter::bump(&counters.sent);
+                counter::add(&counters.sent_bytes, bytes);
+            }
+            Err(_) => counter::bump(&counters.dropped_link),
+        }
+    }
+
     /// Feeds one input to the machine (telling it how much room the daemon has) and performs
     /// what it asks for.
     fn step(&mut self, input: impl FnOnce(&mut LinkMachine, Now, &mut Vec<Action>)) {
@@ -612,7 +774,12 @@ impl Link {
 
     fn on_net(&mut self, ev: NetEvent) {
         match ev {
-            NetEvent::Connected => self.step(|m, _, out| m.on_connected(out)),
+            NetEvent::Connected => {
+                // A new session: what the old one left unacknowledged will not be (clean
+                // session), so the thumbnails do not wait for it.
+                self.qos1_sent = self.acked.count();
+                self.step(|m, _, out| m.on_connected(out))
+            }
             NetEvent::Lost(reason) => self.step(|m, _, out| m.on_disconnected(&reason, out)),
             NetEvent::Message {
                 topic,
@@ -645,6 +812,7 @@ impl Link {
                     } => {
                         let topic = self.settings.topic(topic_suffix);
                         match self.client.try_publish(topic, qos_of(qos), retain, payload) {
+                            Ok(()) if qos == Qos::AtLeastOnce => self.qos1_sent += 1,
                             Ok(()) => {}
                             Err(ClientError::TryRequest(_)) | Err(ClientError::Request(_)) => {
                                 self.machine
