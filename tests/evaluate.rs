@@ -553,11 +553,14 @@ fn shifted_model() -> PathBuf {
 
 #[test]
 fn two_models_give_one_block_each_equal_to_their_single_runs() {
+    // One sequence of each kind (sequence i is kind i mod 5): every kind row, at half the
+    // frames of the whole set, since the command runs six model passes here.
     let set = random_set();
+    let seqs: Vec<PathBuf> = (0..5).map(|i| set.join(format!("seq_{i:04}"))).collect();
+    let inputs: Vec<&str> = seqs.iter().map(|p| s(p)).collect();
     let shifted = shifted_model();
-    let both: serde_json::Value = serde_json::from_str(&ok(&[
-        "evaluate",
-        s(set),
+    let run = |extra: &[&str]| ok(&[&["evaluate"], &inputs[..], extra].concat());
+    let both: serde_json::Value = serde_json::from_str(&run(&[
         "--model",
         "thesis",
         "--model",
@@ -571,16 +574,9 @@ fn two_models_give_one_block_each_equal_to_their_single_runs() {
     let models = both["models"].as_array().expect("models");
     assert_eq!(models.len(), 2);
     for (block, model) in models.iter().zip(["thesis", s(&shifted)]) {
-        let mut single: serde_json::Value = serde_json::from_str(&ok(&[
-            "evaluate",
-            s(set),
-            "--model",
-            model,
-            "--by",
-            "kind",
-            "--json",
-        ]))
-        .expect("json");
+        let mut single: serde_json::Value =
+            serde_json::from_str(&run(&["--model", model, "--by", "kind", "--json"]))
+                .expect("json");
         // The single-model shape is the block plus the threshold.
         assert_eq!(single["threshold"].as_f64(), Some(0.55));
         single.as_object_mut().expect("object").remove("threshold");
@@ -589,9 +585,7 @@ fn two_models_give_one_block_each_equal_to_their_single_runs() {
     // Two different models, two different results.
     assert_ne!(models[0]["totals"]["mse"], models[1]["totals"]["mse"]);
     // Markdown: the totals table has a row per model, the kind table one per kind and model.
-    let md = ok(&[
-        "evaluate",
-        s(set),
+    let md = run(&[
         "--model",
         "thesis",
         "--model",
@@ -602,14 +596,15 @@ fn two_models_give_one_block_each_equal_to_their_single_runs() {
     ]);
     let mse_cell = |v: &serde_json::Value| format!("{:.5}", v.as_f64().expect("mse"));
     for (i, model) in ["thesis", s(&shifted)].into_iter().enumerate() {
+        assert_eq!(group_rows(&models[i], "kind").len(), 5, "one row per kind");
         let total = format!(
-            "| {model} | 10 | 910 | {} |",
+            "| {model} | 5 | 455 | {} |",
             mse_cell(&models[i]["totals"]["mse"])
         );
         assert!(md.contains(&total), "{total:?} in {md}");
         for g in group_rows(&models[i], "kind") {
             let row = format!(
-                "| {} | {model} | 2 | 182 | {} |",
+                "| {} | {model} | 1 | 91 | {} |",
                 g["value"].as_str().expect("value"),
                 mse_cell(&g["totals"]["mse"])
             );
