@@ -7,12 +7,12 @@
 
 use super::data::{Role, VideoSets, VIDEOS};
 use super::doc::{num, sci, Doc};
-use super::presence::{presence_on, trend_row, VideoPresence};
+use super::presence::{presence_on, trend_row, two_networks_figure, VideoPresence};
 use super::training::TrainingStudy;
 use super::trend::Trend;
 use super::ReportError;
 use crate::perception::mlp::{DescriptorGroup, InputMask, PresenceNet};
-use crate::plot::{Color, Dash, Figure, LegendPos, Marker, Panel, Series};
+use crate::plot::{Color, Figure, LegendPos, Marker, Panel, Series};
 use std::path::Path;
 
 /// The three groups in the thesis' order of discussion.
@@ -308,30 +308,12 @@ pub fn write_scd(doc: &mut Doc, dir: &Path, s: &ScdStudy) -> Result<(), ReportEr
         ],
         rows,
     );
-    let mut fig = Figure::new(1000, 700).title("DCD vs SCD colour features: presence");
-    for label in ["E", "r1"] {
-        let vi = video_index(label);
-        fig.push(
-            Panel::new()
-                .title(&format!("Video {label}"))
-                .x_label("frame")
-                .y_label("presence")
-                .y_range(0.0, 1.05)
-                .legend(LegendPos::OutsideRight)
-                .series(Series::line_y("DCD network", &s.dcd_presence.0[vi].presence).width(2.0))
-                .series(
-                    Series::line_y("SCD network", &s.scd_presence.0[vi].presence)
-                        .width(2.0)
-                        .color(Color::palette(2)),
-                )
-                .series(
-                    Series::line_y("desired", &s.dcd_presence.0[vi].desired)
-                        .dash(Dash::Dashed)
-                        .color(Color::palette(1)),
-                ),
-        );
-    }
-    fig.save(dir.join("scd_compare.svg"))?;
+    two_networks_figure(
+        "DCD vs SCD colour features: presence",
+        ("DCD network", &s.dcd_presence.0),
+        ("SCD network", &s.scd_presence.0),
+    )
+    .save(dir.join("scd_compare.svg"))?;
     doc.figure(
         "scd_compare.svg",
         "The DCD and SCD networks on video E and r1",

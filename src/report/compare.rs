@@ -6,14 +6,13 @@
 
 use super::data::{VideoSets, VIDEOS};
 use super::doc::{num, opt, Doc};
-use super::presence::{presence_on, VideoPresence};
+use super::presence::{presence_on, two_networks_figure, VideoPresence};
 use super::table6::Table6;
 use super::trend::Trend;
 use super::ReportError;
 use crate::perception::features::FeatureSettings;
 use crate::perception::model::Model;
 use crate::perception::pipeline::model_dcd_path;
-use crate::plot::{Color, Dash, Figure, LegendPos, Panel, Series};
 use std::path::Path;
 
 /// The feature settings a model's features are computed with (as the perception stage reads
@@ -108,32 +107,12 @@ pub fn write(doc: &mut Doc, dir: &Path, c: &Comparison, t6: &Table6) -> Result<(
         ],
         rows,
     );
-    let mut fig = Figure::new(1000, 700).title("Thesis and robust models: presence");
-    for label in ["E", "r1"] {
-        let Some(vi) = VIDEOS.iter().position(|v| v.label == label) else {
-            continue;
-        };
-        fig.push(
-            Panel::new()
-                .title(&format!("Video {label}"))
-                .x_label("frame")
-                .y_label("presence")
-                .y_range(0.0, 1.05)
-                .legend(LegendPos::OutsideRight)
-                .series(Series::line_y("thesis", &c.thesis.0[vi].presence).width(2.0))
-                .series(
-                    Series::line_y("robust", &c.robust.0[vi].presence)
-                        .width(2.0)
-                        .color(Color::palette(2)),
-                )
-                .series(
-                    Series::line_y("desired", &c.thesis.0[vi].desired)
-                        .dash(Dash::Dashed)
-                        .color(Color::palette(1)),
-                ),
-        );
-    }
-    fig.save(dir.join("models_compare.svg"))?;
+    two_networks_figure(
+        "Thesis and robust models: presence",
+        ("thesis", &c.thesis.0),
+        ("robust", &c.robust.0),
+    )
+    .save(dir.join("models_compare.svg"))?;
     doc.figure(
         "models_compare.svg",
         "The thesis and the robust model on video E and r1",

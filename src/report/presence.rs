@@ -132,6 +132,44 @@ pub fn trend_row(name: &str, frames: usize, t: &Trend, thesis: &str) -> Vec<Stri
     ]
 }
 
+/// Two networks' presence against the desired one on videos E and r1, a panel each: the
+/// figure of the SCD study and of the thesis-vs-robust comparison.
+pub fn two_networks_figure(
+    title: &str,
+    (a_name, a): (&str, &[VideoPresence]),
+    (b_name, b): (&str, &[VideoPresence]),
+) -> Figure {
+    let mut fig = Figure::new(1000, 700).title(title);
+    for label in ["E", "r1"] {
+        let Some(vi) = VIDEOS.iter().position(|v| v.label == label) else {
+            continue;
+        };
+        let (Some(pa), Some(pb)) = (a.get(vi), b.get(vi)) else {
+            continue;
+        };
+        fig.push(
+            Panel::new()
+                .title(&format!("Video {label}"))
+                .x_label("frame")
+                .y_label("presence")
+                .y_range(0.0, 1.05)
+                .legend(LegendPos::OutsideRight)
+                .series(Series::line_y(a_name, &pa.presence).width(2.0))
+                .series(
+                    Series::line_y(b_name, &pb.presence)
+                        .width(2.0)
+                        .color(Color::palette(2)),
+                )
+                .series(
+                    Series::line_y("desired", &pa.desired)
+                        .dash(Dash::Dashed)
+                        .color(Color::palette(1)),
+                ),
+        );
+    }
+    fig
+}
+
 fn video_figure(label: &str, net: &PresenceNet, d: &Dataset, p: &VideoPresence) -> Figure {
     let scaled = scaled_features(net, d);
     let mut raw = Panel::new()
