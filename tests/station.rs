@@ -7,8 +7,8 @@
 //! map, the e-stop button stops the robot within 300 ms (the daemon's own telemetry says
 //! `estop` and speed 0), waypoints clicked on the map reach the robot, a held arrow key
 //! drives it in manual mode (with the page's heartbeat), a second tab shows the same state,
-//! and a broker restart shows "offline" and then recovers. A second test, without a browser,
-//! puts the camera topic on a slow link.
+//! and a broker restart or the robot's stop (SIGTERM) shows "offline" and then recovers. A
+//! second test, without a browser, puts the camera topic on a slow link.
 //!
 //! Without chromium and chromium-driver installed: in CI (`CI` set) the test fails saying
 //! what to install, so a CI machine that lost the packages cannot pass silently; on a
@@ -158,7 +158,8 @@ struct Rig {
     page: Session,
     _driver: Driver,
     _station: Proc,
-    _daemon: Proc,
+    /// `None` only while the test has stopped the robot.
+    daemon: Option<Proc>,
     broker: Option<Broker>,
     broker_port: u16,
     url: String,
@@ -188,7 +189,7 @@ fn rig(name: &str, width: u32, height: u32) -> Rig {
     Rig {
         broker: Some(broker),
         broker_port,
-        _daemon: daemon,
+        daemon: Some(daemon),
         _station: station,
         _driver: driver,
         page,
@@ -430,6 +431,42 @@ fn the_station_shows_the_robot_and_its_estop_stops_it_within_300_ms() {
         "the first tab online too",
         "return document.body.dataset.online === 'true';",
         Duration::from_secs(3),
+    );
+
+    // The robot goes away (SIGTERM: it publishes `offline` before it exits): the page says so,
+    // naming the robot, and a new daemon brings it back.
+    let pid = r.daemon.as_ref().expect("the daemon runs").0.id();
+    let term = Command::new("kill")
+        .args(["-TERM", &pid.to_string()])
+        .status()
+        .expect("kill");
+    assert!(term.success(), "SIGTERM to the daemon");
+    let gone = Instant::now();
+    page.wait_for(
+        "offline after the robot stopped",
+        "const b = document.getElementById('offline').textContent; \
+         return document.body.dataset.online === 'false' && b.includes('robot');",
+        Duration::from_secs(5),
+    );
+    eprintln!(
+        "robot offline shown {} ms after SIGTERM",
+        gone.elapsed().as_millis()
+    );
+    r.daemon = Some(spawn_daemon(
+        r.broker_port,
+        &r.dir.join("daemon-again.log"),
+        &[],
+    ));
+    let back = Instant::now();
+    page.wait_for(
+        "online again after the robot restarted",
+        "return document.body.dataset.online === 'true' \
+         && !document.getElementById('telepanel').classList.contains('stale');",
+        Duration::from_secs(20),
+    );
+    eprintln!(
+        "online again {} ms after the robot restarted",
+        back.elapsed().as_millis()
     );
     eprintln!("tests/station.rs: {:.1} s", started.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&r.dir);
