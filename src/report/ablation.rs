@@ -7,7 +7,7 @@
 
 use super::data::{Role, VideoSets, VIDEOS};
 use super::doc::{num, sci, Doc};
-use super::presence::{presence_on, trend_row, two_networks_figure, VideoPresence};
+use super::presence::{presence_on, trend_headers, trend_row, two_networks_figure, VideoPresence};
 use super::training::TrainingStudy;
 use super::trend::Trend;
 use super::ReportError;
@@ -294,20 +294,7 @@ pub fn write_scd(doc: &mut Doc, dir: &Path, s: &ScdStudy) -> Result<(), ReportEr
         &s.scd_presence.1,
         "-",
     ));
-    doc.table(
-        &[
-            "video, colour",
-            "frames",
-            "MSE",
-            "correlation",
-            "slope similarity",
-            "fitted slope / frame",
-            "desired slope / frame",
-            "slope ratio",
-            "thesis",
-        ],
-        rows,
-    );
+    doc.table(&trend_headers("video, colour"), rows);
     two_networks_figure(
         "DCD vs SCD colour features: presence",
         ("DCD network", &s.dcd_presence.0),

@@ -86,20 +86,7 @@ pub fn write(
         &pooled,
         "figure 58 (video K)",
     ));
-    doc.table(
-        &[
-            "video",
-            "frames",
-            "MSE",
-            "correlation",
-            "slope similarity",
-            "fitted slope / frame",
-            "desired slope / frame",
-            "slope ratio",
-            "thesis",
-        ],
-        rows,
-    );
+    doc.table(&trend_headers("video"), rows);
     for ((v, p), d) in VIDEOS.iter().zip(&per).zip(&sets.sets) {
         // Video E, the test the thesis discusses most, as PNG (the README shows it); the
         // others as SVG.
@@ -117,7 +104,22 @@ pub fn write(
     Ok((per, pooled))
 }
 
-/// One row of a measures table.
+/// The columns of a measures table whose rows [`trend_row`] writes, the first named `first`.
+pub fn trend_headers(first: &str) -> [&str; 9] {
+    [
+        first,
+        "frames",
+        "MSE",
+        "correlation",
+        "slope similarity",
+        "fitted slope / frame",
+        "desired slope / frame",
+        "slope ratio",
+        "thesis",
+    ]
+}
+
+/// One row of a measures table ([`trend_headers`] are its columns).
 pub fn trend_row(name: &str, frames: usize, t: &Trend, thesis: &str) -> Vec<String> {
     vec![
         name.to_string(),
