@@ -616,7 +616,9 @@ fn on_a_slow_link_thumbnails_are_dropped_and_telemetry_stays_fresh() {
         assert_eq!(img.width(), 160);
     }
     // The link keeps up with telemetry: no backlog builds (queued thumbnails would add about
-    // 0.7 s of lag per second).
+    // 0.7 s of lag per second, over 3.5 s by the second half). One thumbnail in flight (about
+    // 2 kB, 0.7 s at 3 kB/s) plus the telemetry before it may delay a message by up to about
+    // 1.8 s (seen once in CI at load 1.5), so the bound sits between the two.
     assert!(
         lags_ms.len() >= 15,
         "telemetry arrives: {} messages",
@@ -627,6 +629,6 @@ fn on_a_slow_link_thumbnails_are_dropped_and_telemetry_stays_fresh() {
         .max()
         .copied()
         .unwrap_or(u64::MAX);
-    assert!(late < 1500, "telemetry {late} ms late in the second half");
+    assert!(late < 2500, "telemetry {late} ms late in the second half");
     let _ = std::fs::remove_dir_all(&dir);
 }
