@@ -204,9 +204,9 @@ enum Command {
         /// docs/performance.md); default: the path the model records.
         #[arg(long, value_name = "PATH", value_parser = ["exact", "fast"])]
         dcd_path: Option<String>,
-        /// Threads one frame's descriptors may use (1-3; 0 = the available cores). The
+        /// Threads describing frames at once (1-4; 0 = the available cores, at most 4). The
         /// output is the same whatever the count.
-        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=3))]
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=4))]
         threads: u32,
     },
     /// Runs one model (or several: repeat `--model`) over many labelled sequences in
@@ -436,7 +436,10 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             dcd_path,
             threads,
         } => {
-            let threads = odbot::config::frame_threads(threads);
+            let threads = match threads {
+                0 => odbot::perception::ahead::default_workers(),
+                n => n as usize,
+            };
             let refresh = refresh_reference
                 .map(|r| odbot::cli::presence::parse_refresh(&r))
                 .transpose()

@@ -14,6 +14,7 @@
 use super::{Classify, CliError};
 use crate::eval::sequence::BinaryScores;
 use crate::eval::truth::{read_labels, Labels};
+use crate::perception::ahead::DescribeAhead;
 use crate::perception::features::{smooth, Features, FEATURE_NAMES};
 use crate::perception::mlp::InputMask;
 use crate::perception::model::{self, Model};
@@ -21,6 +22,7 @@ use crate::perception::pipeline::{Perception, RefreshPolicy};
 use crate::perception::train::slope_similarity;
 use crate::plot::{Dash, Figure, Panel, Series};
 use crate::video::frames_dir::FrameDir;
+use crate::video::Frame;
 use anyhow::Context;
 use std::io::Write;
 use std::path::Path;
@@ -149,7 +151,7 @@ pub struct PresenceArgs<'a> {
     pub threshold: f64,
     /// DCD path of the features (`--dcd-path`); `None` = the one the model records.
     pub dcd_path: Option<crate::vision::dcd::fast::DcdPath>,
-    /// Threads one frame's descriptors may use (`--threads`, resolved: at least 1).
+    /// Threads describing frames at once (`--threads`, resolved: at least 1).
     pub threads: usize,
 }
 
@@ -177,10 +179,11 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let truth = find_truth(args.input, args.truth).bad_input()?;
     let mut perception =
         Perception::with_dcd_path(&model, args.zero, args.refresh, args.dcd_path).bad_input()?;
-    perception.set_threads(args.threads);
-    // Decoding overlaps with perception: two frames ahead at most.
-    let source =
+    // Decoding overlaps with perception (two frames ahead at most), and `threads` frames are
+    // described at once: the same presences, in frame order.
+    let decoded =
         crate::video::ahead::DecodeAhead::new(crate::video::open(args.input).bad_input()?, 2);
+    let source = DescribeAhead::new(decoded, |f: &Frame| &f.image, &perception, args.threads);
     let mut csv: Box<dyn Write> = match args.csv {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p)
@@ -194,15 +197,15 @@ pub fn run(args: PresenceArgs) -> Result<(), CliError> {
     let mut presence: Vec<f64> = Vec::new();
     let mut failure = None;
     let t0 = std::time::Instant::now();
-    for frame in source {
-        let frame = match frame {
+    for item in source {
+        let (frame, described) = match item {
             Ok(f) => f,
             Err(e) => {
                 failure = Some(anyhow::Error::from(e));
                 break;
             }
         };
-        match perception.process(&frame.image) {
+        match perception.process_described(described) {
             Ok(r) => {
                 let f = r.features;
                 writeln!(

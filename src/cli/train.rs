@@ -12,7 +12,7 @@ use crate::perception::features::FeatureSettings;
 use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
 use crate::perception::model::MAX_SMOOTHING_FRAMES;
 use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
-use crate::plot::{Dash, Figure, Panel, Series};
+use crate::plot::Figure;
 use crate::recipe::{self, DataPlan, Recipe, RecipeName};
 use anyhow::Context;
 use std::path::PathBuf;
@@ -195,15 +195,8 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         };
         let train_out = response(&data.train, &mut est);
         let val_out = response(&data.validation, &mut est);
-        let panel = |title: &str, out: &[f64], desired: &[f64]| {
-            Panel::new()
-                .title(title)
-                .x_label("frame")
-                .y_label("presence")
-                .y_range(0.0, 1.05)
-                .series(Series::line_y("network", out).width(2.0))
-                .series(Series::line_y("desired", desired).dash(Dash::Dashed))
-        };
+        // The report's panel, so both figures of a network's response look the same.
+        let panel = crate::report::training::response_panel;
         Figure::new(900, 700)
             .title(&format!(
                 "Selected network: 5-{h}-{h}-1, seed {seed}",

@@ -13,7 +13,7 @@ use crate::control::Perceived;
 use crate::io::camera::capture::LatestFrame;
 use crate::io::counter;
 use crate::perception::features::FeatureError;
-use crate::perception::pipeline::Perception;
+use crate::perception::pipeline::{Described, Perception};
 use crate::vision::RgbImage;
 use std::sync::Arc;
 use std::time::Instant;
@@ -22,14 +22,34 @@ use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 /// The presence reading of one frame: the centre, and the sides when the stage has them
-/// enabled (a failed side reading is logged and left out; the centre still counts). Shared
-/// with replay, so a fixture is perceived exactly as the live thread perceives.
+/// enabled (a failed side reading is logged and left out; the centre still counts).
 pub fn reading(
     perception: &mut Perception,
     image: &RgbImage,
     seq: u64,
 ) -> Result<PresenceReading, FeatureError> {
     let r = perception.process(image)?;
+    Ok(with_sides(perception, image, r.presence, seq))
+}
+
+/// [`reading`] of a frame described ahead (replay): the same reading, so a fixture is
+/// perceived exactly as the live thread perceives.
+pub fn reading_described(
+    perception: &mut Perception,
+    described: Described,
+    image: &RgbImage,
+    seq: u64,
+) -> Result<PresenceReading, FeatureError> {
+    let r = perception.process_described(described)?;
+    Ok(with_sides(perception, image, r.presence, seq))
+}
+
+fn with_sides(
+    perception: &mut Perception,
+    image: &RgbImage,
+    centre: f64,
+    seq: u64,
+) -> PresenceReading {
     let (left, right) = match perception.process_sides(image) {
         Some(Ok(s)) => (Some(s.left), Some(s.right)),
         Some(Err(e)) => {
@@ -38,11 +58,11 @@ pub fn reading(
         }
         None => (None, None),
     };
-    Ok(PresenceReading {
-        centre: r.presence,
+    PresenceReading {
+        centre,
         left,
         right,
-    })
+    }
 }
 
 /// Runs until cancelled or the camera is gone.

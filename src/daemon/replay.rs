@@ -41,8 +41,9 @@ use crate::control::trace::TraceRecord;
 use crate::control::{Enu, LatLon, LocalFrame, Perceived};
 use crate::io::camera::Delivered;
 use crate::io::remote::command::{decode, DecodeContext};
+use crate::perception::ahead::DescribeAhead;
 use crate::perception::pipeline::Perception;
-use crate::video::{FrameProblem, VideoError};
+use crate::video::{Frame, FrameProblem, VideoError};
 use std::path::Path;
 
 /// Counts of one replay.
@@ -188,7 +189,12 @@ pub fn replay_recording(
         out.mission_complete
     };
     let mut frames = Frames {
-        video: crate::video::ahead::DecodeAhead::new(video, 2),
+        video: DescribeAhead::new(
+            crate::video::ahead::DecodeAhead::new(video, 2),
+            |f: &Frame| &f.image,
+            &perception,
+            crate::perception::ahead::default_workers(),
+        ),
         video_path: &video_path,
         frames_csv: &frames_csv,
         perception: &mut perception,
@@ -287,9 +293,10 @@ impl TickSchedule {
 /// The fixture's video in step with `frames.csv`, and the perception stage that reads it (the
 /// replay's stand-in for the camera and perception threads).
 struct Frames<'a> {
-    /// Decoded a frame ahead on a thread of its own: decoding a PNG overlaps with
-    /// perceiving the previous one.
-    video: crate::video::ahead::DecodeAhead,
+    /// Decoded a frame ahead on a thread of its own (decoding a PNG overlaps with
+    /// perceiving the previous one), and described ahead on the cores: the same descriptors
+    /// in the same order, so the same trace.
+    video: DescribeAhead<crate::video::ahead::DecodeAhead, Frame, VideoError>,
     video_path: &'a Path,
     frames_csv: &'a Path,
     perception: &'a mut Perception,
@@ -343,11 +350,12 @@ impl Frames<'_> {
             Some(Err(e)) => return Err(ReplayError::at(self.video_path, None, e.to_string())),
             Some(Ok(f)) => f,
         };
+        let (f, described) = f;
         if let Some(r) = record {
             let delivered = Delivered::of_stored(f.stored.as_ref());
             r.video.push(row.frame, row.t_ms, &f.image, delivered)?;
         }
-        match super::perceive::reading(self.perception, &f.image, row.frame) {
+        match super::perceive::reading_described(self.perception, described, &f.image, row.frame) {
             Ok(presence) => {
                 counts.frames += 1;
                 Ok(Some(Perceived {

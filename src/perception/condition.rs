@@ -97,18 +97,20 @@ impl Conditioner {
 /// 2x2 box average of `img` into `out` (`out` is `img`'s size halved, rounded down; an odd last
 /// row or column is dropped).
 fn halve_into(img: &RgbImage, out: &mut RgbImage) {
-    let (w, ow, oh) = (img.width(), out.width(), out.height());
-    let src = img.data();
-    let dst = out.data_mut();
-    for y in 0..oh {
-        let r0 = &src[(2 * y) * w * 3..(2 * y + 1) * w * 3];
-        let r1 = &src[(2 * y + 1) * w * 3..(2 * y + 2) * w * 3];
-        let d = &mut dst[y * ow * 3..(y + 1) * ow * 3];
-        for x in 0..ow {
+    let (w, ow) = (img.width(), out.width());
+    let (src, dst) = (img.data(), out.data_mut());
+    // Exact chunks (two source rows per output row, six source bytes per output pixel and row)
+    // keep bounds checks out of the loop; an odd last row or column falls in no chunk.
+    let pairs = src.chunks_exact(2 * w * 3).map(|rows| rows.split_at(w * 3));
+    for (d, (r0, r1)) in dst.chunks_exact_mut(ow * 3).zip(pairs) {
+        for ((d, a), b) in d
+            .chunks_exact_mut(3)
+            .zip(r0.chunks_exact(6))
+            .zip(r1.chunks_exact(6))
+        {
             for c in 0..3 {
-                let (a, b) = (6 * x + c, 6 * x + 3 + c);
-                let sum = r0[a] as u16 + r0[b] as u16 + r1[a] as u16 + r1[b] as u16;
-                d[3 * x + c] = ((sum + 2) / 4) as u8;
+                let sum = a[c] as u16 + a[c + 3] as u16 + b[c] as u16 + b[c + 3] as u16;
+                d[c] = ((sum + 2) / 4) as u8;
             }
         }
     }
@@ -169,6 +171,31 @@ mod tests {
         assert_eq!((out.width(), out.height()), (32, 33));
         // Block (x 2..4, y 4..6): R = 6, 7, 7, 8 -> 7; G 10; B (0 + 3 + 0 + 3) / 4 = 1.5 -> 2.
         assert_eq!(out.pixel(1, 2), [7, 10, 2]);
+    }
+
+    #[test]
+    fn an_odd_last_row_and_column_are_dropped_and_every_block_is_its_rounded_mean() {
+        let img = RgbImage::from_fn(65, 67, |x, y| {
+            let v = (x * 31 + y * 17) % 256;
+            [v as u8, (255 - v) as u8, ((x * y) % 256) as u8]
+        });
+        let mut c = Conditioner::new(Conditioning {
+            half_resolution: true,
+            normalize_gain: false,
+        });
+        let out = c.apply(&img);
+        assert_eq!((out.width(), out.height()), (32, 33));
+        for y in 0..33 {
+            for x in 0..32 {
+                let block = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                    .map(|(dx, dy)| img.pixel(2 * x + dx, 2 * y + dy));
+                let want: [u8; 3] = std::array::from_fn(|ch| {
+                    let sum: u32 = block.iter().map(|p| p[ch] as u32).sum();
+                    ((sum + 2) / 4) as u8
+                });
+                assert_eq!(out.pixel(x, y), want, "({x}, {y})");
+            }
+        }
     }
 
     #[test]

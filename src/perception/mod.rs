@@ -1,7 +1,10 @@
 //! Perception: from a camera frame to the obstacle presence in [0, 1] (thesis chapters 6 to
-//! 8). Pure computation: frames in, features and presence out; no clock, no threads, no I/O
-//! besides reading and writing the model file.
+//! 8). Pure computation: frames in, features and presence out; no clock and no I/O besides
+//! reading and writing the model file (threads only to split work whose result they do not
+//! change).
 //!
+//! - [`ahead`]: a stream's frames described on worker threads ahead of the stage (batch
+//!   commands).
 //! - [`condition`]: what the robust feature sets do to a frame before describing it (half
 //!   resolution, gain normalisation).
 //! - [`features`]: the Table 5 feature vector of a frame against the reference frame.
@@ -13,6 +16,7 @@
 //! - [`train`]: training of the candidate networks and the thesis' selection rule, called by
 //!   `odbot train`.
 
+pub mod ahead;
 pub mod condition;
 pub mod dataset;
 pub mod features;

@@ -8,7 +8,8 @@
 //! the reference, so slow changes of lighting and scenery do not accumulate into presence.
 
 use super::features::{
-    ColourDescriptor, FeatureError, FeatureExtractor, FeatureSettings, Features, FEATURE_SET,
+    ColourDescriptor, FeatureError, FeatureExtractor, FeatureSettings, Features, FrameDescriptors,
+    FEATURE_SET,
 };
 use super::mlp::{InputMask, PresenceEstimator};
 use super::model::{Model, MAX_SMOOTHING_FRAMES};
@@ -216,7 +217,6 @@ impl Perception {
 
     /// Features and presence of one frame.
     pub fn process(&mut self, img: &RgbImage) -> Result<FrameResult, FeatureError> {
-        let first = self.features.reference().is_none();
         // With more than one thread the sides are described beside the centre, now.
         let beside = self.features.threads() > 1;
         let described = match self.sides.as_mut() {
@@ -235,6 +235,47 @@ impl Perception {
             }
             None => self.features.describe(img),
         }?;
+        self.finish(described, Some(img))
+    }
+
+    /// A [`Describer`] with this stage's descriptor settings, the side regions included when
+    /// they are enabled (enable them first): for describing frames on other threads, ahead of
+    /// [`Perception::process_described`].
+    pub fn describer(&self) -> Describer {
+        let settings = self.features.settings();
+        Describer {
+            features: FeatureExtractor::new(settings),
+            sides: self.sides.as_ref().map(|_| SideExtractor::new(settings)),
+        }
+    }
+
+    /// [`Perception::process`] of a frame a [`Describer`] of this stage has described: the
+    /// same result, since a frame's descriptors depend on the frame alone (the reference, the
+    /// refresh and the smoothing window are all here). Then [`Perception::process_sides`]
+    /// matches the side descriptors `d` carries; a describer made before the sides were
+    /// enabled carries none, and the frame then has no side presence.
+    pub fn process_described(&mut self, d: Described) -> Result<FrameResult, FeatureError> {
+        let carries_sides = d.sides.is_some();
+        if let Some(s) = &mut self.sides {
+            s.described = d.sides;
+        }
+        let result = self.finish(d.centre?, None)?;
+        if let Some(s) = self.sides.as_mut().filter(|_| !carries_sides) {
+            s.last_whole = None;
+        }
+        Ok(result)
+    }
+
+    /// The part of [`Perception::process`] after the descriptors: features against the
+    /// reference, the network, the window and the reference policy. `img` is the frame, when
+    /// it is at hand, for describing the side reference if the sides were not described with
+    /// the centre.
+    fn finish(
+        &mut self,
+        described: FrameDescriptors,
+        img: Option<&RgbImage>,
+    ) -> Result<FrameResult, FeatureError> {
+        let first = self.features.reference().is_none();
         let features = self.features.features_of(&described)?;
         if let Some(s) = &mut self.sides {
             s.last_whole = Some(described.whole_dcd.clone());
@@ -266,19 +307,51 @@ impl Perception {
         })
     }
 
-    /// With sides enabled, describes `img`'s side regions (after the conditioning the centre
-    /// went through) as the side reference.
-    fn take_side_reference(&mut self, img: &RgbImage) -> Result<(), FeatureError> {
+    /// With sides enabled, makes this frame's side descriptors the side reference: the ones
+    /// described with the centre, or else `img`'s side regions (after the conditioning the
+    /// centre went through). Without either, the next frame whose sides are matched becomes
+    /// the side reference.
+    fn take_side_reference(&mut self, img: Option<&RgbImage>) -> Result<(), FeatureError> {
         if let Some(s) = &mut self.sides {
-            let d = match &s.described {
-                Some(Ok(d)) => d.clone(),
-                _ => s
+            let d = match (&s.described, img) {
+                (Some(Ok(d)), _) => d.clone(),
+                (_, Some(img)) => s
                     .extractor
                     .describe(self.features.last_conditioned().unwrap_or(img))?,
+                (_, None) => return Ok(()),
             };
             s.extractor.set_reference(d);
         }
         Ok(())
+    }
+}
+
+/// One frame's descriptors, made by a [`Describer`] for [`Perception::process_described`].
+pub struct Described {
+    centre: Result<FrameDescriptors, FeatureError>,
+    /// The side regions', when the describer has them.
+    sides: Option<Result<SideDescriptors, FeatureError>>,
+}
+
+/// Describes frames as its [`Perception`] does, but holds none of the stream's state (no
+/// reference, no window), so any number of them can describe the frames of one stream on
+/// other threads, in any order: the values are the same (`odbot presence` and replay
+/// describe a video's frames ahead, `perception::ahead`).
+pub struct Describer {
+    features: FeatureExtractor,
+    sides: Option<SideExtractor>,
+}
+
+impl Describer {
+    /// The frame's centre descriptors and, when the describer has them, its sides' (on the
+    /// same conditioned frame; not described when the centre failed).
+    pub fn describe(&mut self, img: &RgbImage) -> Described {
+        let centre = self.features.describe(img);
+        let sides = match (&mut self.sides, &centre) {
+            (Some(s), Ok(_)) => Some(s.describe(self.features.last_conditioned().unwrap_or(img))),
+            _ => None,
+        };
+        Described { centre, sides }
     }
 }
 

@@ -1047,7 +1047,9 @@ impl DcdExtractor {
             luv_keys_b: Vec::new(),
             rank: Vec::new(),
             tree: Tree::default(),
-            cache: vec![CACHE_EMPTY; 1 << cache_bits],
+            // Allocated by the first extraction: an extractor that is built and never used
+            // (a stage whose frames are described elsewhere) costs no 4 MiB of writes.
+            cache: Vec::new(),
         }
     }
 
@@ -1130,6 +1132,9 @@ impl DcdExtractor {
     /// colour `PREFETCH_AHEAD` places on is prefetched, so that the (hashed, so scattered)
     /// set reads overlap instead of waiting for memory one by one.
     fn convert_colours(&mut self) {
+        if self.cache.is_empty() {
+            self.cache = vec![CACHE_EMPTY; 1 << self.cache_bits];
+        }
         let (codes, counts) = (&self.rgb_code[..self.n_rgb], &self.rgb_n[..self.n_rgb]);
         self.grouped.clear();
         self.luv_keys.clear();
