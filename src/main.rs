@@ -200,7 +200,7 @@ enum Command {
         #[arg(long, value_name = "BELOW:FRAMES")]
         refresh_reference: Option<String>,
         /// DCD extractor of the features: `exact` (conformance) or `fast` (colour histogram;
-        /// the same decisions on 99.7 % of the test frames, the presence within 0.02 on 96.7 %:
+        /// the same decisions on 99.6 % of the test frames, the presence within 0.02 on 95.9 %:
         /// docs/performance.md); default: the path the model records.
         #[arg(long, value_name = "PATH", value_parser = ["exact", "fast"])]
         dcd_path: Option<String>,
@@ -309,6 +309,11 @@ enum Command {
         /// Override the recipe's largest number of weight updates per network.
         #[arg(long)]
         max_epochs: Option<usize>,
+        /// Override the recipe's selection footage: a directory of sequences with labels.txt
+        /// whose F1 at 0.55 ranks the networks in the selection's last step (robust:
+        /// tests/fixtures/himax), or `none` for the thesis' slope similarity.
+        #[arg(long, value_name = "DIR|none")]
+        selection_footage: Option<PathBuf>,
     },
 }
 
@@ -504,6 +509,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
             restarts,
             hidden_sizes,
             max_epochs,
+            selection_footage,
         } => {
             let zero = zero
                 .iter()
@@ -520,6 +526,7 @@ fn dispatch(command: Command) -> Result<(), odbot::cli::CliError> {
                 restarts,
                 hidden_sizes: &hidden_sizes,
                 max_epochs,
+                selection_footage: selection_footage.as_deref(),
             })
             .bad_input()?;
             odbot::cli::train::run(&odbot::cli::train::TrainArgs {

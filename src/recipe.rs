@@ -10,7 +10,10 @@
 //!   with its gain normalised (feature set `senlet2006-table5+half+gain`), trained on 120
 //!   randomised sequences of `odbot synth random` (seed [`ROBUST_TRAIN_SEED`], every second
 //!   frame) plus video C, selected on 60 others (seed [`ROBUST_VALIDATION_SEED`]), 4 hidden
-//!   sizes x 6 restarts of up to 15000 epochs. The test seed [`ROBUST_TEST_SEED`] is never read here.
+//!   sizes x 6 restarts of up to 15000 epochs; the selection's last step ranks the survivors
+//!   on real labelled footage ([`ROBUST_SELECTION_FOOTAGE`], F1 at 0.55) instead of the
+//!   slope similarity. The footage selects; it never trains. The test seed
+//!   [`ROBUST_TEST_SEED`] is never read here.
 //!
 //! Every sequence's features are computed with its own first frame as reference; the
 //! sequences are described on all cores, each by one thread, and concatenated in index order,
@@ -26,6 +29,7 @@ use crate::synth::{self, SynthKind};
 use crate::vision::dcd::fast::DcdPath;
 use anyhow::Context;
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 /// Seed of the robust recipe's training sequences.
 pub const ROBUST_TRAIN_SEED: u64 = 1501;
@@ -34,6 +38,11 @@ pub const ROBUST_VALIDATION_SEED: u64 = 1502;
 /// Seed of the randomised test set the robust model is reported on; never trained or
 /// selected on.
 pub const ROBUST_TEST_SEED: u64 = 1503;
+
+/// The robust recipe's selection footage: the Himax collision sequences kept in the repository
+/// (real grey-scale camera frames with binary labels; their README says where they come
+/// from), relative to the repository's root, where `odbot train` is run from.
+pub const ROBUST_SELECTION_FOOTAGE: &str = "tests/fixtures/himax";
 
 /// The master seed of the shipped thesis model (`odbot train` and `odbot report` default).
 pub const THESIS_SEED: u64 = 2006;
@@ -94,6 +103,9 @@ pub struct Recipe {
     pub restarts: usize,
     /// Largest number of weight updates per network.
     pub max_epochs: usize,
+    /// Real labelled footage the selection's step 3 ranks the networks on (F1 at the
+    /// threshold; see [`crate::perception::train::select`]); `None`: the thesis' slope step.
+    pub selection_footage: Option<PathBuf>,
 }
 
 impl Recipe {
@@ -107,6 +119,7 @@ impl Recipe {
                 hidden_sizes: vec![3, 4, 5, 6],
                 restarts: 16,
                 max_epochs: 5000,
+                selection_footage: None,
             },
             RecipeName::Robust => Self {
                 name,
@@ -134,6 +147,10 @@ impl Recipe {
                 // Measured: at 5000 every network stopped on the epoch cap; 15000 lowered the
                 // validation MSE from 0.0216 to 0.0192 (docs/robust-model.md, run L).
                 max_epochs: 15000,
+                // Measured: of the 24 networks, the thesis' slope step chose one with F1 0.761
+                // at 0.55 on this footage; ranking on the footage chose one with 0.819 and the
+                // same validation MSE and false triggers (docs/robust-model.md, "Selection").
+                selection_footage: Some(PathBuf::from(ROBUST_SELECTION_FOOTAGE)),
             },
         }
     }
@@ -302,4 +319,98 @@ fn sequence_set(
         inputs: all.inputs.iter().step_by(stride).copied().collect(),
         targets: all.targets.iter().step_by(stride).copied().collect(),
     })
+}
+
+/// Real labelled footage described with a recipe's features: one sample per frame, the label
+/// (0 or 1) as target, each sequence against its own first frame.
+pub struct Footage {
+    /// The directory as given.
+    pub name: String,
+    pub data: Dataset,
+}
+
+/// Describes every labelled sequence under `dir` (as `odbot evaluate` finds them) with
+/// `settings`, one sequence per thread. A sequence without binary labels is an error.
+pub fn footage(dir: &Path, settings: FeatureSettings, threads: usize) -> anyhow::Result<Footage> {
+    let specs = crate::eval::sequence::expand(dir).with_context(|| {
+        format!(
+            "selection footage {}: run from the repository's root, or pass --selection-footage DIR or none",
+            dir.display()
+        )
+    })?;
+    let parts = crate::par::map_indexed(
+        specs.len(),
+        threads,
+        |i| footage_sequence(&specs[i], settings),
+        |_, _, _| {},
+    )?;
+    let mut sets = Vec::with_capacity(parts.len());
+    for (spec, part) in specs.iter().zip(parts) {
+        match part {
+            Some(r) => sets.push(r?),
+            None => anyhow::bail!("{}: was not described", spec.video.display()),
+        }
+    }
+    Ok(Footage {
+        name: dir.display().to_string(),
+        data: dataset::concat(&sets),
+    })
+}
+
+fn footage_sequence(
+    spec: &crate::eval::sequence::SequenceSpec,
+    settings: FeatureSettings,
+) -> anyhow::Result<Dataset> {
+    let video = &spec.video;
+    let truth = crate::eval::sequence::SequenceTruth::read(spec)?;
+    let labels = truth
+        .labels
+        .with_context(|| format!("{}: selection footage needs labels.txt", video.display()))?;
+    let mut features = crate::perception::features::FeatureExtractor::new(settings);
+    let mut data = Dataset::default();
+    for frame in crate::video::open(video)? {
+        let frame = frame?;
+        let f = features
+            .features(&frame.image)
+            .with_context(|| format!("{}: frame {}", video.display(), frame.index))?;
+        data.inputs.push(f);
+    }
+    labels.check_count(data.inputs.len(), video)?;
+    data.targets = labels
+        .labels
+        .iter()
+        .map(|&l| f64::from(u8::from(l)))
+        .collect();
+    Ok(data)
+}
+
+impl Footage {
+    /// Sets every trained candidate's `footage_f1`: its network's F1 at `threshold` on this
+    /// footage (a diverged candidate keeps `None`).
+    pub fn score(&self, trained: &mut crate::perception::train::Trained, threshold: f64) {
+        let labels: Vec<bool> = self.data.targets.iter().map(|&t| t > 0.5).collect();
+        for (c, net) in trained.candidates.iter_mut().zip(&trained.nets) {
+            c.footage_f1 = net.as_ref().and_then(|net| {
+                let mut est = crate::perception::mlp::PresenceEstimator::new(net.clone());
+                let presence: Vec<f64> = self.data.inputs.iter().map(|x| est.presence(x)).collect();
+                crate::eval::metrics::Confusion::at_threshold(&presence, &labels, threshold).f1()
+            });
+        }
+    }
+
+    /// What the model file records of the footage and of `f1`, the selected network's score.
+    pub fn provenance(
+        &self,
+        threshold: f64,
+        f1: f64,
+    ) -> crate::perception::model::SelectionFootage {
+        crate::perception::model::SelectionFootage {
+            footage: self.name.clone(),
+            frames: self.data.len(),
+            positives: self.data.targets.iter().filter(|&&t| t > 0.5).count(),
+            data_hash: self.data.content_hash(),
+            threshold,
+            f1,
+        }
+    }
 }

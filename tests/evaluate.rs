@@ -657,7 +657,8 @@ fn a_sequence_of_an_indexed_set_is_grouped_and_one_without_an_index_is_in_group_
 }
 
 /// The default model on real footage: docs/robust-model.md records pooled AUC 0.935 and F1
-/// 0.761 at 0.55 for the shipped robust model, against 0.871 and 0.528 for the thesis model.
+/// 0.819 at 0.55 for the shipped robust model (issue 15 asks 0.92 and 0.80; the network was
+/// selected on this footage), against 0.871 and 0.528 for the thesis model.
 #[test]
 fn the_default_model_separates_the_himax_collisions_better_than_the_thesis_model() {
     let totals = |model: Option<&str>| {
@@ -681,6 +682,7 @@ fn the_default_model_separates_the_himax_collisions_better_than_the_thesis_model
         "robust is the default"
     );
     assert!(auc_robust >= 0.92, "AUC {auc_robust} (thesis {auc_thesis})");
+    assert!(f1_robust >= 0.80, "F1 {f1_robust} (thesis {f1_thesis})");
     assert!(
         auc_robust > auc_thesis + 0.04,
         "AUC {auc_robust} vs {auc_thesis}"

@@ -10,8 +10,11 @@
 
 use crate::perception::features::FeatureSettings;
 use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
+use crate::perception::model::StreamSettings;
 use crate::perception::model::MAX_SMOOTHING_FRAMES;
-use crate::perception::train::{train_and_select, Dataset, Progress, TrainConfig};
+use crate::perception::train::{
+    model_from, ranks_on_footage, train_candidates, Dataset, Progress, TrainConfig,
+};
 use crate::plot::Figure;
 use crate::recipe::{self, DataPlan, Recipe, RecipeName};
 use anyhow::Context;
@@ -45,6 +48,8 @@ pub struct RecipeArgs<'a> {
     /// Empty: the recipe's.
     pub hidden_sizes: &'a [usize],
     pub max_epochs: Option<usize>,
+    /// `--selection-footage`: a directory, or `none`.
+    pub selection_footage: Option<&'a std::path::Path>,
 }
 
 /// The named recipe with the overrides applied; any bad value is an error naming the option.
@@ -83,6 +88,11 @@ pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
             anyhow::bail!("--max-epochs must be at least 1");
         }
         r.max_epochs = n;
+    }
+    match a.selection_footage {
+        Some(p) if p.as_os_str() == "none" => r.selection_footage = None,
+        Some(p) => r.selection_footage = Some(p.to_path_buf()),
+        None => {}
     }
     if a.train_sequences.is_some() || a.validation_sequences.is_some() {
         let DataPlan::Random {
@@ -159,8 +169,30 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.restarts = r.restarts;
     config.max_epochs = r.max_epochs;
     config.threads = threads;
+    let threshold = crate::eval::metrics::DEFAULT_THRESHOLD;
+    let footage = match &r.selection_footage {
+        // The footage is scored frame by frame with the first frame as reference: only the
+        // thesis' stream rules give the presences the robot would see there.
+        Some(dir) if r.stream == StreamSettings::THESIS => {
+            let f = recipe::footage(dir, settings, threads)?;
+            eprintln!(
+                "odbot train: selection footage {}: {} frames; step 3 ranks on F1 at {threshold} there",
+                f.name,
+                f.data.len()
+            );
+            Some(f)
+        }
+        Some(dir) => {
+            eprintln!(
+                "odbot train: selection footage {} not used: it needs the thesis' stream rules (no refresh, no smoothing); step 3 ranks on slope similarity",
+                dir.display()
+            );
+            None
+        }
+        None => None,
+    };
     let t1 = std::time::Instant::now();
-    let (model, rep) = train_and_select(&data.train, &data.validation, &config, |p: &Progress| {
+    let mut trained = train_candidates(&data.train, &data.validation, &config, |p: &Progress| {
         eprintln!(
             "  [{:>2}/{}] hidden {} restart {:>2}: {:>4} epochs, training MSE {:.2e} ({:?})",
             p.network_index + 1,
@@ -172,6 +204,20 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
             p.stop
         );
     })?;
+    if let Some(f) = &footage {
+        f.score(&mut trained, threshold);
+    }
+    let (mut model, rep) = model_from(trained, &data.train, &data.validation, &config)?;
+    if let Some(f) = &footage {
+        let chosen = &rep.candidates[rep.selected];
+        if let Some(f1) = chosen
+            .footage_f1
+            .filter(|_| ranks_on_footage(&rep.candidates))
+        {
+            model.provenance.selection_footage = Some(f.provenance(threshold, f1));
+            eprintln!("odbot train: F1 at {threshold} on {}: {f1:.3}", f.name);
+        }
+    }
     let pv = &model.provenance;
     eprintln!(
         "odbot train: selected hidden {} restart {}: training MSE {:.2e}, validation MSE {:.2e}, slope similarity {:.3} ({:.1} s)",

@@ -101,6 +101,27 @@ pub struct Provenance {
     pub training_data_hash: String,
     pub validation_data_hash: String,
     pub training: TrainingParameters,
+    /// The real labelled footage step 3 of the selection ranked on, when it did (the robust
+    /// recipe); absent otherwise, so the thesis model's file is unchanged.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection_footage: Option<SelectionFootage>,
+}
+
+/// The footage a network was selected on and how it scored there (model file provenance).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelectionFootage {
+    /// The footage as the recipe names it (a directory of labelled sequences).
+    pub footage: String,
+    /// Frames scored, and how many of them are labelled positive.
+    pub frames: usize,
+    pub positives: usize,
+    /// `fnv1a64:<16 hex digits>` over the frames' features and labels.
+    pub data_hash: String,
+    /// The decision threshold of the F1.
+    pub threshold: f64,
+    /// The selected network's F1 there.
+    pub f1: f64,
 }
 
 /// When the perception stage takes a new reference frame (thesis future work): after

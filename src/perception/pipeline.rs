@@ -91,8 +91,8 @@ impl Perception {
     /// [`Perception::new`] with the DCD path chosen by the caller (config
     /// `perception.dcd_path`, `--dcd-path`); `None` = the path the model records. Running a
     /// model on the other path than it was trained on is allowed, with a warning: on the test
-    /// set of `tests/dcd_fast.rs` the default model keeps 99.7 % of its decisions, and its
-    /// presence moves by more than 0.02 on 3.3 % of the frames (`docs/performance.md`).
+    /// set of `tests/dcd_fast.rs` the default model keeps 99.6 % of its decisions, and its
+    /// presence moves by more than 0.02 on 4.1 % of the frames (`docs/performance.md`).
     pub fn with_dcd_path(
         model: &Model,
         zero: Option<InputMask>,

@@ -307,6 +307,10 @@ pub struct Candidate {
     pub train_mse: f64,
     pub validation_mse: f64,
     pub slope_similarity: f64,
+    /// F1 at the decision threshold on real labelled footage, when the recipe selects on it
+    /// (set between [`train_candidates`] and [`model_from`]; see [`select`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub footage_f1: Option<f64>,
     /// Survived step 1 (training MSE), step 2 (validation MSE), and was picked in step 3.
     pub passed_train: bool,
     pub passed_validation: bool,
@@ -391,7 +395,11 @@ pub fn slope_similarity(output: &[f64], desired: &[f64], half_width: usize) -> f
 /// - Step 2 keeps, of those, validation MSE <= `max(validation_mse_factor * min validation
 ///   MSE among the step 1 survivors, validation_mse_floor)`.
 /// - Step 3 picks, of those, the greatest slope similarity; ties go to the lower validation
-///   MSE, lower training MSE, fewer hidden neurons, lower restart index.
+///   MSE, lower training MSE, fewer hidden neurons, lower restart index. When every step 2
+///   survivor has a finite `footage_f1` (the robust recipe scores its candidates on real
+///   labelled footage), step 3 ranks by that F1 instead of the slope similarity, with the same
+///   ties: the robot acts on the threshold, and real footage is the one evidence of how a
+///   network's decisions carry over from the renderer (issue 15 allows it for selection).
 ///
 /// The floors stop a factor rule from splitting hairs: when the best MSE is 1e-6, networks at
 /// 3e-6 are just as good for steering a rover.
@@ -425,12 +433,16 @@ pub fn select(candidates: &mut [Candidate], rule: &SelectionRule) -> Option<usiz
     for c in candidates.iter_mut() {
         c.passed_validation = c.passed_train && c.validation_mse <= val_limit;
     }
+    let on_footage = ranks_on_footage(candidates);
+    let step3 = |c: &Candidate| match c.footage_f1 {
+        Some(f1) if on_footage => f1,
+        _ => c.slope_similarity,
+    };
     let better = |a: &Candidate, b: &Candidate| {
         // true when a ranks strictly before b.
         use std::cmp::Ordering::*;
-        let key = b
-            .slope_similarity
-            .total_cmp(&a.slope_similarity)
+        let key = step3(b)
+            .total_cmp(&step3(a))
             .then(a.validation_mse.total_cmp(&b.validation_mse))
             .then(a.train_mse.total_cmp(&b.train_mse))
             .then(a.hidden_neurons.cmp(&b.hidden_neurons))
@@ -451,6 +463,14 @@ pub fn select(candidates: &mut [Candidate], rule: &SelectionRule) -> Option<usiz
         candidates[i].selected = true;
     }
     chosen
+}
+
+/// Whether [`select`]'s step 3 ranks on `footage_f1`: every step 2 survivor has a finite one.
+pub fn ranks_on_footage(candidates: &[Candidate]) -> bool {
+    candidates
+        .iter()
+        .filter(|c| c.passed_validation)
+        .all(|c| c.footage_f1.is_some_and(f64::is_finite))
 }
 
 /// Scaled, masked training inputs and targets as matrices, plus every buffer one epoch
@@ -751,6 +771,7 @@ fn train_candidate(
         train_mse,
         validation_mse,
         slope_similarity: slope,
+        footage_f1: None,
         passed_train: false,
         passed_validation: false,
         selected: false,
@@ -941,6 +962,8 @@ pub fn model_from(
         training_data_hash: train.content_hash(),
         validation_data_hash: validation.content_hash(),
         training: config.training_parameters(),
+        // Filled in by the caller that scored the candidates on footage.
+        selection_footage: None,
     };
     let model = Model {
         net,
@@ -1003,6 +1026,7 @@ mod tests {
             train_mse: train,
             validation_mse: val,
             slope_similarity: slope,
+            footage_f1: None,
             passed_train: false,
             passed_validation: false,
             selected: false,
@@ -1080,6 +1104,34 @@ mod tests {
                 (false, false, false),
             ]
         );
+    }
+
+    #[test]
+    fn footage_f1_replaces_the_slope_in_step_3_only_when_every_survivor_has_one() {
+        let rule = SelectionRule::default();
+        let with = |mut c: Candidate, f1: Option<f64>| {
+            c.footage_f1 = f1;
+            c
+        };
+        let set = |f1s: [Option<f64>; 4]| {
+            vec![
+                with(candidate(3, 0, 0.002, 0.010, 0.90), f1s[0]), // best slope
+                with(candidate(4, 0, 0.002, 0.011, 0.70), f1s[1]),
+                with(candidate(5, 0, 0.002, 0.012, 0.80), f1s[2]),
+                with(candidate(6, 0, 0.002, 0.090, 0.99), f1s[3]), // fails step 2
+            ]
+        };
+        // The best footage F1 among the step 2 survivors wins; the failed one's never counts.
+        let mut c = set([Some(0.70), Some(0.81), Some(0.79), Some(0.99)]);
+        assert_eq!(select(&mut c, &rule), Some(1));
+        // Equal F1: the lower validation MSE.
+        let mut c = set([Some(0.80), Some(0.80), Some(0.79), None]);
+        assert_eq!(select(&mut c, &rule), Some(0));
+        // A survivor without a score (or a NaN one): the thesis' slope step, for all.
+        let mut c = set([Some(0.70), None, Some(0.79), Some(0.99)]);
+        assert_eq!(select(&mut c, &rule), Some(0));
+        let mut c = set([Some(0.70), Some(f64::NAN), Some(0.79), None]);
+        assert_eq!(select(&mut c, &rule), Some(0));
     }
 
     #[test]

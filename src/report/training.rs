@@ -390,6 +390,7 @@ mod tests {
             train_mse: train,
             validation_mse: val,
             slope_similarity: slope,
+            footage_f1: None,
             passed_train: false,
             passed_validation: false,
             selected: false,

@@ -24,7 +24,7 @@
 //!
 //! Measured (`cargo bench --bench descriptors -- robot_describe_path`, `docs/performance.md`):
 //! the DCDs of frame and centre 7-9x faster than the exact path. With the default model the
-//! presence moves by more than 0.02 on 3.3 % of the frames of the test set of
+//! presence moves by more than 0.02 on 4.1 % of the frames of the test set of
 //! `tests/dcd_fast.rs` (up to 0.10, on colour frames), which is why `exact` stays the default.
 //!
 //! The per-frame working set is the 1 MiB count array (32 bytes per bin), the occupied part
