@@ -68,6 +68,32 @@ fn train_with_an_unknown_group_is_bad_input_and_an_unwritable_output_a_failure()
     // Refused before any training is done: the output directory is made first.
     let model = format!("{UNWRITABLE_DIR}/model.json");
     assert_exit(&["train", "--out", &model], 1, UNWRITABLE_DIR);
+    // The selection footage is read before any training: a missing one is bad input. (The
+    // small recipe and the scratch output keep a regression here from training for minutes
+    // or writing into config/.)
+    let out = tmp("never-written.json");
+    let out = out.to_str().expect("utf-8 scratch path");
+    assert_exit(
+        &[
+            "train",
+            "--recipe",
+            "robust",
+            "--selection-footage",
+            "/proc/no-such-footage",
+            "--train-sequences",
+            "1",
+            "--validation-sequences",
+            "1",
+            "--restarts",
+            "1",
+            "--hidden-sizes",
+            "3",
+            "--out",
+            out,
+        ],
+        2,
+        "no-such-footage",
+    );
 }
 
 #[test]

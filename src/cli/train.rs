@@ -122,14 +122,42 @@ pub fn recipe_from_args(a: &RecipeArgs) -> anyhow::Result<Recipe> {
     Ok(r)
 }
 
-/// Training reads only the embedded videos, so every failure here is one at run time (exit 1):
-/// features that cannot be computed, an output that cannot be written.
+/// The selection footage is the one input training reads from disk: a missing or unlabelled
+/// one is bad input (exit 2), found before any training. The rest reads the embedded videos, so
+/// every failure after it is one at run time (exit 1): features that cannot be computed, an
+/// output that cannot be written.
 pub fn run(args: &TrainArgs) -> Result<(), super::CliError> {
     use super::Classify;
-    train(args).failed()
+    let footage = selection_footage(&args.recipe).bad_input()?;
+    train(args, footage).failed()
 }
 
-fn train(args: &TrainArgs) -> anyhow::Result<()> {
+/// The recipe's selection footage, described with its features; `None` when it has none or
+/// its stream rules are not the thesis' (the footage is scored frame by frame with the first
+/// frame as reference: only those rules give the presences the robot would see there).
+fn selection_footage(r: &Recipe) -> anyhow::Result<Option<recipe::Footage>> {
+    let Some(dir) = &r.selection_footage else {
+        return Ok(None);
+    };
+    if r.stream != StreamSettings::THESIS {
+        eprintln!(
+            "odbot train: selection footage {} not used: it needs the thesis' stream rules (no refresh, no smoothing); step 3 ranks on slope similarity",
+            dir.display()
+        );
+        return Ok(None);
+    }
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let f = recipe::footage(dir, r.settings, threads)?;
+    eprintln!(
+        "odbot train: selection footage {}: {} frames; the selection's last step ranks on F1 at {} there",
+        f.name,
+        f.data.len(),
+        crate::eval::metrics::DEFAULT_THRESHOLD
+    );
+    Ok(Some(f))
+}
+
+fn train(args: &TrainArgs, footage: Option<recipe::Footage>) -> anyhow::Result<()> {
     let (out, seed) = (args.out.as_path(), args.seed);
     let (report, plot, zero) = (args.report.as_deref(), args.plot.as_deref(), &args.zero);
     // The output's directory first: a path that cannot be written fails now, not after the
@@ -170,27 +198,6 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.max_epochs = r.max_epochs;
     config.threads = threads;
     let threshold = crate::eval::metrics::DEFAULT_THRESHOLD;
-    let footage = match &r.selection_footage {
-        // The footage is scored frame by frame with the first frame as reference: only the
-        // thesis' stream rules give the presences the robot would see there.
-        Some(dir) if r.stream == StreamSettings::THESIS => {
-            let f = recipe::footage(dir, settings, threads)?;
-            eprintln!(
-                "odbot train: selection footage {}: {} frames; step 3 ranks on F1 at {threshold} there",
-                f.name,
-                f.data.len()
-            );
-            Some(f)
-        }
-        Some(dir) => {
-            eprintln!(
-                "odbot train: selection footage {} not used: it needs the thesis' stream rules (no refresh, no smoothing); step 3 ranks on slope similarity",
-                dir.display()
-            );
-            None
-        }
-        None => None,
-    };
     let t1 = std::time::Instant::now();
     let mut trained = train_candidates(&data.train, &data.validation, &config, |p: &Progress| {
         eprintln!(
