@@ -423,27 +423,11 @@ fn plot(path: &Path, world: &World, name: &str, runs: &[RunResult]) -> anyhow::R
             .color(Color::palette(3))
             .marker_size(14.0),
         );
-    let mut pres = Panel::new()
-        .title("Obstacle presence along the runs")
-        .x_label("step (0.10 m)")
-        .y_label("presence")
-        .y_range(0.0, 1.05)
-        .legend(LegendPos::OutsideRight);
-    for (r, (c, dash)) in runs.iter().zip(styles) {
-        let ys: Vec<f64> = r.trace.iter().map(|s| s.presence).collect();
-        pres = pres.series(
-            Series::line_y(&r.controller, &ys)
-                .color(c)
-                .dash(dash)
-                .width(2.0),
-        );
-    }
-    pres = pres.series(
-        Series::hline(
-            &format!("threshold {}", s.control.avoid_threshold),
-            s.control.avoid_threshold,
-        )
-        .dash(Dash::Dotted),
+    let pres = crate::report::table6::presence_panel(
+        runs.iter()
+            .zip(styles)
+            .map(|(r, (c, dash))| (r.controller.as_str(), r, c, dash)),
+        s.control.avoid_threshold,
     );
     Figure::new(1000, 900)
         .title(&format!("odbot simulate: {name}"))

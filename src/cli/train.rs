@@ -9,11 +9,11 @@
 //! and `.ci/run` checks that it reproduces bit for bit.
 
 use crate::perception::features::FeatureSettings;
-use crate::perception::mlp::{DescriptorGroup, PresenceEstimator};
+use crate::perception::mlp::DescriptorGroup;
 use crate::perception::model::StreamSettings;
 use crate::perception::model::MAX_SMOOTHING_FRAMES;
 use crate::perception::train::{
-    model_from, ranks_on_footage, train_candidates, Dataset, Progress, TrainConfig,
+    model_from, ranks_on_footage, train_candidates, Progress, TrainConfig,
 };
 use crate::plot::Figure;
 use crate::recipe::{self, DataPlan, Recipe, RecipeName};
@@ -242,14 +242,10 @@ fn train(args: &TrainArgs, footage: Option<recipe::Footage>) -> anyhow::Result<(
             .with_context(|| format!("{}: cannot write", path.display()))?;
     }
     if let Some(path) = plot {
-        let mut est = PresenceEstimator::new(model.net.clone());
-        let response = |d: &Dataset, est: &mut PresenceEstimator| -> Vec<f64> {
-            d.inputs.iter().map(|x| est.presence(x)).collect()
-        };
-        let train_out = response(&data.train, &mut est);
-        let val_out = response(&data.validation, &mut est);
-        // The report's panel, so both figures of a network's response look the same.
-        let panel = crate::report::training::response_panel;
+        // The report's response and panel, so both figures of a network's response agree.
+        use crate::report::training::{response, response_panel as panel};
+        let train_out = response(&model.net, &data.train);
+        let val_out = response(&model.net, &data.validation);
         Figure::new(900, 700)
             .title(&format!(
                 "Selected network: 5-{h}-{h}-1, seed {seed}",

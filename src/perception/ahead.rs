@@ -10,7 +10,6 @@
 
 use super::pipeline::{Described, Describer, Perception};
 use crate::vision::RgbImage;
-use std::collections::VecDeque;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::thread::JoinHandle;
 
@@ -38,9 +37,10 @@ pub struct DescribeAhead<I, F, E> {
     /// Empty when describing in line.
     workers: Vec<Worker<F, E>>,
     inline: Option<Describer>,
-    /// Items sent to the workers and not yet returned, by worker index in sending order.
-    in_flight: VecDeque<usize>,
+    /// Items sent to the workers and items returned: item `k` goes to and comes back from
+    /// worker `k mod n`.
     sent: usize,
+    taken: usize,
     exhausted: bool,
 }
 
@@ -86,8 +86,8 @@ where
             image,
             workers: started,
             inline,
-            in_flight: VecDeque::new(),
             sent: 0,
+            taken: 0,
             exhausted: false,
         }
     }
@@ -99,7 +99,7 @@ where
 
     /// Sends source items until every worker has [`DEPTH`] or the source ends.
     fn fill(&mut self) {
-        while !self.exhausted && self.in_flight.len() < DEPTH * self.workers.len() {
+        while !self.exhausted && self.sent - self.taken < DEPTH * self.workers.len() {
             let Some(item) = self.source.next() else {
                 self.exhausted = true;
                 return;
@@ -110,7 +110,6 @@ where
             if let Some(to) = &self.workers[w].to {
                 let _ = to.send(item);
             }
-            self.in_flight.push_back(w);
         }
     }
 }
@@ -164,7 +163,11 @@ where
             });
         }
         self.fill();
-        let w = self.in_flight.pop_front()?;
+        if self.taken == self.sent {
+            return None;
+        }
+        let w = self.taken % self.workers.len();
+        self.taken += 1;
         match self.workers[w].from.recv() {
             Ok(out) => Some(out),
             Err(_) => {

@@ -980,7 +980,7 @@ pub fn model_from(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A stand-in for the thesis' training video: an obstacle whose width grows linearly from
@@ -1016,7 +1016,8 @@ mod tests {
         }
     }
 
-    fn candidate(h: usize, r: usize, train: f64, val: f64, slope: f64) -> Candidate {
+    /// A candidate with these scores and no selection flags (also the report's tests').
+    pub(crate) fn candidate(h: usize, r: usize, train: f64, val: f64, slope: f64) -> Candidate {
         Candidate {
             hidden_neurons: h,
             restart: r,

@@ -420,28 +420,34 @@ fn routes_figure(t: &Table6) -> Figure {
                 .marker_size(14.0),
         );
     }
+    let runs = t.runs.iter().zip(styles).enumerate();
+    let pres = presence_panel(
+        runs.map(|(i, (r, dash))| (r.name.as_str(), &r.result, Color::palette(i), dash)),
+        t.world.scenario.control.avoid_threshold,
+    );
+    Figure::new(1000, 900)
+        .title("Table 6 in the simulator")
+        .panel(map)
+        .panel(pres)
+}
+
+/// The presence of closed-loop runs step by step, one styled line per run, and the avoidance
+/// threshold (the lower panel of `odbot simulate --plot` and of the report's Table 6 figure).
+pub fn presence_panel<'a>(
+    runs: impl IntoIterator<Item = (&'a str, &'a RunResult, Color, Dash)>,
+    threshold: f64,
+) -> Panel {
     let mut pres = Panel::new()
         .title("Obstacle presence along the runs")
         .x_label("step (0.10 m)")
         .y_label("presence")
         .y_range(0.0, 1.05)
         .legend(LegendPos::OutsideRight);
-    for (i, (r, dash)) in t.runs.iter().zip(styles).enumerate() {
-        let ys: Vec<f64> = r.result.trace.iter().map(|s| s.presence).collect();
-        pres = pres.series(
-            Series::line_y(&r.name, &ys)
-                .color(Color::palette(i))
-                .dash(dash)
-                .width(2.0),
-        );
+    for (name, run, color, dash) in runs {
+        let ys: Vec<f64> = run.trace.iter().map(|s| s.presence).collect();
+        pres = pres.series(Series::line_y(name, &ys).color(color).dash(dash).width(2.0));
     }
-    let threshold = t.world.scenario.control.avoid_threshold;
-    pres =
-        pres.series(Series::hline(&format!("threshold {threshold}"), threshold).dash(Dash::Dotted));
-    Figure::new(1000, 900)
-        .title("Table 6 in the simulator")
-        .panel(map)
-        .panel(pres)
+    pres.series(Series::hline(&format!("threshold {threshold}"), threshold).dash(Dash::Dotted))
 }
 
 fn approach_figure(t: &Table6) -> Figure {

@@ -378,24 +378,8 @@ pub fn response_panel(title: &str, out: &[f64], desired: &[f64]) -> Panel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::perception::train::{SelectionRule, StopReason};
-
-    fn cand(h: usize, r: usize, train: f64, val: f64, slope: f64) -> Candidate {
-        Candidate {
-            hidden_neurons: h,
-            restart: r,
-            seed: 0,
-            epochs: 10,
-            stop: StopReason::GoalReached,
-            train_mse: train,
-            validation_mse: val,
-            slope_similarity: slope,
-            footage_f1: None,
-            passed_train: false,
-            passed_validation: false,
-            selected: false,
-        }
-    }
+    use crate::perception::train::tests::candidate as cand;
+    use crate::perception::train::SelectionRule;
 
     #[test]
     fn each_hidden_size_gets_its_own_best_by_the_selection_rule() {
